@@ -1,0 +1,20 @@
+"""The TensorDict key contract shared by every env, model, planner and logger.
+
+Both environments speak this layout, so any world model or planner runs on either unchanged.
+See docs/ARCHITECTURE.md for the table with shapes and units.
+"""
+
+OBSERVATION = "observation"  # [*B, 6] ego state x, y, vx, vy, cos h, sin h (m, m/s, world frame)
+DESIRED_GOAL = "desired_goal"  # [*B, 6] same layout
+ACHIEVED_GOAL = "achieved_goal"  # [*B, 6] same layout
+OBSTACLES = "obstacles"  # [*B, M, 6] oriented boxes cx, cy, half_length, half_width, cos h, sin h
+OBSTACLES_MASK = "obstacles_mask"  # [*B, M] bool, which rows are real
+ACTION = "action"  # [*B, 2] acceleration, steering in [-1, 1]
+RANGE = "range"  # [*B, N] optional range-sensor distances in metres
+IS_SUCCESS = "is_success"  # [*B, 1] bool
+CRASHED = "crashed"  # [*B, 1] bool
+GOAL_SLOT = "goal_slot"  # [*B, 6] target slot as an oriented box (same layout as obstacles)
+
+STATE_DIM = 6
+ACTION_DIM = 2
+BOX_DIM = 6

@@ -1,0 +1,1 @@
+"""TensorDict modules: world models, ensembles, noise, costs and planners."""
