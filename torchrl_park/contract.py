@@ -18,3 +18,12 @@ GOAL_SLOT = "goal_slot"  # [*B, 6] target slot as an oriented box (same layout a
 STATE_DIM = 6
 ACTION_DIM = 2
 BOX_DIM = 6
+
+# Planner outputs (optional keys; the Rerun logger draws them when present)
+PLAN = "plan"  # [*B, H, 2] the chosen action sequence
+PLAN_STATES = "plan_states"  # [*B, H, 6] states predicted along the chosen plan
+CANDIDATE_STATES = "candidate_states"  # [*B, C, H, 6] a few candidates or worst-case members
+HULL_LO = "hull_lo"  # [*B, H, 6] interval hull of reachable states, lower corner
+HULL_HI = "hull_hi"  # [*B, H, 6] upper corner
+PLANNING_MS = "planning_ms"  # [*B, 1] wall time of the decision
+PLANNER_FALLBACK = "planner_fallback"  # [*B, 1] bool: no finite candidate, safe action used

@@ -1,0 +1,241 @@
+"""Fit the notebook baseline, the residual model and the residual model with bounded noise.
+
+All three see the same transitions (random repeated actions in ParkingEnv, split by episode).
+Writes, under ``--output-dir``:
+
+* ``loss_curves.png`` — train and validation loss per epoch for the three models;
+* ``errors.md`` — one-step validation MSE and open-loop errors over 10/25/50 steps;
+* ``metrics.json`` — the same numbers plus the loss histories;
+* ``<model>.pt`` — checkpoints (``torchrl_park.checkpoint.load_checkpoint``).
+
+    python recipes/train_world_model.py --num-transitions 4000 --output-dir runs/world_model
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import random
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from torchrl_park.checkpoint import save_checkpoint
+from torchrl_park.modules.noise import BoundedGaussianNoise, NoiseAugmentation
+from torchrl_park.modules.world_models import ResidualModel, StructuredModel
+from torchrl_park.train import TrainConfig, fit_world_model, one_step_mse, open_loop_error
+
+
+@dataclass
+class Args:
+    seed: int = 0
+    """Seed of everything: data collection, model initialisation, shuffling, noise."""
+    scenario: str = "empty"
+    """ParkingEnv scenario the transitions are collected in."""
+    num_envs: int = 8
+    """Sub-environments collecting in parallel (one batched ParkingEnv)."""
+    num_transitions: int = 4000
+    """Transitions collected (train + validation)."""
+    action_repeat: int = 2
+    """Each random action is held for this many steps (as in the notebook)."""
+    synthetic: bool = False
+    """Roll the env's free-space bicycle model instead of the simulator (no walls; fast)."""
+    val_fraction: float = 0.2
+    """Fraction of the episodes held out for validation and open-loop evaluation."""
+    epochs: int = 300
+    """Maximum epochs of the residual models (the baseline keeps the notebook's 1500 full-batch steps)."""
+    batch_size: int = 256
+    """Minibatch size of the residual models."""
+    lr: float = 0.01
+    """Adam learning rate of every model (the report's 0.01)."""
+    patience: int = 30
+    """Early-stopping patience (epochs) of the residual models."""
+    hidden_size: int = 64
+    """Width of the residual network."""
+    num_blocks: int = 2
+    """Residual blocks of the residual network."""
+    state_noise_sigma: float = 0.02
+    """Bounded-noise sigma on the input state (metres, m/s, unit heading components)."""
+    state_noise_epsilon: float = 0.05
+    """Bound on the state noise norm."""
+    action_noise_sigma: float = 0.02
+    """Bounded-noise sigma on the input action."""
+    action_noise_epsilon: float = 0.05
+    """Bound on the action noise norm."""
+    noise_norm: str = "l2"
+    """Norm of the noise bound: l2 or linf."""
+    horizons: str = "10,25,50"
+    """Open-loop horizons (steps), comma-separated."""
+    output_dir: str = "runs/train_world_model"
+    """Where figures, tables and checkpoints go (relative paths are relative to the cwd)."""
+    progress: bool = True
+    """Show progress bars."""
+    threads: int = 0
+    """torch CPU threads (0 = torch's default; 1 is often faster for these small models)."""
+
+
+def parse_args() -> Args:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    for field in dataclasses.fields(Args):
+        flag = "--" + field.name.replace("_", "-")
+        if field.type in ("bool", bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default)
+        else:
+            kind = {"int": int, "float": float, "str": str}[str(field.type)]
+            parser.add_argument(flag, type=kind, default=field.default)
+    return Args(**vars(parser.parse_args()))
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def bicycle_transitions(num_transitions: int, action_repeat: int, seed: int, steps: int = 100) -> TensorDict:
+    """Free-space episodes of ``KinematicBicycleModel`` in the dataset layout of ``torchrl_park.data``."""
+    from torchrl_park.modules.bicycle import KinematicBicycleModel
+
+    g = torch.Generator().manual_seed(seed)
+    episodes = math.ceil(num_transitions / steps)
+    bike = KinematicBicycleModel()
+    heading = (torch.rand(episodes, generator=g) - 0.5) * 2 * math.pi
+    state = torch.zeros(episodes, 6)
+    state[:, :2] = (torch.rand(episodes, 2, generator=g) - 0.5) * 20
+    state[:, 4], state[:, 5] = heading.cos(), heading.sin()
+    obs, act, nxt = [], [], []
+    for t in range(steps):
+        if t % action_repeat == 0:
+            action = torch.rand(episodes, 2, generator=g) * 2 - 1
+        new = bike(state, action)
+        obs.append(state), act.append(action), nxt.append(new)
+        state = new
+    n = episodes * steps
+    td = TensorDict({"observation": torch.stack(obs, 1).reshape(n, 6),
+                     "action": torch.stack(act, 1).reshape(n, 2),
+                     "next": {"observation": torch.stack(nxt, 1).reshape(n, 6),
+                              "reward": torch.zeros(n, 1),
+                              "done": torch.zeros(n, 1, dtype=torch.bool),
+                              "terminated": torch.zeros(n, 1, dtype=torch.bool),
+                              "truncated": torch.zeros(n, 1, dtype=torch.bool)},
+                     "episode": torch.arange(episodes).repeat_interleave(steps)}, batch_size=[n])
+    return td[:num_transitions]
+
+
+def collect(args: Args) -> TensorDict:
+    if args.synthetic:
+        return bicycle_transitions(args.num_transitions, args.action_repeat, args.seed)
+    from torchrl_park.data import collect_transitions
+    from torchrl_park.envs.parking import ParkingEnv
+
+    env = ParkingEnv(scenario=args.scenario, batch_size=(args.num_envs,), seed=args.seed)
+    return collect_transitions(env, args.num_transitions, seed=args.seed,
+                               action_repeat=args.action_repeat, progress=args.progress)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def plot_losses(histories: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    for name, history in histories.items():
+        axes[0].plot(history.train_loss, label=name)
+        axes[1].plot(history.val_loss, label=name)
+    for ax, title in zip(axes, ("train loss (MSE)", "validation loss (MSE)"), strict=True):
+        ax.set_yscale("log")
+        ax.set_xlabel("epoch")
+        ax.set_title(title)
+        ax.grid(True, alpha=0.3)
+    axes[1].legend()
+    fig.tight_layout()
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".png")
+    os.close(fd)
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def error_table(results: dict, horizons: list[int]) -> str:
+    head = ["model", "epochs", "fit s", "one-step MSE"] + [f"MSE@{h}" for h in horizons] \
+        + [f"pos. err @{h} (m)" for h in horizons]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, r in results.items():
+        cells = [name, str(r["epochs"]), f"{r['seconds']:.1f}", f"{r['one_step_mse']:.3e}"]
+        cells += [f"{r['open_loop'][h]['mse']:.3e}" for h in horizons]
+        cells += [f"{r['open_loop'][h]['position_error']:.3f}" for h in horizons]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(args: Args) -> dict:
+    from torchrl_park.data import split_by_episode
+
+    seed_everything(args.seed)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    horizons = [int(h) for h in args.horizons.split(",") if h.strip()]
+    out = Path(args.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    data = collect(args)
+    train, val = split_by_episode(data, args.val_fraction, seed=args.seed)
+    print(f"{len(train)} training / {len(val)} validation transitions "
+          f"({train['episode'].unique().numel()} / {val['episode'].unique().numel()} episodes)")
+
+    ours = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                       patience=args.patience, seed=args.seed)
+    noise = NoiseAugmentation(
+        observation=BoundedGaussianNoise(args.state_noise_sigma, args.state_noise_epsilon, args.noise_norm),
+        action=BoundedGaussianNoise(args.action_noise_sigma, args.action_noise_epsilon, args.noise_norm),
+        seed=args.seed,
+    )
+    runs = {
+        "baseline (notebook)": (StructuredModel, {}, TrainConfig.notebook(lr=args.lr, seed=args.seed), None),
+        "residual": (ResidualModel, {"hidden_size": args.hidden_size, "num_blocks": args.num_blocks}, ours, None),
+        "residual + noise": (ResidualModel, {"hidden_size": args.hidden_size, "num_blocks": args.num_blocks},
+                             ours, noise),
+    }
+    histories, results = {}, {}
+    for name, (cls, kwargs, config, run_noise) in runs.items():
+        torch.manual_seed(args.seed)  # same initialisation for the two residual runs
+        model = cls(**kwargs)
+        history = fit_world_model(model, train, val, config, noise=run_noise, progress=args.progress)
+        histories[name] = history
+        results[name] = {
+            "epochs": len(history.val_loss),
+            "seconds": history.seconds,
+            "one_step_mse": one_step_mse(model, val),
+            "open_loop": open_loop_error(model, val, horizons=horizons),
+        }
+        slug = name.split(" (")[0].replace(" + ", "_").replace(" ", "_")
+        save_checkpoint(model, out / f"{slug}.pt", {"run": name, "seed": args.seed,
+                                                    "best_val_loss": history.best_val_loss})
+        print(f"{name}: one-step MSE {results[name]['one_step_mse']:.3e}, "
+              f"{len(history.val_loss)} epochs in {history.seconds:.1f} s")
+    plot_losses(histories, out / "loss_curves.png")
+    table = error_table(results, horizons)
+    atomic_write_text(out / "errors.md", table)
+    metrics = {"args": dataclasses.asdict(args), "results": results,
+               "histories": {k: h.to_dict() for k, h in histories.items()}}
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1, default=float))
+    print(table)
+    return metrics
+
+
+if __name__ == "__main__":
+    main(parse_args())
