@@ -94,6 +94,10 @@ class ParkingEnv(EnvBase):
         self.sim.seed(seed)
         self._seed = seed
 
+    def seed_sub_envs(self, seeds) -> None:
+        """Seed each sub-env on its own: sub-env j then replays an unbatched env seeded ``seeds[j]``."""
+        self.sim.seed_sub_envs(seeds)
+
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():

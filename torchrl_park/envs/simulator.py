@@ -265,6 +265,16 @@ class ParkingSimulator:
         children = np.random.SeedSequence(seed).spawn(self.num_envs)
         self.rngs = [np.random.default_rng(child) for child in children]
 
+    def seed_sub_envs(self, seeds) -> None:
+        """Seed sub-env j with ``seeds[j]`` so it draws what an unbatched sim seeded so draws.
+
+        Lets a batch of evaluation episodes reproduce episode-by-episode unbatched runs.
+        """
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"seeds has {len(seeds)} entries for {self.num_envs} sub-envs")
+        self.rngs = [np.random.default_rng(np.random.SeedSequence(s).spawn(1)[0]) for s in seeds]
+
     # ------------------------------------------------------------------ reset
     def reset(self, mask: np.ndarray | None = None, layouts: dict[int, Layout] | None = None) -> None:
         """Start new episodes in the sub-envs selected by ``mask`` (all when None).

@@ -225,7 +225,11 @@ def wilson_interval(successes: int, trials: int, z: float = _Z_95) -> tuple[floa
     denom = 1 + z * z / trials
     centre = (p + z * z / (2 * trials)) / denom
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # The bounds are exactly 0 at 0/n and 1 at n/n; rounding would otherwise leave 1e-17 residues
+    # (a negative error bar that matplotlib rejects).
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == trials else min(1.0, centre + half)
+    return low, high
 
 
 _TABLE_KEYS = ("method", "mismatch", "successes", "episodes")

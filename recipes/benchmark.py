@@ -1,0 +1,233 @@
+"""Benchmark every registered method on every env and mismatch condition; write tables + figures.
+
+    python recipes/benchmark.py --quick --out runs/bench-quick          # a few minutes
+    python recipes/benchmark.py --out runs/bench                         # full grid
+    python recipes/benchmark.py --methods brake,random --envs perpendicular --backend serial
+    python recipes/benchmark.py --backend ray --ray-address auto         # an existing Ray cluster
+
+The grid is (method, env, training seed, perturbation); each job trains its method (once per
+method, env and seed, in a prepare phase) on nominal dynamics and evaluates it on the same fixed
+evaluation episodes (env seeds ``EVAL_SEED_BASE + i``) of the perturbed env. Writes into
+``--out``: ``results.md`` (robustness summary + per-env tables with 95% Wilson intervals),
+``results.csv`` (pooled over training seeds), ``results_per_seed.csv``,
+``success_vs_mismatch_<env>.png`` and ``trajectories_<env>_<method>.png``.
+
+Methods come from the registry in ``torchrl_park.methods``; modules listed in
+``METHOD_MODULES`` (and ``--method-modules``) are imported first so that their
+``register_method`` calls run. Adding a method needs no change here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+METHOD_MODULES = ("torchrl_park.methods", "torchrl_park.benchmark_methods")
+"""Imported before the grid is built; a module that does not exist (yet) is skipped."""
+QUICK_ENVS = "perpendicular,parking-v0"
+FULL_ENVS = "parking-v0,perpendicular,parallel,pillars"
+
+
+@dataclass
+class BenchmarkOptions:
+    """Every field is a command-line flag (``--max-steps`` for ``max_steps``)."""
+
+    out: str = field(default="runs/benchmark", metadata={"help": "output folder (created)"})
+    quick: bool = field(default=False, metadata={
+        "help": "a few minutes: 2 envs, 4 mismatch conditions, 1 seed, 4 short episodes"})
+    methods: str = field(default="", metadata={"help": "comma-separated method names (default: all registered)"})
+    envs: str = field(default="", metadata={
+        "help": f"comma-separated envs (default: {FULL_ENVS}; quick: {QUICK_ENVS})"})
+    perturbations: str = field(default="", metadata={
+        "help": "comma-separated perturbation names (default: the mode's whole suite)"})
+    seeds: int = field(default=0, metadata={"help": "training seeds (default: 3; quick: 1)"})
+    first_seed: int = field(default=0, metadata={"help": "first training seed"})
+    episodes: int = field(default=0, metadata={
+        "help": "evaluation episodes per job (default: 100; quick: 4)"})
+    max_steps: int = field(default=-1, metadata={
+        "help": "decisions per episode at most, 0 = the env's own limit (default: 0; quick: 100)"})
+    episodes_per_batch: int = field(default=0, metadata={
+        "help": "ParkingEnv episodes run side by side (planners plan them in one call); "
+                "default: min(episodes, 10)"})
+    trajectories: int = field(default=6, metadata={
+        "help": "nominal episodes drawn per method and env (first seed)"})
+    backend: str = field(default="process", metadata={"help": "process | ray | serial"})
+    workers: int = field(default=2, metadata={"help": "parallel workers (processes or Ray CPUs)"})
+    ray_address: str = field(default="", metadata={
+        "help": "Ray cluster address (e.g. auto or ray://host:10001); empty = start a local Ray"})
+    method_modules: str = field(default="", metadata={
+        "help": "extra comma-separated modules to import that register methods"})
+    progress: bool = field(default=True, metadata={"help": "tqdm bars"})
+
+    def resolved(self) -> BenchmarkOptions:
+        """Fill the mode-dependent defaults (quick vs full)."""
+        quick = self.quick
+        return dataclasses.replace(
+            self,
+            envs=self.envs or (QUICK_ENVS if quick else FULL_ENVS),
+            seeds=self.seeds or (1 if quick else 3),
+            episodes=self.episodes or (4 if quick else 100),
+            episodes_per_batch=self.episodes_per_batch or min(self.episodes or (4 if quick else 100), 10),
+            max_steps=self.max_steps if self.max_steps >= 0 else (100 if quick else 0),
+        )
+
+
+def parse_options(argv: list[str] | None = None) -> BenchmarkOptions:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    for f in dataclasses.fields(BenchmarkOptions):
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(f.default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
+                                help=f.metadata["help"])
+        else:
+            parser.add_argument(flag, type=type(f.default), default=f.default,
+                                help=f"{f.metadata['help']} (default: {f.default!r})")
+    return BenchmarkOptions(**vars(parser.parse_args(argv)))
+
+
+def _names(text: str) -> list[str]:
+    return [name.strip() for name in text.split(",") if name.strip()]
+
+
+def import_method_modules(extra: list[str]) -> None:
+    for name in (*METHOD_MODULES, *extra):
+        try:
+            importlib.import_module(name)
+        except ModuleNotFoundError as error:
+            if error.name != name or name in extra:
+                raise
+
+
+def _rate(row: dict, name: str) -> str:
+    return (f"{100 * row[f'{name}_rate']:.0f}% [{100 * row[f'{name}_ci_low']:.0f}, "
+            f"{100 * row[f'{name}_ci_high']:.0f}]")
+
+
+def _spread(row: dict, name: str, digits: int = 1) -> str:
+    median = row[f"{name}_median"]
+    if median != median:  # NaN
+        return "–"
+    return f"{median:.{digits}f} [{row[f'{name}_q25']:.{digits}f}, {row[f'{name}_q75']:.{digits}f}]"
+
+
+def display_row(row: dict, extra_keys=()) -> dict:
+    """The human-readable cells of one pooled row (+ the methods' ``report`` numbers)."""
+    def mean(name, digits=2):
+        value = row[f"{name}_mean"]
+        return "–" if value != value else f"{value:.{digits}f}"
+
+    return {
+        "method": row["method"], "perturbation": row["perturbation"],
+        "episodes": f"{row['episodes']} ({row['seeds']} seeds)",
+        "success": _rate(row, "success"), "strict": _rate(row, "strict_success"),
+        "collision": _rate(row, "collision"), "timeout": _rate(row, "timeout"),
+        "time to park (s)": _spread(row, "time_to_park"),
+        "pos err (m)": _spread(row, "final_position_error", 2),
+        "heading err (deg)": _spread(row, "final_heading_error", 1),
+        "d steer / step": mean("steering_change", 3), "jerk (1/s)": mean("jerk", 2),
+        "planning ms": mean("planning_ms", 1),
+        **{key: row.get(key, float("nan")) for key in extra_keys},
+    }
+
+
+def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -> list[Path]:
+    from torchrl_park.methods import METHODS
+    from torchrl_park.metrics import to_markdown, write_csv, write_text_atomic
+    from torchrl_park.runner import mismatch_curve, pooled_rows, robustness_rows
+    from torchrl_park.viz.figures import plot_success_vs_mismatch, plot_trajectories
+
+    written = []
+    pooled = pooled_rows(results)
+    written.append(write_csv([r.row() for r in results], out / "results_per_seed.csv"))
+    written.append(write_csv(pooled, out / "results.csv"))
+    robust = robustness_rows(pooled)
+    methods = sorted({r["method"] for r in pooled})
+    lines = [
+        "# Benchmark results", "",
+        f"Mode: {'quick' if options.quick else 'full'}; backend {options.backend} "
+        f"({options.workers} workers); {len(results)} jobs in {wall_s:.0f} s.",
+        f"Training seeds {options.first_seed}..{options.first_seed + options.seeds - 1}; "
+        f"{options.episodes} evaluation episodes per job (env seeds from EVAL_SEED_BASE), "
+        f"max steps {options.max_steps or 'env default'}; {options.episodes_per_batch} ParkingEnv "
+        "episodes per batch (planning ms is then the time of one batched call).", "",
+        f"Envs: {options.envs}. Conditions: {', '.join(sorted({r.job.perturbation.name for r in results}))}.", "",
+        "Rates: percentage [95% Wilson interval]; times and errors: median [IQR]. `strict` is "
+        "ParkingEnv's strict test (on highway-env: `is_success_strict`); smoothness in normalised "
+        "action units (see torchrl_park.metrics).", "",
+        "## Methods", "",
+        *[f"- `{m}`: {METHODS[m].description if m in METHODS else ''}" for m in methods], "",
+        "## Robustness over the mismatch suite (mean and worst case)", "",
+        to_markdown(robust, [("method", "method"), ("env", "env"), ("conditions", "conditions"),
+                             ("nominal_success", "nominal success"), ("mean_success", "mean success"),
+                             ("worst_success", "worst success"), ("worst_success_under", "worst under"),
+                             ("mean_collision", "mean collision"), ("worst_collision", "worst collision"),
+                             ("worst_collision_under", "worst collision under")]),
+    ]
+    extra_keys = list(dict.fromkeys(k for r in results for k in r.extra))
+    for env in dict.fromkeys(r["env"] for r in pooled):
+        rows = [display_row(r, extra_keys) for r in pooled if r["env"] == env]
+        lines += [f"## {env}", "", to_markdown(rows)]
+        curve = mismatch_curve(pooled, env)
+        if len({c["mismatch"] for c in curve}) > 1:
+            path = out / f"success_vs_mismatch_{env}.png"
+            written.append(plot_success_vs_mismatch(
+                curve, path, xlabel="mismatch size (0 nominal, 0.5 mild, 1 severe)",
+                title=f"{env}: success vs model mismatch (95% Wilson CI)"))
+            lines += [f"![success vs mismatch]({path.name})", ""]
+    for result in results:
+        if result.trajectories:
+            method, env = result.job.method.name, result.job.env
+            path = out / f"trajectories_{env}_{method}.png"
+            written.append(plot_trajectories({method: result.trajectories}, path,
+                                             title=f"{method} on {env} (nominal)"))
+    lines += ["## Run options", "", "```json", json.dumps(dataclasses.asdict(options), indent=2), "```", ""]
+    written.insert(0, write_text_atomic("\n".join(lines), out / "results.md"))
+    return written
+
+
+def main(argv: list[str] | None = None) -> list[Path]:
+    options = parse_options(argv).resolved()
+    import_method_modules(_names(options.method_modules))
+
+    from torchrl_park.methods import get_methods
+    from torchrl_park.mismatch import default_suite, select
+    from torchrl_park.runner import BACKENDS, make_grid, run_jobs
+
+    if options.backend not in BACKENDS:
+        raise ValueError(f"--backend must be one of {list(BACKENDS)}, got {options.backend!r}")
+    methods = get_methods(_names(options.methods) or None)
+    suite = default_suite(quick=options.quick)
+    if options.perturbations:
+        suite = select(default_suite(quick=False), _names(options.perturbations))
+    seeds = list(range(options.first_seed, options.first_seed + options.seeds))
+    jobs = make_grid(methods, _names(options.envs), seeds, suite, num_episodes=options.episodes,
+                     max_steps=options.max_steps or None, quick=options.quick,
+                     episodes_per_batch=options.episodes_per_batch)
+    if not jobs:
+        raise ValueError("the grid is empty: no method supports the chosen envs")
+    # Keep the nominal episodes of the first seed for the trajectory figures.
+    jobs = [dataclasses.replace(j, keep_trajectories=options.trajectories)
+            if j.perturbation.name == "nominal" and j.seed == seeds[0] else j for j in jobs]
+    out = Path(options.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"{len(jobs)} jobs: {len(methods)} methods x {options.envs} x {len(seeds)} seeds x "
+          f"{len(suite)} conditions, backend {options.backend}", flush=True)
+    start = time.perf_counter()
+    results = run_jobs(jobs, backend=options.backend, workers=options.workers,
+                       ray_address=options.ray_address or None, progress=options.progress)
+    wall_s = time.perf_counter() - start
+    written = write_report(options, results, out, wall_s)
+    print(f"done in {wall_s:.0f} s; wrote:")
+    for path in written:
+        print(f"  {path}")
+    return written
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

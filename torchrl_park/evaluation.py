@@ -1,0 +1,169 @@
+"""Fixed, seeded evaluation episodes of a policy on ParkingEnv or HighwayParkingEnv.
+
+Episode ``i`` of an evaluation with seed ``s`` always starts from the same lot and pose,
+whatever the policy: the env (and any noise transform, which TorchRL's ``set_seed`` does not
+reach) is reseeded with ``s + i`` right before that episode's reset.
+
+Seeds. ``EVAL_SEED_BASE`` is where evaluation episodes start and ``TUNING_SEED_BASE`` where
+tuning episodes (choosing planner settings, horizons, noise levels) start; the two ranges are
+far apart so that nobody tunes on the episodes the results table reports. Use
+``TUNING_SEED_BASE`` (or anything below ``EVAL_SEED_BASE``) while tuning.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase, TransformedEnv
+from tqdm.auto import tqdm
+
+from torchrl_park.metrics import EpisodeMetrics, episode_metrics
+from torchrl_park.viz.episodes import split_rollout
+
+EVAL_SEED_BASE = 1_000_000
+"""First env seed of evaluation episodes (episode i uses EVAL_SEED_BASE + i)."""
+TUNING_SEED_BASE = 0
+"""First env seed for tuning episodes; keep tuning below EVAL_SEED_BASE."""
+MAX_EPISODES = EVAL_SEED_BASE - TUNING_SEED_BASE
+"""Tuning seeds + episode counts stay below this, so the two ranges never overlap."""
+
+
+def base_env(env: EnvBase) -> EnvBase:
+    """The innermost env under any ``TransformedEnv`` layers."""
+    while isinstance(env, TransformedEnv):
+        env = env.base_env
+    return env
+
+
+def env_dt(env: EnvBase) -> float:
+    """Seconds per decision of a ParkingEnv / HighwayParkingEnv (possibly transformed)."""
+    inner = base_env(env)
+    config = getattr(inner, "config", None)
+    if config is not None and hasattr(config, "dt"):
+        return float(config.dt)
+    if config is not None and hasattr(config, "policy_frequency"):
+        return 1.0 / float(config.policy_frequency)
+    raise ValueError(f"cannot tell the decision period of {type(inner).__name__}: it has no "
+                     "config.dt or config.policy_frequency")
+
+
+def episode_step_limit(env: EnvBase) -> int:
+    """The env's own time limit in decisions (+1 for highway-env's float clock), so a rollout
+    bounded by it always ends by the env's own done."""
+    config = getattr(base_env(env), "config", None)
+    if config is not None and hasattr(config, "max_episode_steps"):
+        return int(config.max_episode_steps)
+    if config is not None and hasattr(config, "duration"):
+        return int(math.ceil(config.duration * config.policy_frequency)) + 1
+    raise ValueError(f"cannot tell the episode length of {type(base_env(env)).__name__}; pass max_steps")
+
+
+def _transforms(env: EnvBase):
+    while isinstance(env, TransformedEnv):
+        transform = env.transform
+        yield from (transform if hasattr(transform, "transforms") else [transform])
+        env = env.base_env
+
+
+def seed_episode(env: EnvBase, seed: int) -> None:
+    """Seed the env and every transform that draws its own noise (``reseed``)."""
+    env.set_seed(int(seed))
+    for transform in _transforms(env):
+        if hasattr(transform, "reseed"):
+            transform.reseed(int(seed))
+
+
+def seed_sub_envs(env: EnvBase, seeds) -> None:
+    """Seed each sub-env of a batched ParkingEnv on its own (sub-env j gets ``seeds[j]``).
+
+    Sub-env j then draws exactly what an unbatched ParkingEnv seeded with ``seeds[j]`` draws
+    (``ParkingEnv.seed_sub_envs``), so an episode's lot does not depend on the batch size it ran in. Noise transforms are reseeded
+    with ``seeds[0]``: their draws are shared by the batch, so they depend on the batch size.
+    """
+    inner = base_env(env)
+    if not hasattr(inner, "seed_sub_envs"):
+        raise ValueError(f"seed_sub_envs needs a batched ParkingEnv, got {type(inner).__name__}")
+    seeds = [int(s) for s in seeds]
+    inner.seed_sub_envs(seeds)
+    for transform in _transforms(env):
+        if hasattr(transform, "reseed"):
+            transform.reseed(seeds[0])
+
+
+def _run_batch(env: EnvBase, policy, seeds: list[int], steps: int) -> list[TensorDictBase]:
+    """One rollout of a batched env, cut into each row's first episode ``[T_j]``."""
+    seed_sub_envs(env, seeds + [seeds[-1] + 1 + k for k in range(env.batch_size[0] - len(seeds))])
+    with torch.no_grad():
+        rollout = env.rollout(steps, policy=policy, break_when_any_done=False,
+                              break_when_all_done=True, auto_reset=True)
+    return [split_rollout(rollout[j], "first")[0] for j in range(len(seeds))]
+
+
+def evaluate_policy(env_factory: Callable[[], EnvBase], policy, num_episodes: int, seed: int,
+                    max_steps: int | None = None, progress: bool = True, logger=None,
+                    ) -> tuple[list[EpisodeMetrics], list[TensorDictBase]]:
+    """Run ``num_episodes`` seeded episodes (episode i: env seed ``seed + i``) of ``policy``.
+
+    Args:
+        env_factory: ``() -> EnvBase``: an unbatched ParkingEnv / HighwayParkingEnv, or a
+            batched ParkingEnv ``(B,)`` (B episodes at once, so a planner plans them in one
+            vectorised call; episode i keeps its lot), possibly transformed; built once and
+            closed at the end.
+        policy: a TensorDict module writing ``action``; its ``reset()`` (planners' warm-start
+            state), when it has one, is called before each episode.
+        num_episodes: how many episodes.
+        seed: env seed of episode 0 (use ``EVAL_SEED_BASE`` for reported numbers).
+        max_steps: decisions per episode at most; None = the env's own limit. An episode cut
+            by ``max_steps`` before any done counts as a timeout.
+        progress: tqdm bar over episodes.
+        logger: optional object with ``log_rollout(td, episode_index)`` (e.g. the Rerun
+            ``RolloutLogger``); gets every episode's rollout with index ``i``.
+
+    Returns:
+        per-episode metrics and the ``[T]`` rollout TensorDicts, in episode order.
+    """
+    if isinstance(num_episodes, bool) or not isinstance(num_episodes, int) or num_episodes < 1:
+        raise ValueError(f"num_episodes must be an int >= 1, got {num_episodes!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be an int >= 0, got {seed!r}")
+    if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int)
+                                  or max_steps < 1):
+        raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
+    if logger is not None and not callable(getattr(logger, "log_rollout", None)):
+        raise TypeError(f"logger must have a log_rollout(td, episode_index) method, got {type(logger).__name__}")
+    env = env_factory()
+    if not isinstance(env, EnvBase):
+        raise TypeError(f"env_factory must return a TorchRL EnvBase, got {type(env).__name__}")
+    try:
+        if len(env.batch_size) > 1:
+            raise ValueError(f"evaluate_policy needs an env with batch_size () or (B,), got "
+                             f"{tuple(env.batch_size)}")
+        batch = env.batch_size[0] if len(env.batch_size) else 0
+        dt = env_dt(env)
+        steps = max_steps if max_steps is not None else episode_step_limit(env)
+        metrics, rollouts = [], []
+        bar = tqdm(total=num_episodes, desc="episodes", disable=not progress, leave=False)
+        for first in range(0, num_episodes, max(batch, 1)):
+            if callable(getattr(policy, "reset", None)):
+                policy.reset()
+            if batch:
+                seeds = list(range(seed + first, seed + min(first + batch, num_episodes)))
+                episodes = _run_batch(env, policy, seeds, steps)
+            else:
+                seed_episode(env, seed + first)
+                with torch.no_grad():
+                    episodes = [env.rollout(steps, policy=policy, break_when_any_done=True,
+                                            auto_reset=True)]
+            for offset, rollout in enumerate(episodes):
+                metrics.extend(episode_metrics(rollout, dt))
+                rollouts.append(rollout)
+                if logger is not None:
+                    logger.log_rollout(rollout, episode_index=first + offset)
+            bar.update(len(episodes))
+        bar.close()
+        return metrics, rollouts
+    finally:
+        env.close()
