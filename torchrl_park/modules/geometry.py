@@ -49,16 +49,20 @@ def boxes_overlap(boxes: torch.Tensor, obstacles: torch.Tensor,
     """Whether each of ``boxes [..., 6]`` overlaps any real row of ``obstacles [..., M, 6]``.
 
     ``obstacles`` and ``mask [..., M]`` broadcast against ``boxes[..., None, :]``. A cheap
-    bounding-circle test first keeps only the nearby pairs (in a parking lot most pairs are
-    far apart), and the exact separating-axis test runs on those alone. Touching counts as
+    test (ego bounding circle vs obstacle rectangle) first keeps only the nearby pairs (in a
+    parking lot most pairs are far apart), and the exact separating-axis test runs on those. Touching counts as
     overlap (the safe side). Returns a bool tensor of the broadcast leading shape.
     """
     _check_boxes(boxes, obstacles)
     a = boxes.unsqueeze(-2)
     dx = obstacles[..., 0] - a[..., 0]
     dy = obstacles[..., 1] - a[..., 1]
-    reach = torch.hypot(a[..., 2], a[..., 3]) + torch.hypot(obstacles[..., 2], obstacles[..., 3])
-    near = dx * dx + dy * dy <= reach * reach
+    # Broad phase: the ego's bounding circle against the obstacle's own rectangle (tight for
+    # long thin walls, where a circle around the wall would keep every pair).
+    reach = torch.hypot(a[..., 2], a[..., 3])
+    bc, bs = obstacles[..., 4], obstacles[..., 5]
+    near = (dx * bc + dy * bs).abs_() <= obstacles[..., 2] + reach
+    near &= (dy * bc - dx * bs).abs_() <= obstacles[..., 3] + reach
     if mask is not None:
         near = near & mask.to(torch.bool)
     if not bool(near.any()):

@@ -1,0 +1,308 @@
+"""Planner latency per decision, measured in one run on one machine.
+
+Rows, all at equal settings (population N, horizon H, iterations I, ensemble size K, one env):
+
+* floor     -- only the model forwards a planner must make: I rollouts of H chained calls
+  (the first on the shared [N, 6] start, then [K, N, 6] states);
+* ours      -- ``RobustCEMPlanner`` (K > 1) / ``CEMPlanner`` (K = 1) on an open road;
+* ours+obst -- the same with the obstacles of a parking lot (walls + parked cars);
+* torchrl   -- TorchRL's ``CEMPlanner`` on a ``ModelBasedEnvBase`` running the same ensemble
+  (per-step min over members as its reward: TorchRL cannot express the whole-trajectory min,
+  but the model work is identical);
+* loop      -- a plain-loop, notebook-style CEM (Python loop over members and steps).
+
+Then the "main job" default (``RobustCEMPlanner`` + ``CEMConfig.improved()``, K=5 ResidualModel
+ensemble, parking-lot obstacles). ``--quality`` adds success rates of the notebook CEM vs the
+improved CEM on fixed ParkingEnv episodes (oracle bicycle model).
+
+    python benchmarks/planner_latency.py                    # issue settings: K5 N400 H25 I5
+    python benchmarks/planner_latency.py --quality --episodes 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from torchrl_park.modules.cost import CostConfig, goal_reward
+from torchrl_park.modules.planners import CEMConfig, CEMPlanner, RobustCEMPlanner
+
+
+class StandInMLPEnsemble(nn.Module):
+    """K independent 64-wide MLPs evaluated with batched matmuls (used with ``--model mlp``)."""
+
+    def __init__(self, members: int, hidden: int = 64, seed: int = 0):
+        super().__init__()
+        gen = torch.Generator().manual_seed(seed)
+        self.num_members = members
+        self.w1 = nn.Parameter(torch.randn(members, 8, hidden, generator=gen) * 0.3)
+        self.b1 = nn.Parameter(torch.zeros(members, 1, hidden))
+        self.w2 = nn.Parameter(torch.randn(members, hidden, hidden, generator=gen) * 0.1)
+        self.b2 = nn.Parameter(torch.zeros(members, 1, hidden))
+        self.w3 = nn.Parameter(torch.randn(members, hidden, 6, generator=gen) * 0.01)
+
+    def forward(self, obs, act):
+        if obs.dim() == act.dim():
+            obs = obs.expand(self.num_members, *obs.shape)
+        act = act.expand(self.num_members, *act.shape)
+        x = torch.cat([obs, act], -1)
+        h = torch.relu(torch.baddbmm(self.b1, x, self.w1))
+        h = torch.relu(torch.baddbmm(self.b2, h, self.w2))
+        return obs + torch.bmm(h, self.w3)
+
+
+def make_model(kind: str, members: int) -> nn.Module:
+    if kind == "mlp":
+        return StandInMLPEnsemble(members)
+    from torchrl_park.modules.ensemble import make_ensemble
+    from torchrl_park.modules.world_models import ResidualModel
+
+    ensemble = make_ensemble(ResidualModel, members, hidden_size=64, num_blocks=2)
+    # Latency only, no training: a damped output layer keeps the untrained members' predicted
+    # changes small, so rollouts stay finite and near the start (an untrained net drifts off to
+    # NaN within a horizon, which would make the collision rows meaningless).
+    with torch.no_grad():
+        for name, value in ensemble.named_parameters():
+            if "output_layer" in name:
+                value.mul_(0.05)
+    return ensemble
+
+
+def parking_obstacles(count: int = 12) -> tuple[torch.Tensor, torch.Tensor]:
+    """Four walls of a 40 x 30 m lot plus a row of parked cars."""
+    rows = [[0.0, 15.0, 20.0, 0.1, 1.0, 0.0], [0.0, -15.0, 20.0, 0.1, 1.0, 0.0],
+            [20.0, 0.0, 15.0, 0.1, 0.0, 1.0], [-20.0, 0.0, 15.0, 0.1, 0.0, 1.0]]
+    for i in range(count - 4):
+        rows.append([-14.0 + 3.0 * i, 10.0, 2.35, 0.95, 0.0, 1.0])
+    obstacles = torch.tensor(rows)[None]
+    return obstacles, torch.ones(obstacles.shape[:2], dtype=torch.bool)
+
+
+def inputs(with_obstacles: bool) -> TensorDict:
+    data = {"observation": torch.tensor([[0.0, 0.0, 1.0, 0.0, 1.0, 0.0]]),
+            "desired_goal": torch.tensor([[5.0, 8.0, 0.0, 0.0, 0.0, 1.0]])}
+    if with_obstacles:
+        data["obstacles"], data["obstacles_mask"] = parking_obstacles()
+    return TensorDict(data, [1])
+
+
+def timed_rows(fns: dict, repeats: int) -> dict[str, tuple[float, float]]:
+    """``{name: (min ms, median ms)}``, the rows measured round-robin after one warm-up each.
+
+    Interleaving means a burst of load from another process hits every row alike, and the
+    minimum is the least-disturbed estimate on a shared machine (ratios use the minimum).
+    """
+    samples = {name: [] for name in fns}
+    for fn in fns.values():
+        fn()
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            samples[name].append((time.perf_counter() - start) * 1e3)
+    return {name: (min(v), statistics.median(v)) for name, v in samples.items()}
+
+
+def floor_fn(model, members, n, h, iters):
+    """The model work alone: I rollouts of H chained forwards, shared start then [K, N, 6] states."""
+    start = torch.zeros(n, 6)
+    start[..., 4] = 1.0
+    actions = torch.rand(h, n, 2) * 2 - 1
+
+    def run():
+        with torch.inference_mode():
+            for _ in range(iters):
+                state = start
+                for t in range(h):
+                    state = model(state, actions[t])
+    return run
+
+
+def loop_cem_fn(member_models, n, h, iters, top_k, cost):
+    """Notebook-style CEM: Python loops over iterations, members and steps."""
+    obs = inputs(False)["observation"][0]
+    goal = inputs(False)["desired_goal"][0]
+
+    def run():
+        with torch.inference_mode():
+            mean, std = torch.zeros(h, 1, 2), torch.ones(h, 1, 2)
+            for _ in range(iters):
+                actions = torch.normal(mean.repeat(1, n, 1), std.repeat(1, n, 1)).clamp(-1, 1)
+                returns = []
+                for model in member_models:
+                    states = obs.expand(n, 6)
+                    total = torch.zeros(n)
+                    for t in range(h):
+                        states = model(states, actions[t])
+                        total = total + goal_reward(states, goal, cost)
+                    returns.append(total)
+                returns = torch.stack(returns).amin(0)
+                best = returns.topk(top_k).indices
+                mean = actions[:, best].mean(1, keepdim=True)
+                std = actions[:, best].std(1, unbiased=False, keepdim=True)
+            return mean[0, 0]
+    return run
+
+
+def torchrl_cem_fn(model, members, n, h, iters, top_k, cost):
+    from tensordict.nn import TensorDictModule
+    from torchrl.data import Bounded, Composite, Unbounded
+    from torchrl.envs.model_based import ModelBasedEnvBase
+    from torchrl.modules import WorldModelWrapper
+    from torchrl.modules.planners import CEMPlanner as TorchRLCEMPlanner
+
+    class MemberStep(nn.Module):
+        def forward(self, observation, action):  # [N, K, 6], [N, 2] -> [N, K, 6]
+            return model(observation.movedim(-2, 0), action).movedim(0, -2)
+
+    class WorstStepReward(nn.Module):
+        def forward(self, observation, desired_goal):
+            return goal_reward(observation, desired_goal.unsqueeze(-2), cost).amin(-1, keepdim=True)
+
+    class EnsembleEnv(ModelBasedEnvBase):
+        def __init__(self, world_model):
+            super().__init__(world_model)
+            self.observation_spec = Composite(observation=Unbounded((members, 6)), desired_goal=Unbounded((6,)))
+            self.state_spec = self.observation_spec.clone()
+            self.action_spec = Bounded(-1.0, 1.0, (2,))
+            self.reward_spec = Unbounded((1,))
+
+        def _reset(self, tensordict):
+            return tensordict.select("observation", "desired_goal").clone()
+
+    env = EnsembleEnv(WorldModelWrapper(
+        TensorDictModule(MemberStep(), in_keys=["observation", "action"], out_keys=["observation"]),
+        TensorDictModule(WorstStepReward(), in_keys=["observation", "desired_goal"], out_keys=["reward"]),
+    ))
+    planner = TorchRLCEMPlanner(env, planning_horizon=h, optim_steps=iters, num_candidates=n, top_k=top_k)
+    data = inputs(False)
+    td = TensorDict({"observation": data["observation"][0].expand(members, 6).clone(),
+                     "desired_goal": data["desired_goal"][0]}, [])
+
+    def run():
+        with torch.inference_mode():
+            planner(td.clone())
+    return run
+
+
+def latency(args) -> None:
+    torch.manual_seed(0)
+    k, n, h, iters, top_k = args.members, args.population, args.horizon, args.iterations, args.top_k
+    model = make_model(args.model, k)
+    cost = CostConfig()
+    config = CEMConfig(horizon=h, population=n, top_k=top_k, iterations=iters)
+    planner_cls = RobustCEMPlanner if k > 1 else CEMPlanner
+    ours = planner_cls(model, config, cost)
+    open_road, lot = inputs(False), inputs(True)
+    fns = {
+        "floor": floor_fn(model, k, n, h, iters),
+        "ours": lambda: ours(open_road.clone()),
+        "ours+obst": lambda: ours(lot.clone()),
+        "torchrl": torchrl_cem_fn(model, k, n, h, iters, top_k, cost),
+    }
+    if args.model == "residual":
+        fns["loop"] = loop_cem_fn([model.member(i) for i in range(k)], n, h, iters, top_k, cost)
+    main_job = RobustCEMPlanner(make_model(args.model, 5), CEMConfig.improved(), cost)
+    fns["main job"] = lambda: main_job(lot.clone())
+    rows = timed_rows(fns, args.repeats)
+    best = {name: v[0] for name, v in rows.items()}
+    print(f"settings: K={k} N={n} H={h} I={iters} top_k={top_k} model={args.model} "
+          f"threads={torch.get_num_threads()} ({args.repeats} interleaved repeats)")
+    for name, (low, median) in rows.items():
+        print(f"  {name:10s} min {low:8.1f} ms/decision   median {median:8.1f}")
+    print(f"  ratio ours/floor       = {best['ours'] / best['floor']:.2f}  (target <= 1.25)")
+    print(f"  ratio ours+obst/floor  = {best['ours+obst'] / best['floor']:.2f}")
+    print(f"  ratio torchrl/ours     = {best['torchrl'] / best['ours']:.2f}  (target >= 1.5)")
+    if "loop" in best:
+        print(f"  ratio loop/ours        = {best['loop'] / best['ours']:.2f}")
+    collision_cost_rows(k, n, h, args.repeats)
+    cfg = main_job.config
+    print(f"main job default: RobustCEMPlanner K=5 N={cfg.population} H={cfg.horizon} I={cfg.iterations} "
+          f"with obstacles: {best['main job']:.1f} ms/decision (target <= 100)")
+
+
+def collision_cost_rows(k: int, n: int, h: int, repeats: int) -> None:
+    """Cost of scoring one iteration's [K, N, H] predicted states on realistic (bicycle) motion,
+    with and without the lot's obstacles (culling + broad phase + exact test included)."""
+    from torchrl_park.envs.dynamics import CarDynamics
+    from torchrl_park.modules.bicycle import KinematicBicycleModel
+    from torchrl_park.modules.cost import cull_obstacles, footprint_reach, trajectory_return
+    from torchrl_park.modules.planners import centre_region, rollout_members
+
+    gen = torch.Generator().manual_seed(0)
+    members = [CarDynamics(steering_gain=0.8 + 0.1 * i) for i in range(k)]
+    states = torch.stack([
+        rollout_members(KinematicBicycleModel(d), inputs(False)["observation"] * torch.tensor([1, 1, 2.5, 1, 1, 1]),
+                        torch.rand(1, n, h, 2, generator=gen) * 2 - 1)[0]
+        for d in members
+    ])
+    goal = inputs(False)["desired_goal"][:, None]
+    obstacles, mask = parking_obstacles()
+    cost = CostConfig()
+
+    def with_obstacles():
+        kept, kept_mask = cull_obstacles(*centre_region(states[..., :2], (0, 2, 3)), footprint_reach(cost), obstacles, mask)
+        return trajectory_return(states, goal, None if kept is None else kept[:, None],
+                                 None if kept_mask is None else kept_mask[:, None], cost)
+
+    rows = timed_rows({"free": lambda: trajectory_return(states, goal, None, None, cost),
+                       "lot": with_obstacles}, repeats)
+    print(f"  scoring one iteration on bicycle motion (K={k} N={n} H={h}, 12 obstacles): "
+          f"free {rows['free'][0]:.2f} ms, with obstacles {rows['lot'][0]:.2f} ms")
+
+
+def quality(args) -> None:
+    """Success rate of notebook vs improved CEM on the same fixed episodes (oracle bicycle)."""
+    from tqdm import tqdm
+
+    from torchrl_park.envs.parking import ParkingEnv
+    from torchrl_park.modules.bicycle import KinematicBicycleModel
+
+    model = KinematicBicycleModel()
+    print(f"quality: scenario={args.scenario} episodes={args.episodes} max_steps={args.max_steps} (oracle model)")
+    for population in args.populations:
+        for name, preset in (("notebook", CEMConfig.notebook), ("improved", CEMConfig.improved)):
+            config = preset(population=population, top_k=max(2, population // 10))
+            planner = CEMPlanner(model, config)
+            successes = 0
+            for episode in tqdm(range(args.episodes), desc=f"{name} N={population}", leave=False):
+                env = ParkingEnv(scenario=args.scenario, seed=1000 + episode)
+                planner.reset(seed=episode)
+                rollout = env.rollout(args.max_steps, policy=planner)
+                successes += int(rollout["next", "is_success"].any())
+                env.close()
+            print(f"  {name:8s} N={population:4d}: success {successes}/{args.episodes}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--members", type=int, default=5)
+    parser.add_argument("--population", type=int, default=400)
+    parser.add_argument("--horizon", type=int, default=25)
+    parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--top-k", type=int, default=40)
+    parser.add_argument("--model", choices=["residual", "mlp"], default="residual")
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's choice)")
+    parser.add_argument("--quality", action="store_true", help="also run the ParkingEnv success-rate comparison")
+    parser.add_argument("--quality-only", action="store_true", help="skip the latency rows")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--max-steps", type=int, default=150)
+    parser.add_argument("--populations", type=int, nargs="+", default=[50, 100, 400])
+    parser.add_argument("--scenario", default="perpendicular")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if not args.quality_only:
+        latency(args)
+    if args.quality or args.quality_only:
+        quality(args)
+
+
+if __name__ == "__main__":
+    main()

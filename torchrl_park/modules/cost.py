@@ -1,0 +1,262 @@
+"""Batched trajectory scores for planners: the env's goal reward plus an absorbing crash.
+
+The goal reward is highway-env's ``-(sum_i w_i |s_i - g_i|)^p`` on the 6-d state. Rewards are
+negative, so ending a trajectory early would look *good*; instead a predicted crash is an
+absorbing state that earns ``crash_reward`` (computed so that any crashing trajectory scores
+below any non-crashing one) at that step and every later step of the horizon.
+
+Two flavours: point trajectories ``[..., H, 6]`` (nominal / robust CEM, DROP) and interval
+boxes ``lo, hi [..., H, 6]`` (the robust lower bound: exact min of the reward over each box,
+collision of the footprint hull of each box).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+
+import torch
+
+from torchrl_park.envs.dynamics import CarDynamics
+from torchrl_park.modules.geometry import boxes_overlap, ego_boxes, footprint_hull_of_state_box
+
+# highway-env parking-v0 weights [1, .3, 0, 0, .02, .02] act on [x/100, y/100, vx/5, vy/5, cos,
+# sin]; on our metre / m/s observation the same reward needs these weights.
+HIGHWAY_REWARD_WEIGHTS_METRES = (0.01, 0.003, 0.0, 0.0, 0.02, 0.02)
+
+
+def _env_reward_default(name: str, fallback):
+    """The ParkingEnv's own RewardConfig default, so planner and env agree unless told otherwise."""
+    try:
+        from torchrl_park.envs.simulator import RewardConfig
+    except ImportError:  # pragma: no cover - env not installed / importable
+        return fallback
+    value = getattr(RewardConfig(), name)
+    return tuple(float(v) for v in value) if isinstance(value, (tuple, list)) else float(value)
+
+
+@dataclass(frozen=True)
+class CostConfig:
+    """How a predicted trajectory is scored (higher is better)."""
+
+    reward_weights: tuple[float, ...] = field(
+        default_factory=lambda: _env_reward_default("weights", HIGHWAY_REWARD_WEIGHTS_METRES))
+    """Per-dimension weights ``w`` of the goal reward on ``x, y, vx, vy, cos h, sin h`` (metre
+    units); default: ParkingEnv's ``RewardConfig.weights``."""
+    reward_power: float = field(default_factory=lambda: _env_reward_default("power", 0.5))
+    """Exponent ``p`` of the goal reward ``-(sum w|s-g|)^p``; default: ParkingEnv's ``RewardConfig.power``."""
+    reward_floor: float = 2.0
+    """Goal rewards are clipped at ``-reward_floor`` so the crash reward can be made provably worse."""
+    gamma: float = 1.0
+    """Discount of the planning return (1.0 = the highway-env notebook's undiscounted sum)."""
+    collision: bool = True
+    """Whether obstacles are checked at all (False = open road, saves the overlap test)."""
+    car_length: float = field(default_factory=lambda: CarDynamics().length)
+    """Ego footprint length (m), default from CarDynamics."""
+    car_width: float = field(default_factory=lambda: CarDynamics().width)
+    """Ego footprint width (m), default from CarDynamics."""
+    safety_margin: float = 0.0
+    """Extra metres added to the ego half-length and half-width in the collision test."""
+
+    def __post_init__(self):
+        if len(self.reward_weights) != 6:
+            raise ValueError(f"CostConfig.reward_weights needs 6 entries, got {len(self.reward_weights)}")
+        if any((not math.isfinite(w)) or w < 0 for w in self.reward_weights):
+            raise ValueError(f"CostConfig.reward_weights must be finite and >= 0, got {self.reward_weights}")
+        if not (self.reward_power > 0 and math.isfinite(self.reward_power)):
+            raise ValueError(f"CostConfig.reward_power must be > 0, got {self.reward_power}")
+        if not self.reward_floor > 0:
+            raise ValueError(f"CostConfig.reward_floor must be > 0, got {self.reward_floor}")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"CostConfig.gamma must be in (0, 1], got {self.gamma}")
+        if self.car_length <= 0 or self.car_width <= 0 or self.safety_margin < 0:
+            raise ValueError("CostConfig.car_length / car_width must be > 0 and safety_margin >= 0")
+
+    @classmethod
+    def from_env_config(cls, env_config, **overrides) -> CostConfig:
+        """Copy the reward weights / power and car size from a ``ParkingConfig`` (``.reward``, ``.dynamics``)."""
+        values = {}
+        reward = getattr(env_config, "reward", None)
+        if reward is not None and hasattr(reward, "weights"):
+            values["reward_weights"] = tuple(float(v) for v in reward.weights)
+            values["reward_power"] = float(reward.power)
+        dynamics = getattr(env_config, "dynamics", None)
+        if isinstance(dynamics, CarDynamics):
+            values["car_length"], values["car_width"] = dynamics.length, dynamics.width
+        values.update(overrides)
+        allowed = {f.name for f in fields(cls)}
+        unknown = set(values) - allowed
+        if unknown:
+            raise ValueError(f"unknown CostConfig field(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
+        return cls(**values)
+
+    def crash_reward(self, horizon: int) -> float:
+        """Per-step reward of the absorbing crash state.
+
+        Worst case: a crash at the last step (-P * gamma^(H-1)) must still lose to a trajectory
+        that sits at the reward floor the whole horizon (-F * sum_t gamma^t); P is 10 % above that.
+        """
+        discount_sum = sum(self.gamma ** t for t in range(horizon))
+        return -1.1 * self.reward_floor * discount_sum / self.gamma ** (horizon - 1) - 1.0
+
+
+def _weights(config: CostConfig, like: torch.Tensor) -> torch.Tensor:
+    return torch.tensor(config.reward_weights, dtype=like.dtype, device=like.device)
+
+
+def _power_reward(distance: torch.Tensor, config: CostConfig) -> torch.Tensor:
+    """``-distance^p`` clipped at ``-reward_floor``; ``-inf`` where the distance is not finite.
+
+    In place on ``distance`` (a fresh temporary) to keep the hot path at a few kernels.
+    """
+    finite = torch.isfinite(distance)
+    reward = distance.sqrt_() if config.reward_power == 0.5 else distance.pow_(config.reward_power)
+    reward = reward.clamp_max_(config.reward_floor).neg_()
+    return reward.masked_fill_(~finite, -math.inf)
+
+
+def goal_distance(states: torch.Tensor, goal: torch.Tensor, config: CostConfig) -> torch.Tensor:
+    """Weighted L1 distance ``sum_i w_i |s_i - g_i|`` (``goal`` broadcasts to ``states``)."""
+    return (states - goal).abs_() @ _weights(config, states)
+
+
+def goal_reward(states: torch.Tensor, goal: torch.Tensor, config: CostConfig) -> torch.Tensor:
+    """``-(sum_i w_i |s_i - g_i|)^p`` clipped at ``-reward_floor``; ``goal`` broadcasts to ``states``.
+
+    A non-finite state (a model that blew up) gets ``-inf``.
+    """
+    return _power_reward(goal_distance(states, goal, config), config)
+
+
+def goal_reward_lower_bound(lo: torch.Tensor, hi: torch.Tensor, goal: torch.Tensor,
+                            config: CostConfig) -> torch.Tensor:
+    """Exact ``min_{s in [lo, hi]}`` of :func:`goal_reward`.
+
+    The weighted L1 distance is separable and each term ``|s_i - g_i|`` is maximised at an end
+    of its interval, so the largest distance (hence the smallest reward) is at the farther end
+    of every dimension.
+    """
+    far = torch.maximum((lo - goal).abs(), (hi - goal).abs())
+    return _power_reward(far @ _weights(config, lo), config)
+
+
+def collides(states: torch.Tensor, obstacles: torch.Tensor | None, obstacles_mask: torch.Tensor | None,
+             config: CostConfig) -> torch.Tensor:
+    """Footprint at each state ``[..., 6]`` overlaps a real obstacle; obstacles broadcast as ``[..., M, 6]``."""
+    if obstacles is None or not config.collision or obstacles.shape[-2] == 0:
+        return torch.zeros(states.shape[:-1], dtype=torch.bool, device=states.device)
+    boxes = ego_boxes(states, length=config.car_length + 2 * config.safety_margin,
+                      width=config.car_width + 2 * config.safety_margin)
+    return boxes_overlap(boxes, obstacles, obstacles_mask)
+
+
+def collides_box(lo: torch.Tensor, hi: torch.Tensor, obstacles: torch.Tensor | None,
+                 obstacles_mask: torch.Tensor | None, config: CostConfig) -> torch.Tensor:
+    """Some state of the box ``[lo, hi]`` may put the footprint on an obstacle (sound, conservative)."""
+    if obstacles is None or not config.collision or obstacles.shape[-2] == 0:
+        return torch.zeros(lo.shape[:-1], dtype=torch.bool, device=lo.device)
+    hull = footprint_hull_of_state_box(lo, hi, length=config.car_length + 2 * config.safety_margin,
+                                       width=config.car_width + 2 * config.safety_margin)
+    return boxes_overlap(hull, obstacles, obstacles_mask)
+
+
+def discounted_return(rewards: torch.Tensor, crashed: torch.Tensor | None, config: CostConfig) -> torch.Tensor:
+    """``sum_t gamma^t r_t`` over the last dim, with every step from the first crash on set to the crash reward.
+
+    Any non-finite reward (a model that blew up), even after a crash, gives ``-inf`` so that
+    candidate loses every ranking, crashes included.
+    """
+    horizon = rewards.shape[-1]
+    discount = config.gamma ** torch.arange(horizon, dtype=rewards.dtype, device=rewards.device)
+    if crashed is not None and bool(crashed.any()):
+        absorbed = crashed.to(torch.bool).cummax(dim=-1).values
+        nan_seen = torch.isnan(rewards) | (rewards == -math.inf)
+        rewards = rewards.masked_fill(absorbed, config.crash_reward(horizon))
+        # a blown-up prediction stays -inf even after a crash
+        rewards = rewards.masked_fill_(nan_seen, -math.inf)
+    total = rewards @ discount
+    return total.nan_to_num_(nan=-math.inf, posinf=-math.inf, neginf=-math.inf)
+
+
+def trajectory_return(states: torch.Tensor, goal: torch.Tensor, obstacles: torch.Tensor | None = None,
+                      obstacles_mask: torch.Tensor | None = None,
+                      config: CostConfig | None = None) -> torch.Tensor:
+    """Score of predicted trajectories ``states [..., H, 6]`` (the states *after* each action).
+
+    ``goal`` broadcasts against ``states[..., 0, :]`` (it is unsqueezed over H here);
+    ``obstacles [..., M, 6]`` / ``obstacles_mask [..., M]`` broadcast against ``states[..., 0, :]``
+    in the same way. Returns ``[...]``.
+    """
+    config = config or CostConfig()
+    rewards = goal_reward(states, goal.unsqueeze(-2), config)
+    crashed = None
+    if obstacles is not None and config.collision:
+        obstacles, obstacles_mask = _over_time(obstacles, obstacles_mask)
+        crashed = collides(states, obstacles, obstacles_mask, config)
+    return discounted_return(rewards, crashed, config)
+
+
+def interval_trajectory_return(lo: torch.Tensor, hi: torch.Tensor, goal: torch.Tensor,
+                               obstacles: torch.Tensor | None = None,
+                               obstacles_mask: torch.Tensor | None = None,
+                               config: CostConfig | None = None) -> torch.Tensor:
+    """Robust lower-bound surrogate ``sum_t gamma^t min_{s in box_t} r(s)`` for boxes ``[..., H, 6]``.
+
+    A box whose footprint hull touches an obstacle counts as a crash (it *may* crash).
+    """
+    config = config or CostConfig()
+    rewards = goal_reward_lower_bound(lo, hi, goal.unsqueeze(-2), config)
+    crashed = None
+    if obstacles is not None and config.collision:
+        obstacles, obstacles_mask = _over_time(obstacles, obstacles_mask)
+        crashed = collides_box(lo, hi, obstacles, obstacles_mask, config)
+    return discounted_return(rewards, crashed, config)
+
+
+def _over_time(obstacles, obstacles_mask):
+    """Insert the horizon dim so ``[..., M, 6]`` obstacles broadcast against ``[..., H, 6]`` states."""
+    if obstacles is None:
+        return None, None
+    obstacles = obstacles.unsqueeze(-3)
+    if obstacles_mask is not None:
+        obstacles_mask = obstacles_mask.unsqueeze(-2)
+    return obstacles, obstacles_mask
+
+
+def cull_obstacles(region_lo: torch.Tensor, region_hi: torch.Tensor, reach: torch.Tensor | float,
+                   obstacles: torch.Tensor | None, obstacles_mask: torch.Tensor | None):
+    """Keep, per env, only the obstacles that can touch a footprint centred in the region.
+
+    ``region_lo, region_hi [B, 2]`` bound every predicted centre (x, y); ``reach`` bounds the
+    distance from a centre to any point of its footprint. An obstacle whose axis-aligned
+    bounding box misses the grown region cannot be hit, so it is dropped; the survivors are
+    packed to the front (``[B, M', 6]`` with ``M' = max kept``). In a parking lot most of the
+    walls and parked cars are out of reach of a 1-2 s look-ahead, which makes the exact
+    overlap test several times cheaper. Returns ``(None, None)`` when nothing is in reach.
+    """
+    if obstacles is None:
+        return None, None
+    mask = (torch.ones(obstacles.shape[:-1], dtype=torch.bool, device=obstacles.device)
+            if obstacles_mask is None else obstacles_mask.to(torch.bool))
+    cx, cy, hl, hw, c, s = obstacles.unbind(-1)
+    half_x = hl * c.abs() + hw * s.abs()
+    half_y = hl * s.abs() + hw * c.abs()
+    reach = torch.as_tensor(reach, dtype=obstacles.dtype, device=obstacles.device)
+    reach = reach.reshape(-1, 1) if reach.dim() else reach
+    lo = region_lo[:, None, :] - reach[..., None]
+    hi = region_hi[:, None, :] + reach[..., None]
+    keep = mask & (cx + half_x >= lo[..., 0]) & (cx - half_x <= hi[..., 0])
+    keep = keep & (cy + half_y >= lo[..., 1]) & (cy - half_y <= hi[..., 1])
+    kept = int(keep.sum(-1).max()) if keep.numel() else 0
+    if kept == 0:
+        return None, None
+    order = torch.argsort((~keep).to(torch.int8), dim=-1, stable=True)[:, :kept]
+    packed = obstacles.gather(1, order[..., None].expand(*order.shape, obstacles.shape[-1]))
+    return packed, keep.gather(1, order)
+
+
+def footprint_reach(config: CostConfig) -> float:
+    """Largest distance from the car's centre to a point of its (margin-grown) footprint."""
+    half_l = 0.5 * config.car_length + config.safety_margin
+    half_w = 0.5 * config.car_width + config.safety_margin
+    return math.hypot(half_l, half_w)
