@@ -104,34 +104,14 @@ def import_method_modules(extra: list[str]) -> None:
                 raise
 
 
-def _rate(row: dict, name: str) -> str:
-    return (f"{100 * row[f'{name}_rate']:.0f}% [{100 * row[f'{name}_ci_low']:.0f}, "
-            f"{100 * row[f'{name}_ci_high']:.0f}]")
-
-
-def _spread(row: dict, name: str, digits: int = 1) -> str:
-    median = row[f"{name}_median"]
-    if median != median:  # NaN
-        return "–"
-    return f"{median:.{digits}f} [{row[f'{name}_q25']:.{digits}f}, {row[f'{name}_q75']:.{digits}f}]"
-
-
 def display_row(row: dict, extra_keys=()) -> dict:
     """The human-readable cells of one pooled row (+ the methods' ``report`` numbers)."""
-    def mean(name, digits=2):
-        value = row[f"{name}_mean"]
-        return "–" if value != value else f"{value:.{digits}f}"
+    from torchrl_park.metrics import summary_cells
 
     return {
         "method": row["method"], "perturbation": row["perturbation"],
         "episodes": f"{row['episodes']} ({row['seeds']} seeds)",
-        "success": _rate(row, "success"), "strict": _rate(row, "strict_success"),
-        "collision": _rate(row, "collision"), "timeout": _rate(row, "timeout"),
-        "time to park (s)": _spread(row, "time_to_park"),
-        "pos err (m)": _spread(row, "final_position_error", 2),
-        "heading err (deg)": _spread(row, "final_heading_error", 1),
-        "d steer / step": mean("steering_change", 3), "jerk (1/s)": mean("jerk", 2),
-        "planning ms": mean("planning_ms", 1),
+        **summary_cells(row),
         **{key: row.get(key, float("nan")) for key in extra_keys},
     }
 

@@ -210,6 +210,36 @@ def summarize(metrics: Sequence[EpisodeMetrics]) -> dict:
     return out
 
 
+def _rate(row: Mapping, name: str) -> str:
+    return (f"{100 * row[f'{name}_rate']:.0f}% [{100 * row[f'{name}_ci_low']:.0f}, "
+            f"{100 * row[f'{name}_ci_high']:.0f}]")
+
+
+def _spread(row: Mapping, name: str, digits: int = 1) -> str:
+    median = row[f"{name}_median"]
+    if median != median:  # NaN
+        return "–"
+    return f"{median:.{digits}f} [{row[f'{name}_q25']:.{digits}f}, {row[f'{name}_q75']:.{digits}f}]"
+
+
+def summary_cells(summary: Mapping) -> dict:
+    """The human-readable cells of a ``summarize`` dict: rates with CIs, medians [IQR], means."""
+    def mean(name, digits=2):
+        value = summary[f"{name}_mean"]
+        return "–" if value != value else f"{value:.{digits}f}"
+
+    return {
+        "success": _rate(summary, "success"), "strict": _rate(summary, "strict_success"),
+        "collision": _rate(summary, "collision"), "timeout": _rate(summary, "timeout"),
+        "time to park (s)": _spread(summary, "time_to_park"),
+        "pos err (m)": _spread(summary, "final_position_error", 2),
+        "heading err (deg)": _spread(summary, "final_heading_error", 1),
+        "path (m)": _spread(summary, "path_length", 1),
+        "d steer / step": mean("steering_change", 3), "jerk (1/s)": mean("jerk", 2),
+        "planning ms": mean("planning_ms", 1),
+    }
+
+
 # ---- writers -------------------------------------------------------------------------------
 def _format(value) -> str:
     if isinstance(value, bool):

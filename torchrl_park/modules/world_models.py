@@ -296,13 +296,17 @@ class ResidualModel(WorldModel):
 
     @staticmethod
     def normalization_stats(observation, action, next_observation) -> dict[str, torch.Tensor]:
-        """Per-feature mean/std of inputs and targets (std floored so constants do not blow up)."""
+        """Per-feature mean/std of inputs and targets, std floored.
+
+        The input floor is coarse (0.05, in m/s or action units): a feature that barely varies in
+        the data (e.g. lateral speed when the data never turns hard) would otherwise be divided
+        by ~0 and blow up as soon as a planner explores slightly outside the data.
+        """
         feats = body_features(observation, action).reshape(-1, FEATURE_DIM)
         target = encode_change(observation, next_observation).reshape(-1, STATE_DIM)
-        floor = 1e-6
         return {
-            "input_mean": feats.mean(0), "input_std": feats.std(0, correction=0).clamp_min(floor),
-            "output_mean": target.mean(0), "output_std": target.std(0, correction=0).clamp_min(floor),
+            "input_mean": feats.mean(0), "input_std": feats.std(0, correction=0).clamp_min(0.05),
+            "output_mean": target.mean(0), "output_std": target.std(0, correction=0).clamp_min(1e-6),
         }
 
     @torch.no_grad()

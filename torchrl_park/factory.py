@@ -1,0 +1,81 @@
+"""World models and planners by name: the one place the recipes and benchmark methods share.
+
+Names are validated before any work so a typo fails at once with the allowed values.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from torchrl_park.envs.dynamics import CarDynamics
+from torchrl_park.modules.bicycle import KinematicBicycleModel
+from torchrl_park.modules.cost import CostConfig
+from torchrl_park.modules.ensemble import make_ensemble
+from torchrl_park.modules.planners import (
+    CEMConfig,
+    CEMPlanner,
+    DROPConfig,
+    DROPPlanner,
+    IntervalConfig,
+    IntervalPlanner,
+    RobustCEMPlanner,
+)
+from torchrl_park.modules.world_models import PriorResidualModel, ResidualModel, StructuredModel
+
+MODEL_KINDS = ("structured", "residual", "prior_residual", "oracle")
+"""``oracle`` is the env's exact free-space dynamics (ParkingEnv only); the others are learned."""
+PLANNER_KINDS = ("cem", "robust", "interval", "drop")
+"""Nominal CEM, worst case over a model set, interval-hull lower bound, DROP tree search."""
+ROBUST_PLANNERS = ("robust", "drop")
+"""Planners whose guarantee is over a finite model set (they want ensemble_size >= 2)."""
+
+
+def check_choice(name: str, value: str, allowed) -> str:
+    if value not in allowed:
+        raise ValueError(f"unknown {name} {value!r}; allowed: {list(allowed)}")
+    return value
+
+
+def make_world_model(kind: str, *, ensemble_size: int = 1, seed: int = 0, dt: float = 0.1,
+                     substeps: int = 5, dynamics: CarDynamics | None = None) -> nn.Module:
+    """An unfitted world model (or an ``Ensemble`` of ``ensemble_size`` members, seeds seed..seed+K-1).
+
+    ``dt`` is the env's decision period (ParkingEnv 0.1 s, highway-env parking 0.2 s). The
+    oracle ignores ``ensemble_size`` unless it is > 1, in which case the set is K copies (useful
+    only to compare planners at equal cost).
+    """
+    check_choice("model", kind, MODEL_KINDS)
+    if not (isinstance(ensemble_size, int) and ensemble_size >= 1):
+        raise ValueError(f"ensemble_size must be an int >= 1, got {ensemble_size!r}")
+    if kind == "oracle":
+        return KinematicBicycleModel(dynamics or CarDynamics(), dt=dt, substeps=substeps)
+    cls, kwargs = {
+        "structured": (StructuredModel, {"dt": dt}),
+        "residual": (ResidualModel, {}),
+        "prior_residual": (PriorResidualModel, {"dt": dt, "substeps": substeps}),
+    }[kind]
+    if ensemble_size > 1:
+        return make_ensemble(cls, ensemble_size, seed=seed, **kwargs)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return cls(**kwargs)
+
+
+def needs_fitting(kind: str) -> bool:
+    return check_choice("model", kind, MODEL_KINDS) != "oracle"
+
+
+def make_planner(kind: str, model: nn.Module, *, cem: CEMConfig | None = None,
+                 cost: CostConfig | None = None, interval: IntervalConfig | None = None,
+                 drop: DROPConfig | None = None, device="cpu",
+                 dynamics: CarDynamics | None = None):
+    """The planner ``kind`` over ``model`` (a single model or an Ensemble)."""
+    check_choice("planner", kind, PLANNER_KINDS)
+    if kind == "cem":
+        return CEMPlanner(model, cem, cost, device=device, dynamics=dynamics)
+    if kind == "robust":
+        return RobustCEMPlanner(model, cem, cost, device=device, dynamics=dynamics)
+    if kind == "interval":
+        return IntervalPlanner(model, cem, interval, cost, device=device, dynamics=dynamics)
+    return DROPPlanner(model, drop, cost, device=device, dynamics=dynamics)
