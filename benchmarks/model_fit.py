@@ -23,33 +23,15 @@ import math
 import torch
 from tensordict import TensorDict
 
-from torchrl_park.modules.bicycle import KinematicBicycleModel
+from torchrl_park.data import synthetic_bicycle_dataset
 from torchrl_park.modules.ensemble import make_ensemble
 from torchrl_park.modules.world_models import ResidualModel, StructuredModel
 from torchrl_park.train import TrainConfig, fit_world_model, one_step_mse
 
 
 def bicycle_dataset(num_transitions: int, steps: int = 50, action_repeat: int = 2, seed: int = 0) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
     episodes = math.ceil(num_transitions / steps)
-    bike = KinematicBicycleModel()
-    heading = (torch.rand(episodes, generator=g) - 0.5) * 2 * math.pi
-    state = torch.zeros(episodes, 6)
-    state[:, :2] = (torch.rand(episodes, 2, generator=g) - 0.5) * 20
-    state[:, 4], state[:, 5] = heading.cos(), heading.sin()
-    obs, act, nxt = [], [], []
-    for t in range(steps):
-        if t % action_repeat == 0:
-            action = torch.rand(episodes, 2, generator=g) * 2 - 1
-        new = bike(state, action)
-        obs.append(state), act.append(action), nxt.append(new)
-        state = new
-    td = TensorDict({"observation": torch.stack(obs, 1).reshape(-1, 6),
-                     "action": torch.stack(act, 1).reshape(-1, 2),
-                     "next": {"observation": torch.stack(nxt, 1).reshape(-1, 6)},
-                     "episode": torch.arange(episodes).repeat_interleave(steps)},
-                    batch_size=[episodes * steps])
-    return td[:num_transitions]
+    return synthetic_bicycle_dataset(episodes, steps, action_repeat, seed)[:num_transitions]
 
 
 def main():

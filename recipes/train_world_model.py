@@ -101,32 +101,10 @@ def seed_everything(seed: int) -> None:
 
 def bicycle_transitions(num_transitions: int, action_repeat: int, seed: int, steps: int = 100) -> TensorDict:
     """Free-space episodes of ``KinematicBicycleModel`` in the dataset layout of ``torchrl_park.data``."""
-    from torchrl_park.modules.bicycle import KinematicBicycleModel
+    from torchrl_park.data import synthetic_bicycle_dataset
 
-    g = torch.Generator().manual_seed(seed)
     episodes = math.ceil(num_transitions / steps)
-    bike = KinematicBicycleModel()
-    heading = (torch.rand(episodes, generator=g) - 0.5) * 2 * math.pi
-    state = torch.zeros(episodes, 6)
-    state[:, :2] = (torch.rand(episodes, 2, generator=g) - 0.5) * 20
-    state[:, 4], state[:, 5] = heading.cos(), heading.sin()
-    obs, act, nxt = [], [], []
-    for t in range(steps):
-        if t % action_repeat == 0:
-            action = torch.rand(episodes, 2, generator=g) * 2 - 1
-        new = bike(state, action)
-        obs.append(state), act.append(action), nxt.append(new)
-        state = new
-    n = episodes * steps
-    td = TensorDict({"observation": torch.stack(obs, 1).reshape(n, 6),
-                     "action": torch.stack(act, 1).reshape(n, 2),
-                     "next": {"observation": torch.stack(nxt, 1).reshape(n, 6),
-                              "reward": torch.zeros(n, 1),
-                              "done": torch.zeros(n, 1, dtype=torch.bool),
-                              "terminated": torch.zeros(n, 1, dtype=torch.bool),
-                              "truncated": torch.zeros(n, 1, dtype=torch.bool)},
-                     "episode": torch.arange(episodes).repeat_interleave(steps)}, batch_size=[n])
-    return td[:num_transitions]
+    return synthetic_bicycle_dataset(episodes, steps, action_repeat, seed)[:num_transitions]
 
 
 def collect(args: Args) -> TensorDict:

@@ -4,9 +4,9 @@ import math
 
 import pytest
 import torch
-from tensordict import TensorDict
 
 from torchrl_park.checkpoint import load_checkpoint, load_into, save_checkpoint
+from torchrl_park.data import synthetic_bicycle_dataset
 from torchrl_park.modules.bicycle import KinematicBicycleModel
 from torchrl_park.modules.ensemble import make_ensemble
 from torchrl_park.modules.noise import BoundedGaussianNoise, NoiseAugmentation
@@ -15,28 +15,8 @@ from torchrl_park.train import TrainConfig, fit_world_model, one_step_mse, open_
 
 
 def bicycle_dataset(num_episodes=20, steps=30, action_repeat=2, seed=0):
-    """Episodes of the env's free-space dynamics under random repeated actions, in the
-    ``torchrl_park.data`` layout (observation, action, ("next","observation"), episode)."""
-    g = torch.Generator().manual_seed(seed)
-    bike = KinematicBicycleModel()
-    heading = (torch.rand(num_episodes, generator=g) - 0.5) * 2 * math.pi
-    state = torch.zeros(num_episodes, 6)
-    state[:, :2] = (torch.rand(num_episodes, 2, generator=g) - 0.5) * 20
-    state[:, 4], state[:, 5] = heading.cos(), heading.sin()
-    rows = []
-    for t in range(steps):
-        if t % action_repeat == 0:
-            action = torch.rand(num_episodes, 2, generator=g) * 2 - 1
-        nxt = bike(state, action)
-        rows.append((state, action, nxt))
-        state = nxt
-    obs = torch.stack([r[0] for r in rows], 1).reshape(-1, 6)
-    act = torch.stack([r[1] for r in rows], 1).reshape(-1, 2)
-    nxt = torch.stack([r[2] for r in rows], 1).reshape(-1, 6)
-    episode = torch.arange(num_episodes).repeat_interleave(steps)
-    return TensorDict({"observation": obs, "action": act, "next": {"observation": nxt,
-                       "done": torch.zeros(len(obs), 1, dtype=torch.bool)},
-                       "episode": episode}, batch_size=[len(obs)])
+    """Episodes of the env's free-space dynamics under random repeated actions."""
+    return synthetic_bicycle_dataset(num_episodes, steps, action_repeat, seed)
 
 
 @pytest.fixture(scope="module")

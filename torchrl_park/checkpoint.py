@@ -8,13 +8,13 @@ was saved; an ``Ensemble`` records its member type and size.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import torch
 from torch import nn
 
+from torchrl_park.io import atomic_open
 from torchrl_park.modules.ensemble import Ensemble
 from torchrl_park.modules.world_models import MODEL_TYPES
 
@@ -53,15 +53,8 @@ def save_checkpoint(model: nn.Module, path: str | os.PathLike, metadata: dict[st
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "metadata": dict(metadata or {}),
     }
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb") as f:
+        torch.save(payload, f)
     return path
 
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -27,6 +26,7 @@ from torchrl.envs import EnvBase
 from tqdm.auto import tqdm
 
 from torchrl_park import contract as K
+from torchrl_park.io import atomic_open
 
 FORMAT = "torchrl_park.dataset"
 """Marker stored in every dataset file."""
@@ -249,17 +249,8 @@ def save_dataset(td: TensorDictBase, path: str | os.PathLike) -> Path:
         "tensors": [td.get(tuple(k)).detach().cpu().contiguous() for k in keys],
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb") as f:
+        torch.save(payload, f)
     return path
 
 
@@ -289,3 +280,44 @@ def load_dataset(path: str | os.PathLike) -> TensorDict:
         td.set(tuple(key), value)
     check_dataset_layout(td)
     return td
+
+
+def synthetic_bicycle_dataset(num_episodes: int, steps: int, action_repeat: int = 2, seed: int = 0,
+                              model=None) -> TensorDict:
+    """Free-space episodes of the env's exact bicycle under random repeated actions.
+
+    No walls, no simulator: a fast, exactly known dataset (dataset layout of this module) for
+    tests, benchmarks and sanity checks of the world models. Starts are uniform in a 20 m square
+    with a uniform heading, at rest.
+    """
+    from torchrl_park.modules.bicycle import KinematicBicycleModel
+
+    if num_episodes < 1 or steps < 1 or action_repeat < 1:
+        raise ValueError(f"num_episodes, steps and action_repeat must be >= 1, got "
+                         f"{num_episodes}, {steps}, {action_repeat}")
+    g = torch.Generator().manual_seed(seed)
+    bike = model or KinematicBicycleModel()
+    heading = (torch.rand(num_episodes, generator=g) - 0.5) * 2 * math.pi
+    state = torch.zeros(num_episodes, K.STATE_DIM)
+    state[:, :2] = (torch.rand(num_episodes, 2, generator=g) - 0.5) * 20
+    state[:, 4], state[:, 5] = heading.cos(), heading.sin()
+    obs, act, nxt = [], [], []
+    with torch.no_grad():
+        for t in range(steps):
+            if t % action_repeat == 0:
+                action = torch.rand(num_episodes, K.ACTION_DIM, generator=g) * 2 - 1
+            new = bike(state, action)
+            obs.append(state)
+            act.append(action)
+            nxt.append(new)
+            state = new
+    n = num_episodes * steps
+    flag = torch.zeros(n, 1, dtype=torch.bool)
+    return TensorDict({
+        K.OBSERVATION: torch.stack(obs, 1).reshape(n, K.STATE_DIM),
+        K.ACTION: torch.stack(act, 1).reshape(n, K.ACTION_DIM),
+        "next": {K.OBSERVATION: torch.stack(nxt, 1).reshape(n, K.STATE_DIM),
+                 "reward": torch.zeros(n, 1), "done": flag, "terminated": flag.clone(),
+                 "truncated": flag.clone()},
+        EPISODE: torch.arange(num_episodes).repeat_interleave(steps),
+    }, batch_size=[n])

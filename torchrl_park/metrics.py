@@ -22,7 +22,6 @@ import dataclasses
 import io
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ import numpy as np
 from tensordict import TensorDictBase
 
 from torchrl_park import contract as K
+from torchrl_park.io import atomic_open
 from torchrl_park.viz.episodes import EPISODE_MODES, split_rollout, to_numpy
 from torchrl_park.viz.figures import wilson_interval
 
@@ -279,17 +279,8 @@ def to_markdown(rows: Sequence[Mapping], columns: Sequence | None = None) -> str
 def write_text_atomic(text: str, path: str | os.PathLike) -> Path:
     """Write ``text`` to ``path`` through a temporary file in the same folder + ``os.replace``."""
     path = Path(path)
-    if not path.parent.is_dir():
-        raise ValueError(f"folder of path does not exist: {str(path.parent)!r}")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "w", encoding="utf-8", newline="") as handle:
+        handle.write(text)
     return path
 
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -18,6 +17,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from torchrl_park.io import atomic_open
 from torchrl_park.viz.episodes import box_polygons, pose_boxes
 
 CAR_LENGTH, CAR_WIDTH = 4.7, 1.9  # CarDynamics' default footprint (m)
@@ -28,18 +28,9 @@ def _save_atomically(fig: Figure, path: str | os.PathLike, dpi: int) -> Path:
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise ValueError(f"path must end in '.png', got {str(path)!r}")
-    if not path.parent.is_dir():
-        raise ValueError(f"folder of path does not exist: {str(path.parent)!r}")
     FigureCanvasAgg(fig)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            fig.savefig(handle, format="png", dpi=dpi, bbox_inches="tight")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb") as handle:
+        fig.savefig(handle, format="png", dpi=dpi, bbox_inches="tight")
     return path
 
 
