@@ -10,10 +10,10 @@ notebook collects). Reload with ``torchrl_park.data.load_dataset``.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 from dataclasses import dataclass, field
 from functools import partial
+
+from torchrl_park.cli import parse_dataclass
 
 ENVS = ("highway", "parking")
 
@@ -43,16 +43,7 @@ class CollectOptions:
 
 
 def parse_options(argv: list[str] | None = None) -> CollectOptions:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in dataclasses.fields(CollectOptions):
-        flag = "--" + f.name.replace("_", "-")
-        if f.default is dataclasses.MISSING:
-            parser.add_argument(flag, type=f.type if callable(f.type) else str, required=True,
-                                help=f.metadata["help"])
-        else:
-            parser.add_argument(flag, type=type(f.default), default=f.default,
-                                help=f"{f.metadata['help']} (default: {f.default})")
-    return CollectOptions(**vars(parser.parse_args(argv)))
+    return parse_dataclass(CollectOptions, argv, description=__doc__.splitlines()[0])
 
 
 def _highway_env(options: CollectOptions):

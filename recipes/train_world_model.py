@@ -13,7 +13,6 @@ Writes, under ``--output-dir``:
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -28,6 +27,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_park.checkpoint import save_checkpoint
+from torchrl_park.cli import parse_dataclass
 from torchrl_park.modules.noise import BoundedGaussianNoise, NoiseAugmentation
 from torchrl_park.modules.world_models import ResidualModel, StructuredModel
 from torchrl_park.train import TrainConfig, fit_world_model, one_step_mse, open_loop_error
@@ -81,16 +81,8 @@ class Args:
     """torch CPU threads (0 = torch's default; 1 is often faster for these small models)."""
 
 
-def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for field in dataclasses.fields(Args):
-        flag = "--" + field.name.replace("_", "-")
-        if field.type in ("bool", bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default)
-        else:
-            kind = {"int": int, "float": float, "str": str}[str(field.type)]
-            parser.add_argument(flag, type=kind, default=field.default)
-    return Args(**vars(parser.parse_args()))
+def parse_args(argv: list[str] | None = None) -> Args:
+    return parse_dataclass(Args, argv, description=__doc__.splitlines()[0])
 
 
 def seed_everything(seed: int) -> None:

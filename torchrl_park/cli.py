@@ -1,5 +1,7 @@
 """Command lines from option dataclasses: each field becomes a flag, its docstring the help.
 
+(``field(metadata={"help": ...})`` works too; a field without a default is a required flag.)
+
 The recipes keep CleanRL's shape (one ``@dataclass`` of options, a docstring under each field)
 without another dependency; ``--help`` lists every option with its default.
 """
@@ -52,15 +54,20 @@ def parse_dataclass(cls, argv: list[str] | None = None, description: str | None 
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if f.default is not dataclasses.MISSING:
+            extra = {"default": f.default}
+        elif f.default_factory is not dataclasses.MISSING:
+            extra = {"default": f.default_factory()}
+        else:
+            extra = {"required": True}
         kind = _scalar_type(hints[f.name])
-        help_text = docs.get(f.name, "")
+        help_text = f.metadata.get("help") or docs.get(f.name, "")
         if kind is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=help_text, **extra)
             continue
         convert = kind if kind in (int, float, str) else str
         if typing.get_origin(hints[f.name]) in (typing.Union, types.UnionType):
             convert = _none_or(convert)
-        parser.add_argument(flag, type=convert, default=default, help=help_text, metavar=kind.__name__.upper()
-                            if isinstance(kind, type) else "VALUE")
+        parser.add_argument(flag, type=convert, help=help_text, **extra,
+                            metavar=kind.__name__.upper() if isinstance(kind, type) else "VALUE")
     return cls(**vars(parser.parse_args(argv)))
