@@ -31,7 +31,25 @@ from pathlib import Path
 METHOD_MODULES = ("torchrl_park.methods", "torchrl_park.benchmark_methods")
 """Imported before the grid is built; a module that does not exist (yet) is skipped."""
 QUICK_ENVS = "perpendicular,parking-v0"
-FULL_ENVS = "parking-v0,perpendicular,parallel,pillars"
+HEADLINE_ENV = "parking-v0"
+FULL_PERTURBATIONS = ",".join(("nominal", "wheelbase_severe", "steering_gain_severe", "actuation_lag_severe",
+                               "obs_noise_severe", "action_noise_severe", "combined_severe"))
+"""Full mode's suite (7 conditions): wheelbase, steering gain, actuation lag, observation and
+action noise singly at their severe level, and everything combined (severe). Cut to fit 60
+minutes on 2 shared cores: the mild levels (``combined_mild`` included), ``drag_severe`` and
+``max_acceleration_severe`` (speed terms, still inside ``combined_severe``); ``--perturbations``
+takes any names of ``default_suite()``."""
+FULL_ENVS = "parking-v0,perpendicular,parallel"
+FULL_METHODS = ",".join(("notebook", "residual+cem", "residual+noise+cem", "ensemble+robust", "interval", "drop",
+                         "oracle+cem", "oracle+robust"))
+"""Full mode's methods: the issue's (the brake / random floors are cut: 0% success, and on
+parking-v0's 100 headline episodes they cost as much as a planner); ``--methods`` adds them."""
+FULL_SEEDS, FULL_SUITE_SEEDS, FULL_EPISODES, FULL_HEADLINE_EPISODES, FULL_MAX_STEPS = 2, 1, 10, 50, 100
+"""Full-mode defaults, sized for <= 60 minutes on 2 cores (estimated ~58 min from per-job
+times measured while the 2 cores were shared with 2 other busy processes): 2 training seeds x 50 fixed episodes
+on nominal parking-v0 (100 pooled, the headline), 1 seed x 10 episodes (one batched ParkingEnv
+call) on every other cell, 100 decisions per episode at most (10 s ParkingEnv, 20 s parking-v0;
+a cut episode counts as a timeout)."""
 
 
 @dataclass
@@ -41,17 +59,22 @@ class BenchmarkOptions:
     out: str = field(default="runs/benchmark", metadata={"help": "output folder (created)"})
     quick: bool = field(default=False, metadata={
         "help": "a few minutes: 2 envs, 4 mismatch conditions, 1 seed, 4 short episodes"})
-    methods: str = field(default="", metadata={"help": "comma-separated method names (default: all registered)"})
+    methods: str = field(default="", metadata={"help": "comma-separated method names (default: FULL_METHODS; quick: all registered)"})
     envs: str = field(default="", metadata={
         "help": f"comma-separated envs (default: {FULL_ENVS}; quick: {QUICK_ENVS})"})
     perturbations: str = field(default="", metadata={
         "help": "comma-separated perturbation names (default: the mode's whole suite)"})
-    seeds: int = field(default=0, metadata={"help": "training seeds (default: 3; quick: 1)"})
+    seeds: int = field(default=0, metadata={"help": f"training seeds (default: {FULL_SEEDS}; quick: 1)"})
+    suite_seeds: int = field(default=-1, metadata={
+        "help": f"training seeds run on the non-headline cells, 0 = all (default: {FULL_SUITE_SEEDS}; quick: all)"})
     first_seed: int = field(default=0, metadata={"help": "first training seed"})
     episodes: int = field(default=0, metadata={
-        "help": "evaluation episodes per job (default: 100; quick: 4)"})
+        "help": f"evaluation episodes per job (default: {FULL_EPISODES}; quick: 4)"})
+    headline_episodes: int = field(default=0, metadata={
+        "help": f"episodes of the nominal parking-v0 jobs, the headline number (default: "
+                f"{FULL_HEADLINE_EPISODES} per seed; quick: --episodes)"})
     max_steps: int = field(default=-1, metadata={
-        "help": "decisions per episode at most, 0 = the env's own limit (default: 0; quick: 100)"})
+        "help": f"decisions per episode at most, 0 = the env's own limit (default: {FULL_MAX_STEPS}; quick: 100)"})
     episodes_per_batch: int = field(default=0, metadata={
         "help": "ParkingEnv episodes run side by side (planners plan them in one call); "
                 "default: min(episodes, 10)"})
@@ -68,13 +91,18 @@ class BenchmarkOptions:
     def resolved(self) -> BenchmarkOptions:
         """Fill the mode-dependent defaults (quick vs full)."""
         quick = self.quick
+        episodes = self.episodes or (4 if quick else FULL_EPISODES)
         return dataclasses.replace(
             self,
             envs=self.envs or (QUICK_ENVS if quick else FULL_ENVS),
-            seeds=self.seeds or (1 if quick else 3),
-            episodes=self.episodes or (4 if quick else 100),
-            episodes_per_batch=self.episodes_per_batch or min(self.episodes or (4 if quick else 100), 10),
-            max_steps=self.max_steps if self.max_steps >= 0 else (100 if quick else 0),
+            perturbations=self.perturbations or ("" if quick else FULL_PERTURBATIONS),
+            seeds=self.seeds or (1 if quick else FULL_SEEDS),
+            episodes=episodes,
+            suite_seeds=self.suite_seeds if self.suite_seeds >= 0 else (0 if quick else FULL_SUITE_SEEDS),
+            methods=self.methods or ("" if quick else FULL_METHODS),
+            headline_episodes=self.headline_episodes or (episodes if quick else FULL_HEADLINE_EPISODES),
+            episodes_per_batch=self.episodes_per_batch or min(episodes, 10),
+            max_steps=self.max_steps if self.max_steps >= 0 else (100 if quick else FULL_MAX_STEPS),
         )
 
 
@@ -116,6 +144,29 @@ def display_row(row: dict, extra_keys=()) -> dict:
     }
 
 
+def timing_lines(results) -> list[str]:
+    """Per-method median job time and prepare time (CPU-seconds of one worker; noisy when the
+    machine is shared), the numbers the full-mode estimate is made from."""
+    import numpy as np
+
+    by_method: dict[str, list] = {}
+    prepares: dict[tuple, float] = {}
+    for r in results:
+        by_method.setdefault(r.job.method.name, []).append(r.seconds)
+        art = r.job.artifact
+        if isinstance(art, dict) and "prepare_seconds" in art:
+            prepares[r.job.prepare_key] = float(art["prepare_seconds"])
+    lines = ["| method | jobs | job s (median) | job s (max) | job s (sum) | prepare s (sum) |",
+             "|---|---|---|---|---|---|"]
+    for name, secs in by_method.items():
+        prep = sum(v for k, v in prepares.items() if k[0] == name)
+        lines.append(f"| {name} | {len(secs)} | {np.median(secs):.1f} | {max(secs):.1f} | "
+                     f"{sum(secs):.0f} | {prep:.0f} |")
+    total = sum(r.seconds for r in results) + sum(prepares.values())
+    lines.append(f"\nWorker-seconds in all: {total:.0f} (jobs + prepare).")
+    return lines
+
+
 def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -> list[Path]:
     from torchrl_park.methods import METHODS
     from torchrl_park.metrics import to_markdown, write_csv, write_text_atomic
@@ -133,7 +184,8 @@ def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -
         f"Mode: {'quick' if options.quick else 'full'}; backend {options.backend} "
         f"({options.workers} workers); {len(results)} jobs in {wall_s:.0f} s.",
         f"Training seeds {options.first_seed}..{options.first_seed + options.seeds - 1}; "
-        f"{options.episodes} evaluation episodes per job (env seeds from EVAL_SEED_BASE), "
+        f"{options.episodes} evaluation episodes per job ({options.headline_episodes} on nominal "
+        f"{HEADLINE_ENV}; env seeds from EVAL_SEED_BASE), "
         f"max steps {options.max_steps or 'env default'}; {options.episodes_per_batch} ParkingEnv "
         "episodes per batch (planning ms is then the time of one batched call).", "",
         f"Envs: {options.envs}. Conditions: {', '.join(sorted({r.job.perturbation.name for r in results}))}.", "",
@@ -166,21 +218,20 @@ def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -
             path = out / f"trajectories_{env}_{method}.png"
             written.append(plot_trajectories({method: result.trajectories}, path,
                                              title=f"{method} on {env} (nominal)"))
+    lines += ["## Timing", "", *timing_lines(results), ""]
     lines += ["## Run options", "", "```json", json.dumps(dataclasses.asdict(options), indent=2), "```", ""]
     written.insert(0, write_text_atomic("\n".join(lines), out / "results.md"))
     return written
 
 
-def main(argv: list[str] | None = None) -> list[Path]:
-    options = parse_options(argv).resolved()
-    import_method_modules(_names(options.method_modules))
-
+def build_jobs(options: BenchmarkOptions) -> list:
+    """The job grid of resolved ``options``: every method x env x seed x condition, with the
+    headline cells (nominal ``parking-v0``) at ``headline_episodes`` and the other cells run
+    for the first ``suite_seeds`` training seeds only."""
     from torchrl_park.methods import get_methods
     from torchrl_park.mismatch import default_suite, select
-    from torchrl_park.runner import BACKENDS, make_grid, run_jobs
+    from torchrl_park.runner import make_grid
 
-    if options.backend not in BACKENDS:
-        raise ValueError(f"--backend must be one of {list(BACKENDS)}, got {options.backend!r}")
     methods = get_methods(_names(options.methods) or None)
     suite = default_suite(quick=options.quick)
     if options.perturbations:
@@ -191,9 +242,30 @@ def main(argv: list[str] | None = None) -> list[Path]:
                      episodes_per_batch=options.episodes_per_batch)
     if not jobs:
         raise ValueError("the grid is empty: no method supports the chosen envs")
+
+    def headline(job):
+        return job.env == HEADLINE_ENV and job.perturbation.name == "nominal"
+
+    suite_seeds = set(seeds[: options.suite_seeds or len(seeds)])
+    jobs = [dataclasses.replace(j, num_episodes=options.headline_episodes) if headline(j) else j
+            for j in jobs if headline(j) or j.seed in suite_seeds]
     # Keep the nominal episodes of the first seed for the trajectory figures.
-    jobs = [dataclasses.replace(j, keep_trajectories=options.trajectories)
+    return [dataclasses.replace(j, keep_trajectories=options.trajectories)
             if j.perturbation.name == "nominal" and j.seed == seeds[0] else j for j in jobs]
+
+
+def main(argv: list[str] | None = None) -> list[Path]:
+    options = parse_options(argv).resolved()
+    import_method_modules(_names(options.method_modules))
+
+    from torchrl_park.runner import BACKENDS, run_jobs
+
+    if options.backend not in BACKENDS:
+        raise ValueError(f"--backend must be one of {list(BACKENDS)}, got {options.backend!r}")
+    jobs = build_jobs(options)
+    methods = {j.method.name for j in jobs}
+    suite = {j.perturbation.name for j in jobs}
+    seeds = sorted({j.seed for j in jobs})
     out = Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"{len(jobs)} jobs: {len(methods)} methods x {options.envs} x {len(seeds)} seeds x "

@@ -23,6 +23,7 @@ import dataclasses
 import math
 import multiprocessing
 import random
+import time
 import zlib
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -149,12 +150,15 @@ class JobResult:
     """The first ``job.keep_trajectories`` episodes as ``plot_trajectories`` dicts."""
     extra: dict = field(default_factory=dict)
     """What the method's ``report`` returned (e.g. multi-step model error)."""
+    seconds: float = 0.0
+    """Wall time of the job (build, evaluation, report; not the shared prepare phase)."""
 
     def row(self) -> dict:
         """Job fields + ``summarize`` of its episodes + the method's report."""
         method, env, seed, perturbation = self.job.key
         return {"method": method, "env": env, "seed": seed, "perturbation": perturbation,
-                "mismatch": self.job.perturbation.size, **summarize(self.episodes), **self.extra}
+                "mismatch": self.job.perturbation.size, **summarize(self.episodes), **self.extra,
+                "job_seconds": self.seconds}
 
 
 def prepare_job(job: Job) -> Any:
@@ -167,6 +171,7 @@ def run_job(job: Job) -> JobResult:
     """Build the policy (seeded from the job key) and run the job's evaluation episodes."""
     from torchrl_park.viz.episodes import episode_from_rollout, split_rollout
 
+    started = time.perf_counter()
     seed_everything(stable_seed("job", *job.key))
     context = job.context(job.artifact, with_eval_env=True)
     policy = job.method.build(context)
@@ -187,7 +192,8 @@ def run_job(job: Job) -> JobResult:
         clash = sorted(set(extra) & set(JobResult(job, metrics).row()))
         if clash:
             raise ValueError(f"method {job.method.name!r}: report keys {clash} clash with the metric columns")
-    return JobResult(job=job, episodes=metrics, trajectories=trajectories, extra=extra)
+    return JobResult(job=job, episodes=metrics, trajectories=trajectories, extra=extra,
+                     seconds=time.perf_counter() - started)
 
 
 # ---- backends ------------------------------------------------------------------------------

@@ -1,0 +1,172 @@
+"""The benchmark's real methods: each prepares and builds on a tiny budget, acts, pickles, is seeded."""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+import sys
+
+import pytest
+import torch
+
+from torchrl_park import benchmark_methods as bm
+from torchrl_park.methods import METHODS
+from torchrl_park.runner import Job, prepare_job
+
+NAMES = [m.name for m in bm.METHOD_SPECS]
+LEARNED = [m.name for m in bm.METHOD_SPECS if m.prepare is not None]
+
+
+@pytest.fixture(autouse=True)
+def tiny_budget(monkeypatch):
+    """Quick mode with even smaller budgets, so every method prepares in well under a second."""
+    monkeypatch.setattr(bm, "QUICK_TRANSITIONS", 160)
+    monkeypatch.setattr(bm, "QUICK_EPOCHS", 2)
+    monkeypatch.setattr(bm, "QUICK_NOTEBOOK_EPOCHS", 2)
+    monkeypatch.setattr(bm, "QUICK_REPORT_TRANSITIONS", 150)
+    monkeypatch.setattr(bm, "QUICK_CEM", {"population": 12, "iterations": 1, "top_k": 4, "horizon": 8})
+    monkeypatch.setattr(bm, "QUICK_DROP_BUDGET", 4)
+    torch.set_num_threads(1)
+
+
+def job(name, env="perpendicular", seed=0, **kwargs):
+    return Job(METHODS[name], env, seed, quick=True, **kwargs)
+
+
+def test_all_issue_methods_registered():
+    expected = {"notebook", "residual+cem", "residual+noise+cem", "ensemble+robust", "interval", "drop",
+                "oracle+cem", "oracle+robust"}
+    assert expected <= set(METHODS)
+    assert METHODS["oracle+cem"].env_kinds == ("parking",)
+    assert METHODS["oracle+robust"].env_kinds == ("parking",)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_method_prepares_builds_and_acts_in_parking_env(name):
+    from torchrl_park.envs.parking import ParkingEnv
+
+    j = job(name)
+    artifact = prepare_job(j) if METHODS[name].prepare else None
+    if artifact is not None:
+        assert pickle.loads(pickle.dumps(artifact))["kind"] == artifact["kind"]
+        assert artifact["transitions"] == bm.QUICK_TRANSITIONS
+    policy = METHODS[name].build(j.context(artifact))
+    pickle.dumps(policy.state_dict())
+    env = ParkingEnv("perpendicular", batch_size=(2,), seed=3)
+    td = env.reset()
+    with torch.no_grad():
+        for _ in range(3):
+            td = policy(td)
+            action = td.get("action")
+            assert action.shape == (2, 2)
+            assert torch.isfinite(action).all() and action.abs().max() <= 1.0
+            td = env.step(td).get("next")
+
+
+@pytest.mark.parametrize("name", ["residual+cem", "ensemble+robust", "notebook"])
+def test_same_seed_same_artifact(name):
+    a, b = prepare_job(job(name)), prepare_job(job(name))
+    assert a["state_dict"].keys() == b["state_dict"].keys()
+    for key in a["state_dict"]:
+        assert torch.equal(a["state_dict"][key], b["state_dict"][key]), key
+    c = prepare_job(job(name, seed=1))
+    assert any(not torch.equal(a["state_dict"][k], c["state_dict"][k]) for k in a["state_dict"])
+
+
+def test_learned_methods_share_one_data_budget():
+    """Same (env, seed) -> the very same transitions, whichever method collects them."""
+    ctx = job("residual+cem").context()
+    first, second = bm.collect(ctx), bm.collect(job("drop").context())
+    assert torch.equal(first.get("observation"), second.get("observation"))
+    assert torch.equal(first.get("action"), second.get("action"))
+
+
+def test_ensemble_methods_are_model_sets():
+    from torchrl_park.modules.ensemble import Ensemble
+
+    j = job("ensemble+robust")
+    artifact = prepare_job(j)
+    model = bm.load_model(j.context(artifact))
+    assert isinstance(model, Ensemble) and model.num_members == bm.ENSEMBLE_SIZE
+    assert artifact["state_epsilon"] > 0
+
+
+def test_oracle_set_brackets_nominal():
+    from torchrl_park.envs.dynamics import CarDynamics
+    from torchrl_park.modules.bicycle import KinematicBicycleModel
+
+    car = CarDynamics()
+    models = bm.oracle_model_set(car, dt=0.1)
+    obs = torch.tensor([[0.0, 0.0, 2.0, 0.0, 1.0, 0.0]])
+    act = torch.tensor([[0.5, 0.8]])
+    nxt = models(obs, act)
+    assert nxt.shape == (len(bm.ORACLE_SET), 1, 6)
+    assert torch.allclose(nxt[0], KinematicBicycleModel(car, dt=0.1)(obs, act), atol=1e-6)
+    assert (nxt[1:] - nxt[0]).abs().amax() > 1e-4  # the perturbed members really differ
+
+
+@pytest.mark.parametrize("name", ["oracle+cem", "oracle+robust"])
+def test_oracle_methods_refuse_highway(name):
+    assert not METHODS[name].supports("highway")
+    ctx = dataclasses.replace(job("residual+cem", env="parking-v0").context(), nominal_dynamics=None)
+    with pytest.raises(ValueError, match="exact dynamics"):
+        METHODS[name].build(ctx)
+
+
+def test_report_gives_multi_step_error_on_the_perturbed_env():
+    from torchrl_park.mismatch import default_suite, select
+
+    perturbation = select(default_suite(), ["steering_gain_severe"])[0]
+    j = job("residual+cem", perturbation=perturbation)
+    context = j.context(prepare_job(j), with_eval_env=True)
+    extra = METHODS["residual+cem"].report(context, None)
+    assert set(extra) == {f"pos_err_h{h}_m" for h in bm.REPORT_HORIZONS}
+    assert 0 < extra["pos_err_h10_m"] < extra["pos_err_h25_m"]  # errors compound open-loop
+    assert METHODS["residual+cem"].report(j.context(context.artifact), None) == {}  # prepare: no eval env
+
+
+@pytest.mark.slow
+def test_highway_methods_act_and_use_the_residual_set():
+    from torchrl_park.envs import HighwayParkingEnv
+
+    env = HighwayParkingEnv(seed=0)
+    td = env.reset()
+    for name in ("residual+cem", "ensemble+robust"):
+        j = job(name, env="parking-v0")
+        artifact = prepare_job(j)
+        assert artifact["kind"] == "residual"  # the ParkingEnv bicycle prior does not fit highway-env's car
+        out = METHODS[name].build(j.context(artifact))(td.clone())
+        assert torch.isfinite(out.get("action")).all() and out.get("action").abs().max() <= 1.0
+    env.close()
+
+
+def load_recipe():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "recipes" / "benchmark.py"
+    spec = importlib.util.spec_from_file_location("benchmark_recipe", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_full_mode_grid_is_the_planned_one():
+    """Headline: nominal parking-v0, every seed, headline episodes; the rest: first seed only."""
+    recipe = load_recipe()
+    options = recipe.parse_options([]).resolved()
+    jobs = recipe.build_jobs(options)
+    headline = [j for j in jobs if j.env == "parking-v0" and j.perturbation.name == "nominal"]
+    others = [j for j in jobs if j not in headline]
+    assert {j.seed for j in headline} == set(range(options.seeds)) and options.seeds >= 2
+    assert all(j.num_episodes == options.headline_episodes for j in headline)
+    assert options.headline_episodes * options.seeds >= 100
+    assert {j.seed for j in others} == {0} and all(j.num_episodes == options.episodes for j in others)
+    assert {j.method.name for j in jobs} == set(recipe.FULL_METHODS.split(","))
+    assert not any(j.env == "parking-v0" and j.perturbation.dynamics_changes for j in jobs)
+    names = {j.perturbation.name for j in jobs if j.env == "perpendicular"}
+    assert {"nominal", "combined_severe", "steering_gain_severe", "obs_noise_severe"} <= names
+    quick = recipe.build_jobs(recipe.parse_options(["--quick"]).resolved())
+    assert all(j.quick for j in quick) and not any(j.quick for j in jobs)
+    assert len({j.num_episodes for j in quick}) == 1
