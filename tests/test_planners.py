@@ -241,7 +241,9 @@ def test_cem_avoids_an_obstacle_on_the_straight_line():
     outcomes = {}
     for collision in (True, False):
         planner = CEMPlanner(model, CEMConfig.improved(population=100, iterations=3, horizon=15),
-                             cost=CostConfig(safety_margin=0.1, collision=collision))
+                             # blind = no collision test and no obstacle-aware cost-to-go
+                             cost=CostConfig(safety_margin=0.1, collision=collision,
+                                             cost_to_go_weight=CostConfig().cost_to_go_weight if collision else 0.0))
         state_now, crashed = obs, False
         for _ in range(25):
             td = planner(inputs(state_now, goal, wall))
@@ -634,3 +636,49 @@ def test_nan_candidates_do_not_switch_off_collision_checks():
 
 def num_members_of(model):
     return getattr(model, "num_members", 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# cost-to-go in every planner
+
+
+def lot_inputs(goal_x=0.0):
+    """A goal in a walled 24 x 24 m box with one parked car beside the goal (and the slot box)."""
+    walls = torch.tensor([[0.0, 12.5, 13.0, 0.5, 1.0, 0.0], [0.0, -12.5, 13.0, 0.5, 1.0, 0.0],
+                          [12.5, 0.0, 13.0, 0.5, 0.0, 1.0], [-12.5, 0.0, 13.0, 0.5, 0.0, 1.0],
+                          [goal_x, 2.8, 2.35, 0.95, 1.0, 0.0]])
+    data = inputs(state(x=-6.0, y=-4.0, heading=math.pi), state(x=goal_x), walls[None])
+    data["goal_slot"] = torch.tensor([[goal_x, 0.0, 2.75, 1.4, 1.0, 0.0]])
+    return data
+
+
+@pytest.mark.parametrize("kind", ["cem", "robust", "interval", "drop"])
+def test_every_planner_uses_the_cost_to_go_once_per_episode(kind):
+    members = [CarDynamics(), CarDynamics(steering_gain=0.9)]
+    small = CEMConfig.improved(population=20, iterations=2, horizon=8)
+    if kind == "cem":
+        planner = CEMPlanner(KinematicBicycleModel(), small)
+    elif kind == "robust":
+        planner = RobustCEMPlanner(BicycleSet(members), small)
+    elif kind == "interval":
+        planner = IntervalPlanner(KinematicBicycleModel(), small)
+    else:
+        planner = DROPPlanner(BicycleSet(members), DROPConfig(budget=8))
+    assert planner.cost_to_go is not None  # on by default
+    for _ in range(2):
+        td = planner(lot_inputs())
+        assert torch.isfinite(td["action"]).all() and not td["planner_fallback"].any()
+    assert planner.cost_to_go.recomputed == 1  # same goal and lot: computed once
+    planner(lot_inputs(goal_x=1.0))
+    assert planner.cost_to_go.recomputed == 2  # a new goal is a new episode
+    # the table sees the parked car: poses overlapping it are infeasible
+    assert planner.cost_to_go.lookup(state(x=1.0, y=2.8)[None]).item() >= planner.cost.cost_to_go.unreachable - 1e-3
+
+
+def test_cost_to_go_ranks_nose_in_above_nose_out_at_the_horizon_end():
+    planner = CEMPlanner(KinematicBicycleModel(), CEMConfig.improved(population=20, iterations=1, horizon=4))
+    planner(lot_inputs())
+    nose_in = state(x=-3.0, heading=0.0)
+    nose_out = state(x=-3.0, heading=math.pi)
+    terminal = planner._terminal_cost(torch.cat([nose_in, nose_out])[None, None])  # [1, 1, 2]
+    assert terminal[0, 0, 0] + 1.0 < terminal[0, 0, 1]

@@ -5,6 +5,11 @@ negative, so ending a trajectory early would look *good*; instead a predicted cr
 absorbing state that earns ``crash_reward`` (computed so that any crashing trajectory scores
 below any non-crashing one) at that step and every later step of the horizon.
 
+Optionally (``cost_to_go_weight > 0``, the default) the last predicted state also pays
+``cost_to_go_weight * V``, the obstacle-aware non-holonomic cost-to-go of
+``torchrl_park.modules.cost_to_go`` (metres of driving still needed), which is what lets a
+4 s look-ahead park in a cluttered lot instead of stalling in a local minimum of the reward.
+
 Two flavours: point trajectories ``[..., H, 6]`` (nominal / robust CEM, DROP) and interval
 boxes ``lo, hi [..., H, 6]`` (the robust lower bound: exact min of the reward over each box,
 collision of the footprint hull of each box).
@@ -18,6 +23,7 @@ from dataclasses import dataclass, field, fields
 import torch
 
 from torchrl_park.envs.dynamics import CarDynamics
+from torchrl_park.modules.cost_to_go import CostToGoConfig
 from torchrl_park.modules.geometry import boxes_overlap, ego_boxes, footprint_hull_of_state_box
 
 # highway-env parking-v0 weights [1, .3, 0, 0, .02, .02] act on [x/100, y/100, vx/5, vy/5, cos,
@@ -55,8 +61,15 @@ class CostConfig:
     """Ego footprint length (m), default from CarDynamics."""
     car_width: float = field(default_factory=lambda: CarDynamics().width)
     """Ego footprint width (m), default from CarDynamics."""
-    safety_margin: float = 0.0
-    """Extra metres added to the ego half-length and half-width in the collision test."""
+    safety_margin: float = 0.05
+    """Extra metres added to the ego half-length and half-width in the collision test (5 cm
+    keeps the oracle planner off the parked cars of the tight parallel gap: 2/20 tuning-seed
+    episodes collided at 0, none at 0.05)."""
+    cost_to_go_weight: float = 1.5
+    """Weight (reward per metre) of the obstacle-aware cost-to-go ``V`` of the *last* predicted
+    state, subtracted from the return (0 = off: the plain highway-env goal reward)."""
+    cost_to_go: CostToGoConfig = field(default_factory=CostToGoConfig)
+    """Lattice / primitive settings of the cost-to-go table (used when the weight is > 0)."""
 
     def __post_init__(self):
         if len(self.reward_weights) != 6:
@@ -71,6 +84,10 @@ class CostConfig:
             raise ValueError(f"CostConfig.gamma must be in (0, 1], got {self.gamma}")
         if self.car_length <= 0 or self.car_width <= 0 or self.safety_margin < 0:
             raise ValueError("CostConfig.car_length / car_width must be > 0 and safety_margin >= 0")
+        if not (math.isfinite(self.cost_to_go_weight) and self.cost_to_go_weight >= 0):
+            raise ValueError(f"CostConfig.cost_to_go_weight must be finite and >= 0, got {self.cost_to_go_weight}")
+        if not isinstance(self.cost_to_go, CostToGoConfig):
+            raise TypeError(f"CostConfig.cost_to_go must be a CostToGoConfig, got {type(self.cost_to_go).__name__}")
 
     @classmethod
     def from_env_config(cls, env_config, **overrides) -> CostConfig:
@@ -160,14 +177,26 @@ def collides_box(lo: torch.Tensor, hi: torch.Tensor, obstacles: torch.Tensor | N
     return boxes_overlap(hull, obstacles, obstacles_mask)
 
 
-def discounted_return(rewards: torch.Tensor, crashed: torch.Tensor | None, config: CostConfig) -> torch.Tensor:
+def discounted_return(rewards: torch.Tensor, crashed: torch.Tensor | None, config: CostConfig,
+                      terminal_cost: torch.Tensor | None = None) -> torch.Tensor:
     """``sum_t gamma^t r_t`` over the last dim, with every step from the first crash on set to the crash reward.
 
     Any non-finite reward (a model that blew up), even after a crash, gives ``-inf`` so that
-    candidate loses every ranking, crashes included.
+    candidate loses every ranking, crashes included. ``terminal_cost [...]`` (metres, the
+    cost-to-go of the last state) adds ``-cost_to_go_weight * gamma^H * min(V, V_max)``; a
+    crashed trajectory gets the worst value ``V_max``, so crashes still lose to any non-crash
+    (both sides carry the same worst-case terminal term in the crash-reward bound).
     """
     horizon = rewards.shape[-1]
     discount = config.gamma ** torch.arange(horizon, dtype=rewards.dtype, device=rewards.device)
+    terminal = None
+    if terminal_cost is not None and config.cost_to_go_weight > 0:
+        worst = config.cost_to_go.unreachable
+        terminal = terminal_cost.to(rewards.dtype).nan_to_num(nan=worst, posinf=worst, neginf=worst)
+        terminal = terminal.clamp(0.0, worst)
+        if crashed is not None:
+            terminal = torch.where(crashed.any(-1), torch.full_like(terminal, worst), terminal)
+        terminal = terminal * (-config.cost_to_go_weight * config.gamma ** horizon)
     if crashed is not None and bool(crashed.any()):
         absorbed = crashed.to(torch.bool).cummax(dim=-1).values
         nan_seen = torch.isnan(rewards) | (rewards == -math.inf)
@@ -175,17 +204,21 @@ def discounted_return(rewards: torch.Tensor, crashed: torch.Tensor | None, confi
         # a blown-up prediction stays -inf even after a crash
         rewards = rewards.masked_fill_(nan_seen, -math.inf)
     total = rewards @ discount
+    if terminal is not None:
+        total = total + terminal
     return total.nan_to_num_(nan=-math.inf, posinf=-math.inf, neginf=-math.inf)
 
 
 def trajectory_return(states: torch.Tensor, goal: torch.Tensor, obstacles: torch.Tensor | None = None,
                       obstacles_mask: torch.Tensor | None = None,
-                      config: CostConfig | None = None) -> torch.Tensor:
+                      config: CostConfig | None = None,
+                      terminal_cost: torch.Tensor | None = None) -> torch.Tensor:
     """Score of predicted trajectories ``states [..., H, 6]`` (the states *after* each action).
 
     ``goal`` broadcasts against ``states[..., 0, :]`` (it is unsqueezed over H here);
     ``obstacles [..., M, 6]`` / ``obstacles_mask [..., M]`` broadcast against ``states[..., 0, :]``
-    in the same way. Returns ``[...]``.
+    in the same way. ``terminal_cost [...]``: optional cost-to-go of ``states[..., -1, :]``
+    (see :func:`discounted_return`). Returns ``[...]``.
     """
     config = config or CostConfig()
     rewards = goal_reward(states, goal.unsqueeze(-2), config)
@@ -193,16 +226,19 @@ def trajectory_return(states: torch.Tensor, goal: torch.Tensor, obstacles: torch
     if obstacles is not None and config.collision:
         obstacles, obstacles_mask = _over_time(obstacles, obstacles_mask)
         crashed = collides(states, obstacles, obstacles_mask, config)
-    return discounted_return(rewards, crashed, config)
+    return discounted_return(rewards, crashed, config, terminal_cost)
 
 
 def interval_trajectory_return(lo: torch.Tensor, hi: torch.Tensor, goal: torch.Tensor,
                                obstacles: torch.Tensor | None = None,
                                obstacles_mask: torch.Tensor | None = None,
-                               config: CostConfig | None = None) -> torch.Tensor:
+                               config: CostConfig | None = None,
+                               terminal_cost: torch.Tensor | None = None) -> torch.Tensor:
     """Robust lower-bound surrogate ``sum_t gamma^t min_{s in box_t} r(s)`` for boxes ``[..., H, 6]``.
 
     A box whose footprint hull touches an obstacle counts as a crash (it *may* crash).
+    ``terminal_cost``: the cost-to-go of the last box (the planner passes its centre's value,
+    a heuristic, not a bound).
     """
     config = config or CostConfig()
     rewards = goal_reward_lower_bound(lo, hi, goal.unsqueeze(-2), config)
@@ -210,7 +246,7 @@ def interval_trajectory_return(lo: torch.Tensor, hi: torch.Tensor, goal: torch.T
     if obstacles is not None and config.collision:
         obstacles, obstacles_mask = _over_time(obstacles, obstacles_mask)
         crashed = collides_box(lo, hi, obstacles, obstacles_mask, config)
-    return discounted_return(rewards, crashed, config)
+    return discounted_return(rewards, crashed, config, terminal_cost)
 
 
 def _over_time(obstacles, obstacles_mask):

@@ -43,11 +43,30 @@ class CostToGoConfig:
     """Cost per metre of reverse driving, relative to forward."""
     switch_penalty: float = 3.0
     """Cost (m) of a change of direction (forward <-> reverse)."""
-    margin: float = 0.05
-    """Extra metres around the car footprint when marking lattice poses as infeasible."""
+    margin: float = -0.2
+    """Extra metres around the car footprint when marking lattice poses as infeasible (negative
+    shrinks it: the lattice is coarse, the planner's own collision test stays exact)."""
+    length_margin: float | None = None
+    """Margin on the footprint's half-length instead of ``margin`` (None = same as ``margin``)."""
+    small_obstacle: float = 1.0
+    """Obstacles whose larger half-extent is below this (m; pillars, posts) are tested against
+    the full footprint (margin ``max(margin, 0)``): shrinking the lattice car would let coarse
+    paths cut past them, whereas the slack is needed next to long obstacles (parked cars)."""
+    bilinear: bool = False
+    """Interpolate destinations bilinearly over feasible corners (True) or take the nearest cell
+    (False, default: ~4x cheaper per sweep, converges in ~30 sweeps instead of >100, and the
+    bilinear scheme's numerical diffusion inflates long paths)."""
     goal_tolerance: tuple[float, float] = (0.3, 0.3)
     """Half-size (along, across the goal heading) of the goal region when no slot box is given;
     with a slot, the region is the poses whose footprint lies in the slot."""
+    goal_min_across: float = 0.25
+    """The goal region spans at least this far across the goal heading (m): a lateral offset
+    the lattice's full-lock arcs can only fix by a back-and-forth, while the real car (and the
+    running goal reward) fixes it with a gentle S-curve."""
+    creep: bool = True
+    """Add one-cell straight forward / reverse primitives at the headings where a cell step is
+    exact (along the lattice axes, so the goal heading included): a fine final approach
+    without the sideways slides that rounding would create at diagonal headings."""
     min_support: float = 0.3
     """Smallest interpolation weight on feasible corners for a destination to count as free."""
     max_iterations: int = 150
@@ -68,12 +87,14 @@ class CostToGoConfig:
             raise ValueError(f"CostToGoConfig.headings must be >= 4, got {self.headings}")
         if not self.extent > 2 * self.cell_size:
             raise ValueError(f"CostToGoConfig.extent must be > 2 * cell_size, got {self.extent}")
-        if self.reverse_factor < 1 or self.switch_penalty < 0 or self.margin < 0:
-            raise ValueError("CostToGoConfig.reverse_factor must be >= 1, switch_penalty and margin >= 0")
+        if self.reverse_factor < 1 or self.switch_penalty < 0 or not self.margin > -0.5:
+            raise ValueError("CostToGoConfig.reverse_factor must be >= 1, switch_penalty >= 0 and margin > -0.5")
         if len(self.goal_tolerance) != 2 or min(self.goal_tolerance) < 0:
             raise ValueError(f"CostToGoConfig.goal_tolerance must be two values >= 0, got {self.goal_tolerance}")
         if not 0 < self.min_support <= 1:
             raise ValueError(f"CostToGoConfig.min_support must be in (0, 1], got {self.min_support}")
+        if self.length_margin is not None and not self.length_margin > -0.5:
+            raise ValueError(f"CostToGoConfig.length_margin must be > -0.5 or None, got {self.length_margin}")
         if int(self.max_iterations) < 1 or not self.unreachable > 0:
             raise ValueError("CostToGoConfig.max_iterations must be >= 1 and unreachable > 0")
         if not (0 < self.max_steering < math.pi / 2 and self.wheelbase > 0):
@@ -91,7 +112,8 @@ def motion_primitives(config: CostToGoConfig) -> list[tuple[int, int, float, flo
     Forward / reverse arcs at full left, straight and full right steering; an arc turns the
     heading by exactly one lattice step (the kinematic bicycle with slip angle
     ``atan(tan(delta) / 2)`` about the footprint centre, integrated numerically), the straight
-    one has the same length.
+    one has the same length; plus a one-cell straight creep each way (without it, rounding to
+    the lattice would only reach the goal from every third cell along a straight approach).
     """
     delta = 2 * math.pi / config.headings
     tan_d = math.tan(config.max_steering)
@@ -111,6 +133,8 @@ def motion_primitives(config: CostToGoConfig) -> list[tuple[int, int, float, flo
                 y += direction * ds * math.sin(mid + b)
                 th += direction * ds * turn * curvature
             out.append((direction, direction * turn, x, y, length))
+    for direction in ((1, -1) if config.creep else ()):  # one-cell creep, so straight approaches are not aliased by rounding
+        out.append((direction, 0, direction * config.cell_size, 0.0, config.cell_size))
     return out
 
 
@@ -220,13 +244,20 @@ class CostToGo:
         free = torch.ones(b, cfg.headings, n, n, dtype=torch.bool, device=self.device)
         if obstacles is None or obstacles.shape[1] == 0:
             return free
-        hl = 0.5 * self.car_length + cfg.margin
-        hw = 0.5 * self.car_width + cfg.margin
+        length_margin = cfg.margin if cfg.length_margin is None else cfg.length_margin
+        real = torch.ones(obstacles.shape[:2], dtype=torch.bool, device=self.device) if mask is None else mask
+        small = obstacles[..., 2:4].amax(-1) < cfg.small_obstacle
+        groups = [(real & ~small, length_margin, cfg.margin), (real & small, max(length_margin, 0.0), max(cfg.margin, 0.0))]
         for h in range(cfg.headings):  # a loop over headings only; cells are one tensor
             p = poses[h].reshape(-1, 3)
-            ego = torch.stack([p[:, 0], p[:, 1], torch.full_like(p[:, 0], hl), torch.full_like(p[:, 0], hw),
-                               torch.cos(p[:, 2]), torch.sin(p[:, 2])], dim=-1)
-            hit = boxes_overlap(ego[None].expand(b, -1, 6), obstacles[:, None], None if mask is None else mask[:, None])
+            hit = torch.zeros(b, p.shape[0], dtype=torch.bool, device=self.device)
+            for group, dl, dw in groups:
+                if not bool(group.any()):
+                    continue
+                ego = torch.stack([p[:, 0], p[:, 1], torch.full_like(p[:, 0], 0.5 * self.car_length + dl),
+                                   torch.full_like(p[:, 0], 0.5 * self.car_width + dw),
+                                   torch.cos(p[:, 2]), torch.sin(p[:, 2])], dim=-1)
+                hit |= boxes_overlap(ego[None].expand(b, -1, 6), obstacles[:, None], group[:, None])
             free[:, h] = ~hit.view(b, n, n)
         return free
 
@@ -246,7 +277,7 @@ class CostToGo:
             across = (slot_local[:, 3] - 0.5 * self.car_width).clamp_min(0.0)
             cx, cy = slot_local[:, 0], slot_local[:, 1]
         along = along.clamp_min(half_cell)[:, None, None]
-        across = across.clamp_min(half_cell)[:, None, None]
+        across = across.clamp_min(cfg.goal_min_across + 1e-6)[:, None, None]
         inside = ((x[0] - cx[:, None, None]).abs() <= along) & ((y[0] - cy[:, None, None]).abs() <= across)
         inside |= (x[0].abs() < half_cell) & (y[0].abs() < half_cell)  # the goal cell itself
         region[:, 0] = inside
@@ -285,6 +316,11 @@ class CostToGo:
             for direction, step, px, py, length in self._primitives:
                 sx = (c * px - s * py) / cfg.cell_size
                 sy = (s * px + c * py) / cfg.cell_size
+                creep = step == 0 and abs(length - cfg.cell_size) < 1e-9
+                if creep and max(abs(sx - round(sx)), abs(sy - round(sy))) > 1e-3:
+                    continue
+                if not cfg.bilinear:
+                    sx, sy = round(sx), round(sy)
                 ix, iy = math.floor(sx), math.floor(sy)
                 fx, fy = sx - ix, sy - iy
                 corners = [(iy + dy, ix + dx, w) for dy, dx, w in
@@ -339,6 +375,10 @@ class CostToGo:
             raise ValueError(f"states batch {b} does not match the table batch {self.values.shape[0]}")
         lead = states.shape[:-1]
         flat = states.reshape(b, -1, states.shape[-1]).to(self.dtype)
+        finite = torch.isfinite(flat).all(-1)
+        # Non-finite states (a diverging model) must not become lattice indices: look up the
+        # goal instead and mark them unreachable below.
+        flat = torch.where(finite[..., None], flat, torch.zeros_like(flat))
         goal = self._goal if goal is None else goal.to(self.device, self.dtype)
         local = to_goal_frame(flat, goal)  # [B, Q, 3]
         n, nh = cfg.size, cfg.headings
@@ -376,7 +416,6 @@ class CostToGo:
             value = torch.where(sp > 0.05, v[0], torch.where(sp < -0.05, v[1], v.amin(0)))
         value = torch.where(supported, value, torch.full_like(value, cfg.unreachable)) + outside
         value = value.clamp_max(cfg.unreachable)
-        finite = torch.isfinite(flat).all(-1)
         value = torch.where(finite, value, torch.full_like(value, cfg.unreachable))
         return value.reshape(lead)
 

@@ -6,6 +6,14 @@ and writes ``action [*B, 2]``, ``plan [*B, H, 2]`` (the chosen action sequence),
 ``planning_ms [*B, 1]`` and ``planner_fallback [*B, 1]``, so it is a drop-in policy for
 ``env.rollout`` and TorchRL collectors.
 
+Cost-to-go: when the cost's ``cost_to_go_weight > 0`` (default) and the input carries
+``obstacles``, each planner keeps a :class:`~torchrl_park.modules.cost_to_go.CostToGo` table
+per env-batch element (recomputed only when that element's goal / obstacles / ``goal_slot``
+change, i.e. once per episode) and scores the last predicted state by it: CEM and robust CEM
+per member (the robust score is still the whole-trajectory min), the interval planner at the
+centre of the last box (a heuristic steer; the bound itself is unchanged), DROP as a [0, 1]
+progress reward mixed into every edge reward (so its optimistic bound stays valid).
+
 Speed: the hot loop calls the model's tensor ``forward`` once per predicted step on the whole
 population (``[K, B * N, 6]`` for a K-member set), and scores all candidates, members and steps
 with one batched cost call; there is no TensorDict and no Python loop over candidates or
@@ -41,7 +49,12 @@ from torchrl_park.modules.cost import (
     interval_trajectory_return,
     trajectory_return,
 )
+from torchrl_park.modules.cost_to_go import CostToGo
 
+DROP_COST_TO_GO_SCALE = 40.0
+"""DROP maps the cost-to-go to a [0, 1] progress reward ``1 - min(V, scale) / scale`` (metres)."""
+DROP_COST_TO_GO_MIX = 0.5
+"""Share of that progress reward in DROP's per-step reward (when the cost-to-go is on)."""
 PLAN = "plan"
 PLANNING_MS = "planning_ms"
 PLANNER_FALLBACK = "planner_fallback"
@@ -283,6 +296,19 @@ class _PlannerBase(TensorDictModuleBase):
         self.cost = cost or CostConfig()
         self.device = torch.device(device)
         self.dynamics = dynamics or CarDynamics()
+        self.cost_to_go: CostToGo | None = None
+        self._cost_to_go_active = False
+        if self.cost.cost_to_go_weight > 0:
+            self.cost_to_go = CostToGo(self.cost.cost_to_go, car_length=self.cost.car_length,
+                                       car_width=self.cost.car_width, device=self.device)
+
+    def _terminal_cost(self, states: torch.Tensor) -> torch.Tensor | None:
+        """Cost-to-go of ``states [..., B, X, 6]`` (env batch at dim -3) -> ``[..., B, X]``; None when off."""
+        if self.cost_to_go is None or not self._cost_to_go_active:
+            return None
+        moved = states.movedim(-3, 0)
+        value = self.cost_to_go.lookup(moved, speed_from_observation(moved))
+        return value.movedim(0, -2)
 
     def reset(self) -> None:
         """Forget any state carried between decisions (warm starts)."""
@@ -310,6 +336,14 @@ class _PlannerBase(TensorDictModuleBase):
             mask = (torch.ones(obstacles.shape[:2], dtype=torch.bool, device=self.device) if mask is None
                     else mask.reshape(flat, -1).to(self.device, torch.bool))
         new_episode = self._episode_starts(tensordict, flat)
+        # Open road (no obstacles key, as highway-env's parking-v0): the plain goal reward; the
+        # lattice's full-lock arcs would only make small lateral corrections look expensive.
+        self._cost_to_go_active = self.cost_to_go is not None and obstacles is not None
+        if self._cost_to_go_active:
+            slot = tensordict.get(K.GOAL_SLOT, None)
+            slot = None if slot is None else slot.reshape(flat, K.BOX_DIM).to(self.device, obs.dtype)
+            with torch.inference_mode():
+                self.cost_to_go.update(goal, obstacles, mask, slot)
         # inference_mode skips autograd bookkeeping on the many small ops of a decision; the
         # outputs are cloned out of it so callers may modify them in place.
         with torch.inference_mode():
@@ -373,7 +407,9 @@ class CEMPlanner(_PlannerBase):
         if obstacles is not None and self.cost.collision:
             obstacles, mask = cull_obstacles(*centre_region(states[..., :2], (0, 2, 3)),
                                              footprint_reach(self.cost), obstacles, mask)
-        returns = trajectory_return(states, goal[:, None, :], _unsq(obstacles), _unsq(mask), self.cost)
+        terminal = self._terminal_cost(states[..., -1, :])  # [K', B, N]
+        returns = trajectory_return(states, goal[:, None, :], _unsq(obstacles), _unsq(mask), self.cost,
+                                    terminal_cost=terminal)
         return returns.amin(dim=0)
 
     def _initial_distribution(self, obs, goal, new_episode):
@@ -493,7 +529,10 @@ class IntervalPlanner(CEMPlanner):
             region_lo, _ = centre_region(lo[..., :2], (1, 2))
             _, region_hi = centre_region(hi[..., :2], (1, 2))
             obstacles, mask = cull_obstacles(region_lo, region_hi, reach.clamp_max(1e9), obstacles, mask)
-        return interval_trajectory_return(lo, hi, goal[:, None, :], _unsq(obstacles), _unsq(mask), self.cost)
+        # cost-to-go at the centre of the last box: a heuristic steer, not part of the bound
+        terminal = self._terminal_cost(0.5 * (lo[..., -1, :] + hi[..., -1, :]))
+        return interval_trajectory_return(lo, hi, goal[:, None, :], _unsq(obstacles), _unsq(mask), self.cost,
+                                          terminal_cost=terminal)
 
 
 def centre_region(xy: torch.Tensor, dims: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -539,9 +578,15 @@ class DROPPlanner(_PlannerBase):
 
     def _step_reward(self, states, goal, obstacles, mask):
         """Per-member reward in [0, 1] and crash flag for ``states [K, B, X, 6]``."""
-        reward = 1.0 + goal_reward(states, goal[:, None, :], self.cost) / self.cost.reward_floor
+        reward = (1.0 + goal_reward(states, goal[:, None, :], self.cost) / self.cost.reward_floor).clamp(0.0, 1.0)
+        terminal = self._terminal_cost(states)
+        if terminal is not None:
+            # cost-to-go mixed in as a [0, 1] progress reward, so the optimistic bound stays valid
+            scale = DROP_COST_TO_GO_SCALE
+            progress = 1.0 - terminal.clamp(0.0, scale) / scale
+            reward = (1.0 - DROP_COST_TO_GO_MIX) * reward + DROP_COST_TO_GO_MIX * progress
         crash = collides(states, _unsq(obstacles), _unsq(mask), self.cost)
-        return reward.clamp(0.0, 1.0), crash
+        return reward, crash
 
     def _plan(self, obs, goal, obstacles, mask, new_episode):
         cfg = self.config
