@@ -239,7 +239,9 @@ def run(options: Options) -> Path:
     report = [f"# robust_mpc: {name} on {options.env}", "",
               f"{summary['episodes']} evaluation episodes (seeds {EVAL_SEED_BASE}..), wall time {wall:.0f} s. "
               "Rates: % [95% Wilson interval]; times and errors: median [IQR]; smoothness in "
-              "normalised action units.", "", table]
+              "normalised action units; planning ms is one planner call, which plans the "
+              f"{min(options.batch_episodes, options.episodes) if options.env != 'highway' else 1} "
+              "episodes that run side by side.", "", table]
     if errors:
         report += ["## World model on held-out episodes", "", to_markdown(errors)]
     report += ["## Options", "", "```json", json.dumps(dataclasses.asdict(options), indent=2), "```", ""]

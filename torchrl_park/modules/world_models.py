@@ -413,9 +413,9 @@ class PriorResidualModel(WorldModel):
         for name in FIXED_BICYCLE_PARAMS:
             self.register_buffer(name, torch.tensor(values[name]))
         self.register_buffer("residual_scale", torch.tensor(float(residual_scale)))
-        self.fc1 = nn.Linear(FEATURE_DIM, hidden_size)
-        self.fc2 = nn.Linear(hidden_size, hidden_size)
-        self.fc3 = nn.Linear(hidden_size, STATE_DIM)
+        self.fc1 = Linear(FEATURE_DIM, hidden_size)
+        self.fc2 = Linear(hidden_size, hidden_size)
+        self.fc3 = Linear(hidden_size, STATE_DIM)
         nn.init.zeros_(self.fc3.weight)
         nn.init.zeros_(self.fc3.bias)
 
@@ -424,12 +424,31 @@ class PriorResidualModel(WorldModel):
         params.update({name: getattr(self, name) for name in FIXED_BICYCLE_PARAMS})
         return params
 
+    # forward = head(core(features(...))), as for the other models: an Ensemble runs ``core`` on
+    # member-stacked weights and parameters (one batched computation, no vmap on the hot path).
+    @staticmethod
+    def features(observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return torch.cat([observation, action], -1)
+
+    def core(self, features: torch.Tensor) -> torch.Tensor:
+        """The bicycle's prediction and the car-frame residual, side by side ``[..., 12]``."""
+        observation, action = features[..., :STATE_DIM], features[..., STATE_DIM:]
+        ref = features[..., 0]
+        params = {name: _member_view(value, ref, natural_dims=0)
+                  for name, value in self.physical_params().items()}
+        prior = bicycle_step(observation, action, params, self.dt, self.substeps)
+        h = F.relu(self.fc2(F.relu(self.fc1(body_features(observation, action)))))
+        z = torch.tanh(self.fc3(h))
+        z = z * _member_view(self.residual_scale, z, natural_dims=0)
+        return torch.cat([prior, z], -1)
+
+    @staticmethod
+    def head(observation: torch.Tensor, core_out: torch.Tensor) -> torch.Tensor:
+        return core_out[..., :STATE_DIM] + change_to_world(observation, core_out[..., STATE_DIM:])
+
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         observation, action = _broadcast(observation, action)
-        prior = bicycle_step(observation, action, self.physical_params(), self.dt, self.substeps)
-        h = F.relu(self.fc2(F.relu(self.fc1(body_features(observation, action)))))
-        z = torch.tanh(self.fc3(h)) * self.residual_scale
-        return prior + change_to_world(observation, z)
+        return self.head(observation, self.core(self.features(observation, action)))
 
     def forward_interval(self, obs_lo, obs_hi, act_lo, act_hi):
         iv.check_interval(obs_lo, obs_hi, "observation")
