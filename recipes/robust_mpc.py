@@ -56,7 +56,8 @@ class Options:
     max_steps: int | None = None
     """Decisions per episode at most; None = the env's own time limit."""
     horizon: int | None = None
-    """Planning horizon in decisions; None = the improved CEM preset's."""
+    """Planning horizon in decisions; None = the improved CEM preset's (40; 16 for interval,
+    whose sound hull grows with the horizon)."""
     population: int | None = None
     """CEM candidates per iteration; None = the preset's."""
     iterations: int | None = None
@@ -135,7 +136,7 @@ def run(options: Options) -> Path:
     from torchrl_park.data import collect_transitions, split_by_episode
     from torchrl_park.envs import HighwayParkingEnv, ParkingEnv
     from torchrl_park.evaluation import EVAL_SEED_BASE, env_dt, evaluate_policy
-    from torchrl_park.factory import make_planner, make_world_model, needs_fitting
+    from torchrl_park.factory import default_cem, make_planner, make_world_model, needs_fitting
     from torchrl_park.metrics import (
         summarize,
         summary_cells,
@@ -145,7 +146,7 @@ def run(options: Options) -> Path:
     )
     from torchrl_park.modules.cost import HIGHWAY_REWARD_WEIGHTS_METRES, CostConfig
     from torchrl_park.modules.noise import BoundedGaussianNoise, NoiseAugmentation
-    from torchrl_park.modules.planners import CEMConfig, IntervalConfig
+    from torchrl_park.modules.planners import IntervalConfig
     from torchrl_park.modules.preview import PlanPreview
     from torchrl_park.train import TrainConfig, fit_world_model, one_step_mse, open_loop_error
     from torchrl_park.viz.episodes import episodes_from_rollout
@@ -207,7 +208,7 @@ def run(options: Options) -> Path:
     # 3. The planner, as the env.rollout policy (PlanPreview adds its predicted plan for the logs).
     overrides = {k: v for k, v in (("horizon", options.horizon), ("population", options.population),
                                    ("iterations", options.iterations)) if v is not None}
-    cem = CEMConfig.improved(seed=options.seed, **overrides)
+    cem = default_cem(options.planner, seed=options.seed, **overrides)
     interval = IntervalConfig(state_epsilon=options.noise_epsilon, action_epsilon=options.noise_epsilon)
     planner = PlanPreview(make_planner(options.planner, model, cem=cem, cost=cost, interval=interval,
                                        device=options.device, dynamics=dynamics))

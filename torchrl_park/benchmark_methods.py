@@ -89,12 +89,13 @@ def cost_config(ctx: MethodContext):
     return CostConfig.from_env_config(env_config(ctx.env_name))
 
 
-def cem_config(ctx: MethodContext, notebook: bool = False):
+def cem_config(ctx: MethodContext, notebook: bool = False, kind: str = "cem"):
+    from torchrl_park.factory import default_cem
     from torchrl_park.modules.planners import CEMConfig
 
     if notebook:
         return CEMConfig.notebook(seed=ctx.seed)
-    return CEMConfig.improved(seed=ctx.seed, **(QUICK_CEM if ctx.quick else {}))
+    return default_cem(kind, seed=ctx.seed, **(QUICK_CEM if ctx.quick else {}))
 
 
 def collect(ctx: MethodContext):
@@ -162,7 +163,7 @@ def load_model(ctx: MethodContext):
 def planner(ctx: MethodContext, kind: str, model, notebook: bool = False, **kwargs):
     from torchrl_park.factory import make_planner
 
-    return make_planner(kind, model, cem=cem_config(ctx, notebook), cost=cost_config(ctx),
+    return make_planner(kind, model, cem=cem_config(ctx, notebook, kind), cost=cost_config(ctx),
                         device=ctx.device, dynamics=ctx.nominal_dynamics, **kwargs)
 
 

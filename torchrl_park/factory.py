@@ -29,6 +29,17 @@ PLANNER_KINDS = ("cem", "robust", "interval", "drop")
 """Nominal CEM, worst case over a model set, interval-hull lower bound, DROP tree search."""
 ROBUST_PLANNERS = ("robust", "drop")
 """Planners whose guarantee is over a finite model set (they want ensemble_size >= 2)."""
+INTERVAL_HORIZON = 16
+"""The interval planner's default horizon: its sound hull grows with every predicted step, and
+over the improved preset's 40 steps every candidate "may crash", so the car stops moving."""
+
+
+def default_cem(kind: str, seed: int = 0, **overrides) -> CEMConfig:
+    """``CEMConfig.improved()`` for planner ``kind`` (a shorter horizon for ``interval``)."""
+    check_choice("planner", kind, PLANNER_KINDS)
+    if kind == "interval":
+        overrides.setdefault("horizon", INTERVAL_HORIZON)
+    return CEMConfig.improved(seed=seed, **overrides)
 
 
 def check_choice(name: str, value: str, allowed) -> str:
