@@ -44,7 +44,10 @@ FULL_METHODS = ",".join(("notebook", "residual+cem", "residual+noise+cem", "ense
                          "oracle+cem", "oracle+robust"))
 """Full mode's methods: the issue's (the brake / random floors are cut: 0% success, and on
 parking-v0's 100 headline episodes they cost as much as a planner); ``--methods`` adds them."""
-FULL_SEEDS, FULL_SUITE_SEEDS, FULL_EPISODES, FULL_HEADLINE_EPISODES, FULL_MAX_STEPS = 2, 1, 10, 50, 100
+# 250 decisions = 25 s on ParkingEnv (the main job parks in a median 11 s; 100 decisions cut most
+# episodes short) and 50 s on parking-v0.
+FULL_SEEDS, FULL_SUITE_SEEDS, FULL_EPISODES, FULL_HEADLINE_EPISODES, FULL_MAX_STEPS = 2, 1, 10, 50, 250
+QUICK_MAX_STEPS = 200
 """Full-mode defaults, sized for <= 60 minutes on 2 cores (estimated ~58 min from per-job
 times measured while the 2 cores were shared with 2 other busy processes): 2 training seeds x 50 fixed episodes
 on nominal parking-v0 (100 pooled, the headline), 1 seed x 10 episodes (one batched ParkingEnv
@@ -74,7 +77,8 @@ class BenchmarkOptions:
         "help": f"episodes of the nominal parking-v0 jobs, the headline number (default: "
                 f"{FULL_HEADLINE_EPISODES} per seed; quick: --episodes)"})
     max_steps: int = field(default=-1, metadata={
-        "help": f"decisions per episode at most, 0 = the env's own limit (default: {FULL_MAX_STEPS}; quick: 100)"})
+        "help": f"decisions per episode at most, 0 = the env's own limit (default: {FULL_MAX_STEPS}; "
+                f"quick: {QUICK_MAX_STEPS})"})
     episodes_per_batch: int = field(default=0, metadata={
         "help": "ParkingEnv episodes run side by side (planners plan them in one call); "
                 "default: min(episodes, 10)"})
@@ -102,7 +106,7 @@ class BenchmarkOptions:
             methods=self.methods or ("" if quick else FULL_METHODS),
             headline_episodes=self.headline_episodes or (episodes if quick else FULL_HEADLINE_EPISODES),
             episodes_per_batch=self.episodes_per_batch or min(episodes, 10),
-            max_steps=self.max_steps if self.max_steps >= 0 else (100 if quick else FULL_MAX_STEPS),
+            max_steps=self.max_steps if self.max_steps >= 0 else (QUICK_MAX_STEPS if quick else FULL_MAX_STEPS),
         )
 
 
