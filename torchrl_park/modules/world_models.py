@@ -40,6 +40,15 @@ def _broadcast(observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.T
     return observation.expand(*batch, STATE_DIM), action.expand(*batch, ACTION_DIM)
 
 
+def _interval_inputs(obs_lo, obs_hi, act_lo, act_hi):
+    """Checked, mutually broadcast interval inputs of ``forward_interval``."""
+    iv.check_interval(obs_lo, obs_hi, "observation")
+    iv.check_interval(act_lo, act_hi, "action")
+    obs_lo, act_lo = _broadcast(obs_lo, act_lo)
+    obs_hi, act_hi = _broadcast(obs_hi, act_hi)
+    return obs_lo, obs_hi, act_lo, act_hi
+
+
 class Linear(nn.Linear):
     """``nn.Linear`` that also runs with member-stacked weights ``[K, out, in]`` on ``[K, ..., in]``
     (one ``baddbmm``), so an Ensemble can evaluate the weight-carrying ``core`` without vmap."""
@@ -81,6 +90,12 @@ class WorldModel(nn.Module):
 
     def config_kwargs(self) -> dict:
         return dict(self.config)
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        # Every model is head(core(features(...))): features/head carry no weights, so an
+        # Ensemble can run ``core`` alone on member-stacked weights.
+        observation, action = _broadcast(observation, action)
+        return self.head(observation, self.core(self.features(observation, action)))
 
     def forward_interval(self, obs_lo, obs_hi, act_lo, act_hi):  # pragma: no cover - abstract
         raise NotImplementedError
@@ -151,15 +166,9 @@ class StructuredModel(WorldModel):
         B = self.B2(F.relu(self.B1(xu))).unflatten(-1, (STATE_DIM, ACTION_DIM))
         return A, B
 
-    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        observation, action = _broadcast(observation, action)
-        return self.head(observation, self.core(self.features(observation, action)))
 
     def forward_interval(self, obs_lo, obs_hi, act_lo, act_hi):
-        iv.check_interval(obs_lo, obs_hi, "observation")
-        iv.check_interval(act_lo, act_hi, "action")
-        obs_lo, act_lo = _broadcast(obs_lo, act_lo)
-        obs_hi, act_hi = _broadcast(obs_hi, act_hi)
+        obs_lo, obs_hi, act_lo, act_hi = _interval_inputs(obs_lo, obs_hi, act_lo, act_hi)
         xu = (torch.cat([obs_lo, act_lo], -1) * self.input_mask,
               torch.cat([obs_hi, act_hi], -1) * self.input_mask)
         A = _ibp_mlp(xu, [self.A1, self.A2])
@@ -328,15 +337,9 @@ class ResidualModel(WorldModel):
             h = block(h)
         return self.output_layer(F.relu(h)) * view(self.output_std) + view(self.output_mean)
 
-    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        observation, action = _broadcast(observation, action)
-        return self.head(observation, self.core(self.features(observation, action)))
 
     def forward_interval(self, obs_lo, obs_hi, act_lo, act_hi):
-        iv.check_interval(obs_lo, obs_hi, "observation")
-        iv.check_interval(act_lo, act_hi, "action")
-        obs_lo, act_lo = _broadcast(obs_lo, act_lo)
-        obs_hi, act_hi = _broadcast(obs_hi, act_hi)
+        obs_lo, obs_hi, act_lo, act_hi = _interval_inputs(obs_lo, obs_hi, act_lo, act_hi)
         f = body_features_interval((obs_lo, obs_hi), (act_lo, act_hi))
         h = ((f[0] - self.input_mean) / self.input_std, (f[1] - self.input_mean) / self.input_std)
         h = iv.monotone(F.relu, iv.linear_module(h, self.input_layer))
@@ -446,15 +449,9 @@ class PriorResidualModel(WorldModel):
     def head(observation: torch.Tensor, core_out: torch.Tensor) -> torch.Tensor:
         return core_out[..., :STATE_DIM] + change_to_world(observation, core_out[..., STATE_DIM:])
 
-    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        observation, action = _broadcast(observation, action)
-        return self.head(observation, self.core(self.features(observation, action)))
 
     def forward_interval(self, obs_lo, obs_hi, act_lo, act_hi):
-        iv.check_interval(obs_lo, obs_hi, "observation")
-        iv.check_interval(act_lo, act_hi, "action")
-        obs_lo, act_lo = _broadcast(obs_lo, act_lo)
-        obs_hi, act_hi = _broadcast(obs_hi, act_hi)
+        obs_lo, obs_hi, act_lo, act_hi = _interval_inputs(obs_lo, obs_hi, act_lo, act_hi)
         params = {k: v.detach() for k, v in self.physical_params().items()}
         prior = iv.bicycle_interval((obs_lo, obs_hi), (act_lo, act_hi), params, self.dt, self.substeps)
         f = body_features_interval((obs_lo, obs_hi), (act_lo, act_hi))
