@@ -39,9 +39,11 @@ class Options:
     planner: str = "robust"
     """cem (nominal), robust (worst case over the ensemble), interval (interval-hull lower
     bound), drop (optimistic tree search over a discrete action grid)."""
-    model: str = "prior_residual"
+    model: str | None = None
     """World model: structured (the highway-env notebook baseline), residual, prior_residual
-    (kinematic bicycle + learned residual) or oracle (the env's exact dynamics; ParkingEnv only)."""
+    (kinematic bicycle + learned residual) or oracle (the env's exact dynamics; ParkingEnv only).
+    None = prior_residual on ParkingEnv, residual on highway (whose 5 Hz, 5 x 2 m car the
+    bicycle prior fits badly: one-step MSE 0.72 vs 0.0066)."""
     ensemble_size: int = 5
     """Members of the model set (the robust planners' ambiguity set); 1 = a single model."""
     noise_sigma: float = 0.0
@@ -81,9 +83,11 @@ class Options:
     """Progress bars for collection, fitting and episodes."""
 
 
-def validate(options: Options) -> None:
-    """Fail before any work, naming the option and its allowed values."""
+def validate(options: Options) -> Options:
+    """Fail before any work, naming the option and its allowed values; fill env-dependent defaults."""
     check_choice("env", options.env, ENVS)
+    if options.model is None:
+        options = dataclasses.replace(options, model="residual" if options.env == "highway" else "prior_residual")
     check_choice("planner", options.planner, PLANNER_KINDS)
     check_choice("model", options.model, MODEL_KINDS)
     if options.model == "oracle" and options.env == "highway":
@@ -104,6 +108,7 @@ def validate(options: Options) -> None:
         if value is not None and value < 1:
             raise ValueError(f"{name} must be None or >= 1, got {value}")
     torch.device(options.device)  # raises on an unknown device string
+    return options
 
 
 def output_folder(out: str, overwrite: bool) -> Path:
@@ -123,7 +128,7 @@ def output_folder(out: str, overwrite: bool) -> Path:
 def main(argv: list[str] | None = None) -> Path:
     options = parse_dataclass(Options, argv, description=__doc__.splitlines()[0])
     try:
-        validate(options)
+        options = validate(options)
     except ValueError as error:  # a bad option: one clear line, no traceback, no work done
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
