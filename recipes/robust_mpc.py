@@ -41,9 +41,10 @@ class Options:
     bound), drop (optimistic tree search over a discrete action grid)."""
     model: str | None = None
     """World model: structured (the highway-env notebook baseline), residual, prior_residual
-    (kinematic bicycle + learned residual) or oracle (the env's exact dynamics; ParkingEnv only).
-    None = prior_residual on ParkingEnv, residual on highway (whose 5 Hz, 5 x 2 m car the
-    bicycle prior fits badly: one-step MSE 0.72 vs 0.0066)."""
+    (kinematic bicycle + learned residual) or oracle (the env's exact free-space dynamics: ParkingEnv's
+    bicycle, or highway-env's own vehicle kinematics).
+    None = prior_residual (on highway with highway-env's prior structure: its velocity convention,
+    5 Hz x 3 sub-steps and documented limits; the car's values are fitted)."""
     ensemble_size: int = 5
     """Members of the model set (the robust planners' ambiguity set); 1 = a single model."""
     noise_sigma: float = 0.0
@@ -87,12 +88,9 @@ def validate(options: Options) -> Options:
     """Fail before any work, naming the option and its allowed values; fill env-dependent defaults."""
     check_choice("env", options.env, ENVS)
     if options.model is None:
-        options = dataclasses.replace(options, model="residual" if options.env == "highway" else "prior_residual")
+        options = dataclasses.replace(options, model="prior_residual")
     check_choice("planner", options.planner, PLANNER_KINDS)
     check_choice("model", options.model, MODEL_KINDS)
-    if options.model == "oracle" and options.env == "highway":
-        raise ValueError("model 'oracle' needs the env's exact dynamics, which only ParkingEnv has; "
-                         f"use one of {[m for m in MODEL_KINDS if m != 'oracle']} with env 'highway'")
     if options.planner in ROBUST_PLANNERS and options.ensemble_size < 2 and options.model != "oracle":
         raise ValueError(f"planner {options.planner!r} is robust over a model set: ensemble_size must "
                          f"be >= 2, got {options.ensemble_size}")
@@ -150,6 +148,7 @@ def run(options: Options) -> Path:
         write_text_atomic,
     )
     from torchrl_park.modules.cost import HIGHWAY_REWARD_WEIGHTS_METRES, CostConfig
+    from torchrl_park.modules.highway_vehicle import HighwayVehicleParams
     from torchrl_park.modules.noise import BoundedGaussianNoise, NoiseAugmentation
     from torchrl_park.modules.planners import IntervalConfig
     from torchrl_park.modules.preview import PlanPreview
@@ -173,6 +172,7 @@ def run(options: Options) -> Path:
         dt = env_dt(probe)
         probe.close()
         dynamics = None
+        exact = HighwayVehicleParams.from_config(probe.config)
         cost = CostConfig(reward_weights=HIGHWAY_REWARD_WEIGHTS_METRES, car_length=5.0, car_width=2.0)
         car = (5.0, 2.0)
     else:
@@ -181,12 +181,13 @@ def run(options: Options) -> Path:
                                          batch_size=(min(options.batch_episodes, options.episodes),))
         config = ParkingEnv(options.env, seed=0).config
         dt, dynamics = config.dt, config.dynamics
+        exact = dynamics
         cost = CostConfig.from_env_config(config)
         car = (dynamics.length, dynamics.width)
 
     # 2. World model(s): fit on random transitions, split train/validation by episode.
     model = make_world_model(options.model, ensemble_size=options.ensemble_size, seed=options.seed,
-                             dt=dt, dynamics=dynamics)
+                             dt=dt, dynamics=exact)
     histories, errors = {}, []
     if needs_fitting(options.model):
         data = collect_transitions(env_factory, options.num_transitions, seed=options.seed,

@@ -37,8 +37,7 @@ def test_all_issue_methods_registered():
     expected = {"notebook", "residual+cem", "residual+noise+cem", "ensemble+robust", "interval", "drop",
                 "oracle+cem", "oracle+robust"}
     assert expected <= set(METHODS)
-    assert METHODS["oracle+cem"].env_kinds == ("parking",)
-    assert METHODS["oracle+robust"].env_kinds == ("parking",)
+    assert METHODS["oracle+cem"].supports("highway") and METHODS["oracle+cem"].supports("parking")
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -105,12 +104,33 @@ def test_oracle_set_brackets_nominal():
     assert (nxt[1:] - nxt[0]).abs().amax() > 1e-4  # the perturbed members really differ
 
 
+def test_oracle_set_on_highway_scales_the_highway_car():
+    from torchrl_park.modules.highway_vehicle import HighwayVehicleModel, HighwayVehicleParams
+
+    car = HighwayVehicleParams()
+    models = bm.oracle_model_set(car, dt=car.dt)
+    obs = torch.tensor([[0.0, 0.0, 3.0, 0.0, 1.0, 0.0]])
+    act = torch.tensor([[0.5, 0.8]])
+    nxt = models(obs, act)
+    assert nxt.shape == (len(bm.ORACLE_SET), 1, 6)
+    assert torch.allclose(nxt[0], HighwayVehicleModel(car)(obs, act), atol=1e-6)
+    assert (nxt[1:] - nxt[0]).abs().amax() > 1e-4
+
+
 @pytest.mark.parametrize("name", ["oracle+cem", "oracle+robust"])
-def test_oracle_methods_refuse_highway(name):
-    assert not METHODS[name].supports("highway")
-    ctx = dataclasses.replace(job("residual+cem", env="parking-v0").context(), nominal_dynamics=None)
+def test_oracle_methods_use_the_exact_car_on_highway(name):
+    from torchrl_park.envs.highway import HighwayParkingEnv
+
+    ctx = job(name, env="parking-v0").context()
+    policy = METHODS[name].build(ctx)
+    env = HighwayParkingEnv({"vehicles_count": 2}, seed=1)
+    td = policy(env.reset())
+    assert td["action"].shape == (2,) and torch.isfinite(td["action"]).all()
+    env.close()
+    ctx = dataclasses.replace(job(name).context(), nominal_dynamics=None)
     with pytest.raises(ValueError, match="exact dynamics"):
         METHODS[name].build(ctx)
+
 
 
 def test_report_gives_multi_step_error_on_the_perturbed_env():
@@ -120,21 +140,27 @@ def test_report_gives_multi_step_error_on_the_perturbed_env():
     j = job("residual+cem", perturbation=perturbation)
     context = j.context(prepare_job(j), with_eval_env=True)
     extra = METHODS["residual+cem"].report(context, None)
-    assert set(extra) == {f"pos_err_h{h}_m" for h in bm.REPORT_HORIZONS}
+    assert set(extra) == {f"{name}{h}{unit}" for h in bm.REPORT_HORIZONS
+                          for name, unit in (("pos_err_h", "_m"), ("diverged_h", ""))}
     assert 0 < extra["pos_err_h10_m"] < extra["pos_err_h25_m"]  # errors compound open-loop
+    assert all(0 <= extra[f"diverged_h{h}"] <= 1 for h in bm.REPORT_HORIZONS)
     assert METHODS["residual+cem"].report(j.context(context.artifact), None) == {}  # prepare: no eval env
 
 
 @pytest.mark.slow
-def test_highway_methods_act_and_use_the_residual_set():
+def test_highway_methods_act_and_the_set_has_highway_prior_structure():
     from torchrl_park.envs import HighwayParkingEnv
 
     env = HighwayParkingEnv(seed=0)
     td = env.reset()
-    for name in ("residual+cem", "ensemble+robust"):
+    for name, kind in (("residual+cem", "residual"), ("ensemble+robust", "prior_residual")):
         j = job(name, env="parking-v0")
         artifact = prepare_job(j)
-        assert artifact["kind"] == "residual"  # the ParkingEnv bicycle prior does not fit highway-env's car
+        assert artifact["kind"] == kind
+        model = bm.load_model(j.context(artifact))
+        if kind == "prior_residual":  # highway-env's structure: 0.2 s in 3 sub-steps, velocity along heading
+            member = model.stacked
+            assert member.velocity_along_heading and member.substeps == 3 and member.dt == pytest.approx(0.2)
         out = METHODS[name].build(j.context(artifact))(td.clone())
         assert torch.isfinite(out.get("action")).all() and out.get("action").abs().max() <= 1.0
     env.close()

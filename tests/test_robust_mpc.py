@@ -44,9 +44,8 @@ def test_unknown_option_values_fail_before_any_work(recipe, tmp_path, capsys, fl
 def test_impossible_combinations_are_refused(recipe):
     with pytest.raises(ValueError, match="ensemble_size"):
         recipe.validate(recipe.Options(planner="robust", model="residual", ensemble_size=1))
-    with pytest.raises(ValueError, match="oracle"):
-        recipe.validate(recipe.Options(env="highway", model="oracle"))
-    assert recipe.validate(recipe.Options(env="highway")).model == "residual"
+    assert recipe.validate(recipe.Options(env="highway", model="oracle")).model == "oracle"
+    assert recipe.validate(recipe.Options(env="highway")).model == "prior_residual"
     assert recipe.validate(recipe.Options()).model == "prior_residual"
 
 

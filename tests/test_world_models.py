@@ -268,3 +268,24 @@ def test_ensemble_rejects_mixed_members_and_bad_inputs():
 
 def test_model_registry_names():
     assert set(MODEL_TYPES) == {"StructuredModel", "ResidualModel", "PriorResidualModel"}
+
+
+def test_highway_prior_structure_is_close_to_highway_env_car_and_its_interval_sound():
+    from torchrl_park.modules.highway_vehicle import HighwayVehicleModel, HighwayVehicleParams, highway_prior
+
+    car = HighwayVehicleParams()
+    # With highway-env's values (wheelbase = length, its accel, no drag) the prior differs from
+    # Vehicle.step only in the update order (speed before position): a few cm per decision.
+    model = PriorResidualModel(**highway_prior(car), wheelbase=car.length, max_acceleration=car.max_acceleration,
+                               drag=1e-9, steering_gain=1.0).double()
+    obs, act = random_states(200, dtype=torch.float64)
+    exact = HighwayVehicleModel(car)(obs, act)
+    ours = model(obs, act)
+    assert (ours - exact)[..., :2].abs().max() < 0.1
+    assert (ours - exact)[..., 2:].abs().max() < 1.1  # 5 m/s^2 x 0.2 s on the speed, at most
+    speed = (ours[..., 2] ** 2 + ours[..., 3] ** 2).sqrt()
+    torch.testing.assert_close(ours[..., 2:4], speed[..., None] * ours[..., 4:6] * torch.sign(
+        (ours[..., 2:4] * ours[..., 4:6]).sum(-1, keepdim=True)))  # velocity along the heading
+    flat = PriorResidualModel(**highway_prior(car))
+    randomise_weights(flat, seed=4)
+    _check_sound(flat.forward_interval, flat, *random_states(40, seed=2), 0.05, 0.05)

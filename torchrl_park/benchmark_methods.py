@@ -15,11 +15,13 @@ residual+noise+cem  ResidualModel, bounded-noise training loss   improved CEM
 ensemble+robust     5 x PriorResidualModel (bootstrapped) [1]    robust CEM (min over set)
 interval            PriorResidualModel [1]                       interval-hull CEM
 drop                5 x PriorResidualModel (bootstrapped) [1]    DROP
-oracle+cem          KinematicBicycleModel(nominal dynamics)      improved CEM
-oracle+robust       5 bicycles around nominal (ambiguity set)    robust CEM
+oracle+cem          the env's exact car [2]                      improved CEM
+oracle+robust       5 exact cars around nominal (ambiguity set)  robust CEM
 ==================  ===========================================  ==========================
 
-[1] ResidualModel on highway-env (see ``set_model_kind``).
+[1] On highway-env with highway-env's prior structure, learned values (``model_dynamics``).
+[2] ParkingEnv: KinematicBicycleModel(nominal CarDynamics); highway-env: HighwayVehicleModel
+    (its own Vehicle.step kinematics). Free space only: walls and cars are the cost's job.
 
 Why a physics-prior ensemble for the robust planners: its members differ in *fitted physical
 parameters* (wheelbase, steering gain, acceleration, drag) plus a bounded residual, which is
@@ -34,7 +36,6 @@ import time
 
 import torch
 
-from torchrl_park.envs.dynamics import CarDynamics
 from torchrl_park.methods import Method, MethodContext, register_method
 
 NUM_TRANSITIONS = 2000
@@ -75,7 +76,12 @@ ORACLE_SET = (
 )
 """Multiplicative changes of the nominal CarDynamics for oracle+robust's five bicycles (a
 +-10% box on the geometry and +-20% on the actuation around nominal; chosen a priori, not on
-the evaluation suite). ``drag`` multiplies ``drag + 0.1`` so a zero nominal drag still varies."""
+the evaluation suite). ``drag`` multiplies ``drag + 0.1`` so a zero nominal drag still varies.
+On highway-env the same factors act on ``HighwayVehicleParams`` (see ``HIGHWAY_ORACLE_FIELDS``;
+it has no drag)."""
+HIGHWAY_ORACLE_FIELDS = {"wheelbase": "length", "steering_gain": "max_steering",
+                         "max_acceleration": "max_acceleration"}
+"""ORACLE_SET's CarDynamics names -> the HighwayVehicleParams fields they scale."""
 
 
 # ---- shared pieces --------------------------------------------------------------------------
@@ -128,7 +134,8 @@ def fit(ctx: MethodContext, kind: str, ensemble_size: int = 1, notebook: bool = 
     started = time.perf_counter()
     data = collect(ctx)
     train, val = split_by_episode(data, VAL_FRACTION, seed=ctx.seed)
-    model = make_world_model(kind, ensemble_size=ensemble_size, seed=ctx.seed, dt=ctx.dt)
+    model = make_world_model(kind, ensemble_size=ensemble_size, seed=ctx.seed, dt=ctx.dt,
+                             dynamics=model_dynamics(ctx))
     augmentation = None
     if noise:
         augmentation = NoiseAugmentation(observation=BoundedGaussianNoise(*TRAIN_NOISE_OBS),
@@ -155,7 +162,8 @@ def load_model(ctx: MethodContext):
     art = ctx.artifact
     if not isinstance(art, dict) or "state_dict" not in art:
         raise ValueError(f"method needs the artifact of its prepare step, got {type(art).__name__}")
-    model = make_world_model(art["kind"], ensemble_size=art["ensemble_size"], seed=ctx.seed, dt=ctx.dt)
+    model = make_world_model(art["kind"], ensemble_size=art["ensemble_size"], seed=ctx.seed, dt=ctx.dt,
+                             dynamics=model_dynamics(ctx))
     model.load_state_dict(art["state_dict"])
     return model.to(ctx.device).eval()
 
@@ -167,25 +175,41 @@ def planner(ctx: MethodContext, kind: str, model, notebook: bool = False, **kwar
                         device=ctx.device, dynamics=ctx.nominal_dynamics, **kwargs)
 
 
-def oracle_model_set(dynamics: CarDynamics, dt: float):
-    """An Ensemble of KinematicBicycleModels around ``dynamics`` (see ``ORACLE_SET``)."""
-    from torchrl_park.modules.bicycle import KinematicBicycleModel
+def oracle_model_set(dynamics, dt: float):
+    """An Ensemble of exact models around ``dynamics`` (``CarDynamics`` or
+    ``HighwayVehicleParams``), one per entry of ``ORACLE_SET``."""
     from torchrl_park.modules.ensemble import Ensemble
+    from torchrl_park.modules.highway_vehicle import HighwayVehicleParams
 
     members = []
     for change in ORACLE_SET:
         values = {}
         for name, factor in change.items():
-            base = getattr(dynamics, name) + (0.1 if name == "drag" else 0.0)
-            values[name] = base * factor
-        members.append(KinematicBicycleModel(dynamics.replace(**values), dt=dt))
+            if isinstance(dynamics, HighwayVehicleParams):
+                if name in HIGHWAY_ORACLE_FIELDS:
+                    field_name = HIGHWAY_ORACLE_FIELDS[name]
+                    values[field_name] = getattr(dynamics, field_name) * factor
+            else:
+                values[name] = (getattr(dynamics, name) + (0.1 if name == "drag" else 0.0)) * factor
+        members.append(exact_car_model(dynamics.replace(**values), dt))
     return Ensemble(members)
 
 
-def require_parking(ctx: MethodContext) -> CarDynamics:
-    if ctx.env_kind != "parking" or ctx.nominal_dynamics is None:
-        raise ValueError(f"oracle methods need the env's exact dynamics (env kind 'parking'); "
-                         f"{ctx.env_name!r} is {ctx.env_kind!r}")
+def exact_car_model(dynamics, dt: float):
+    from torchrl_park.factory import make_world_model
+
+    return make_world_model("oracle", dt=dt, dynamics=dynamics)
+
+
+def exact_dynamics(ctx: MethodContext):
+    """The env's own car: its nominal CarDynamics (ParkingEnv) or HighwayVehicleParams."""
+    from torchrl_park.modules.highway_vehicle import HighwayVehicleParams
+    from torchrl_park.runner import env_config
+
+    if ctx.env_kind == "highway":
+        return HighwayVehicleParams.from_config(env_config(ctx.env_name))
+    if ctx.nominal_dynamics is None:
+        raise ValueError(f"oracle methods need the env's exact dynamics; {ctx.env_name!r} has none")
     return ctx.nominal_dynamics
 
 
@@ -203,11 +227,23 @@ def prepare_residual_noise(ctx):
 
 
 def set_model_kind(ctx: MethodContext) -> str:
-    """The model of the robust / interval / DROP methods: the physics prior + residual on
-    ParkingEnv; the residual MLP on highway-env, whose car the prior (ParkingEnv's bicycle,
-    residual capped at 0.1 per step) does not fit: held-out one-step MSE 0.72 there against
-    0.0066 for the residual model (training data of seed 0; no evaluation episode involved)."""
-    return "residual" if ctx.env_kind == "highway" else "prior_residual"
+    """The model of the robust / interval / DROP methods: the physics prior + residual. On
+    highway-env the prior has highway-env's structure (``model_dynamics``): with ParkingEnv's
+    structure (slip-direction velocity, 3 m/s cap) the held-out one-step MSE was 0.72 against
+    0.0065 with it (training data of seed 0; no evaluation episode involved)."""
+    return "prior_residual"
+
+
+def model_dynamics(ctx: MethodContext):
+    """What ``make_world_model`` is told about the env's car: ``HighwayVehicleParams`` on
+    highway-env (the prior's structure and documented limits; its *values* are learned), None on
+    ParkingEnv (``PriorResidualModel``'s defaults)."""
+    from torchrl_park.modules.highway_vehicle import HighwayVehicleParams
+    from torchrl_park.runner import env_config
+
+    if ctx.env_kind == "highway":
+        return HighwayVehicleParams.from_config(env_config(ctx.env_name))
+    return None
 
 
 def prepare_prior_ensemble(ctx):
@@ -245,17 +281,16 @@ def build_drop(ctx):
 
 
 def build_oracle_cem(ctx):
-    from torchrl_park.modules.bicycle import KinematicBicycleModel
-
-    return planner(ctx, "cem", KinematicBicycleModel(require_parking(ctx), dt=ctx.dt))
+    return planner(ctx, "cem", exact_car_model(exact_dynamics(ctx), ctx.dt))
 
 
 def build_oracle_robust(ctx):
-    return planner(ctx, "robust", oracle_model_set(require_parking(ctx), ctx.dt))
+    return planner(ctx, "robust", oracle_model_set(exact_dynamics(ctx), ctx.dt))
 
 
 def report_model_error(ctx, policy) -> dict:
-    """Multi-step open-loop error of the job's model on the *perturbed* env (tuning seeds)."""
+    """Multi-step open-loop error of the job's model on the *perturbed* env (tuning seeds): the
+    median position error after h steps and the fraction of windows whose prediction overflowed."""
     from torchrl_park.data import collect_transitions
     from torchrl_park.evaluation import TUNING_SEED_BASE
     from torchrl_park.train import open_loop_error
@@ -267,8 +302,9 @@ def report_model_error(ctx, policy) -> dict:
                                action_repeat=ACTION_REPEAT, progress=False)
     errors = open_loop_error(load_model(ctx), data, horizons=REPORT_HORIZONS)
     out = {}
-    for h in REPORT_HORIZONS:
-        out[f"pos_err_h{h}_m"] = float(errors[h]["position_error"])  # NaN: no episode that long
+    for h in REPORT_HORIZONS:  # median over windows (a mean is inf once one window overflows)
+        out[f"pos_err_h{h}_m"] = float(errors[h]["position_error_median"])  # NaN: no episode that long
+        out[f"diverged_h{h}"] = errors[h]["diverged"] / max(errors[h]["windows"], 1)
     return out
 
 
@@ -280,16 +316,16 @@ METHOD_SPECS = (
            build=build_cem, prepare=prepare_residual, report=report_model_error),
     Method("residual+noise+cem", "residual model trained with bounded Gaussian input noise + improved CEM",
            build=build_cem, prepare=prepare_residual_noise, report=report_model_error),
-    Method("ensemble+robust", "5 bootstrapped physics-prior+residual models (residual MLPs on highway-env) + robust CEM (worst member)",
+    Method("ensemble+robust", "5 bootstrapped physics-prior+residual models + robust CEM (worst member)",
            build=build_robust, prepare=prepare_prior_ensemble, report=report_model_error),
-    Method("interval", "physics-prior+residual model (residual MLP on highway-env) + interval-hull CEM (eps = held-out error q90)",
+    Method("interval", "physics-prior+residual model + interval-hull CEM (eps = held-out error q90)",
            build=build_interval, prepare=prepare_prior_residual, report=report_model_error),
-    Method("drop", "5 bootstrapped physics-prior+residual models (residual MLPs on highway-env) + DROP tree search",
+    Method("drop", "5 bootstrapped physics-prior+residual models + DROP tree search",
            build=build_drop, prepare=prepare_prior_ensemble, report=report_model_error),
-    Method("oracle+cem", "env's exact bicycle + improved CEM (planner error only)",
-           build=build_oracle_cem, env_kinds=("parking",)),
-    Method("oracle+robust", "5 bicycles around nominal (+-10% geometry, +-20% actuation) + robust CEM",
-           build=build_oracle_robust, env_kinds=("parking",)),
+    Method("oracle+cem", "env's exact car (ParkingEnv's bicycle / highway-env's vehicle kinematics) + improved CEM (planner error only)",
+           build=build_oracle_cem),
+    Method("oracle+robust", "5 exact cars around nominal (+-10% geometry, +-20% actuation) + robust CEM",
+           build=build_oracle_robust),
 )
 for _method in METHOD_SPECS:
     register_method(_method)

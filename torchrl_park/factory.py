@@ -12,6 +12,7 @@ from torchrl_park.envs.dynamics import CarDynamics
 from torchrl_park.modules.bicycle import KinematicBicycleModel
 from torchrl_park.modules.cost import CostConfig
 from torchrl_park.modules.ensemble import make_ensemble
+from torchrl_park.modules.highway_vehicle import HighwayVehicleModel, HighwayVehicleParams, highway_prior
 from torchrl_park.modules.planners import (
     CEMConfig,
     CEMPlanner,
@@ -24,7 +25,8 @@ from torchrl_park.modules.planners import (
 from torchrl_park.modules.world_models import PriorResidualModel, ResidualModel, StructuredModel
 
 MODEL_KINDS = ("structured", "residual", "prior_residual", "oracle")
-"""``oracle`` is the env's exact free-space dynamics (ParkingEnv only); the others are learned."""
+"""``oracle`` is the env's exact free-space dynamics (ParkingEnv's bicycle for a ``CarDynamics``,
+highway-env's vehicle for a ``HighwayVehicleParams``); the others are learned."""
 PLANNER_KINDS = ("cem", "robust", "interval", "drop")
 """Nominal CEM, worst case over a model set, interval-hull lower bound, DROP tree search."""
 ROBUST_PLANNERS = ("robust", "drop")
@@ -49,23 +51,29 @@ def check_choice(name: str, value: str, allowed) -> str:
 
 
 def make_world_model(kind: str, *, ensemble_size: int = 1, seed: int = 0, dt: float = 0.1,
-                     substeps: int = 5, dynamics: CarDynamics | None = None) -> nn.Module:
+                     substeps: int = 5, dynamics: CarDynamics | HighwayVehicleParams | None = None) -> nn.Module:
     """An unfitted world model (or an ``Ensemble`` of ``ensemble_size`` members, seeds seed..seed+K-1).
 
     ``dt`` is the env's decision period (ParkingEnv 0.1 s, highway-env parking 0.2 s). The
-    oracle ignores ``ensemble_size`` unless it is > 1, in which case the set is K copies (useful
-    only to compare planners at equal cost).
+    oracle ignores ``ensemble_size``, ``dt`` and ``substeps`` for a ``HighwayVehicleParams``
+    (which carries its own frequencies), and ``ensemble_size`` always (one exact model).
+    ``prior_residual`` with a ``HighwayVehicleParams`` gets highway-env's prior structure
+    (``highway_prior``: its period, sub-steps, velocity convention and documented limits).
     """
     check_choice("model", kind, MODEL_KINDS)
     if not (isinstance(ensemble_size, int) and ensemble_size >= 1):
         raise ValueError(f"ensemble_size must be an int >= 1, got {ensemble_size!r}")
     if kind == "oracle":
+        if isinstance(dynamics, HighwayVehicleParams):
+            return HighwayVehicleModel(dynamics)
         return KinematicBicycleModel(dynamics or CarDynamics(), dt=dt, substeps=substeps)
     cls, kwargs = {
         "structured": (StructuredModel, {"dt": dt}),
         "residual": (ResidualModel, {}),
         "prior_residual": (PriorResidualModel, {"dt": dt, "substeps": substeps}),
     }[kind]
+    if kind == "prior_residual" and isinstance(dynamics, HighwayVehicleParams):
+        kwargs = highway_prior(dynamics)
     if ensemble_size > 1:
         return make_ensemble(cls, ensemble_size, seed=seed, **kwargs)
     with torch.random.fork_rng(devices=[]):

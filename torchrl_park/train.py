@@ -226,9 +226,10 @@ def open_loop_error(model: nn.Module, data, horizons=(10, 25, 50), max_windows: 
     recorded state; the model is fed its own predictions and the recorded actions, and the
     state after H steps is compared with the recorded one. Rows of an episode must be in time
     order (episodes may interleave; they are grouped by the int64 ``episode`` key). Returns
-    ``{H: {"mse": ..., "position_error": metres, "windows": count, "diverged": count}}``;
-    ensembles average over members. A prediction that overflowed makes the errors inf;
-    horizons no episode is long enough for get NaN and 0 windows.
+    ``{H: {"mse": ..., "position_error": metres, "position_error_median": metres, "windows":
+    count, "diverged": count}}``; ensembles average over members. A prediction that overflowed
+    makes the mean errors inf (the median says how the typical window fares); horizons no
+    episode is long enough for get NaN and 0 windows.
     """
     td = as_dataset(data)
     if EPISODE not in td.keys():
@@ -246,12 +247,14 @@ def open_loop_error(model: nn.Module, data, horizons=(10, 25, 50), max_windows: 
         if horizon < 1:
             raise ValueError(f"horizons must be >= 1, got {horizon}")
         if n < horizon:
-            results[horizon] = {"mse": math.nan, "position_error": math.nan, "windows": 0, "diverged": 0}
+            results[horizon] = {"mse": math.nan, "position_error": math.nan, "position_error_median": math.nan,
+                                "windows": 0, "diverged": 0}
             continue
         same = episode[horizon - 1:] == episode[: n - horizon + 1]
         starts = torch.nonzero(same).squeeze(-1)
         if len(starts) == 0:
-            results[horizon] = {"mse": math.nan, "position_error": math.nan, "windows": 0, "diverged": 0}
+            results[horizon] = {"mse": math.nan, "position_error": math.nan, "position_error_median": math.nan,
+                                "windows": 0, "diverged": 0}
             continue
         if len(starts) > max_windows:
             pick = torch.linspace(0, len(starts) - 1, max_windows).round().long()
@@ -264,9 +267,11 @@ def open_loop_error(model: nn.Module, data, horizons=(10, 25, 50), max_windows: 
         finite = torch.isfinite(err).all(dim=-1)
         # A model that blows up open-loop gets inf (not NaN, which would read as "no data").
         err = torch.where(finite.unsqueeze(-1), err, torch.full_like(err, math.inf))
+        position = err[..., :2].norm(dim=-1)
         results[horizon] = {
             "mse": float((err**2).mean()),
-            "position_error": float(err[..., :2].norm(dim=-1).mean()),
+            "position_error": float(position.mean()),
+            "position_error_median": float(position.median()),
             "windows": int(len(starts)),
             "diverged": int((~finite).sum()),
         }

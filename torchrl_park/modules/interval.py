@@ -125,7 +125,7 @@ def angle_of_box(c: Interval, s: Interval) -> Interval:
 
 
 def bicycle_interval(obs: Interval, act: Interval, params: dict[str, torch.Tensor], dt: float,
-                     substeps: int) -> Interval:
+                     substeps: int, velocity_along_heading: bool = False) -> Interval:
     """Sound next-state box of the kinematic bicycle (``modules.bicycle``'s arithmetic).
 
     ``params`` holds point values (scalars or broadcastable tensors) for ``wheelbase``,
@@ -176,6 +176,8 @@ def bicycle_interval(obs: Interval, act: Interval, params: dict[str, torch.Tenso
         y = add(y, scale(vy, h))
         heading = add(heading, mul(speed, turn))
     cos_next, sin_next = cos(heading), sin(heading)
+    if velocity_along_heading:  # highway-env's convention (see world_models.bicycle_step)
+        vx, vy = mul(speed, cos_next), mul(speed, sin_next)
     parts = (x, y, vx, vy, cos_next, sin_next)
     return (torch.stack([q[0] for q in parts], dim=-1), torch.stack([q[1] for q in parts], dim=-1))
 

@@ -359,8 +359,12 @@ FIXED_BICYCLE_PARAMS = ("max_steering", "max_speed", "max_reverse_speed", "rolli
 
 
 def bicycle_step(observation: torch.Tensor, action: torch.Tensor, params: dict[str, torch.Tensor],
-                 dt: float, substeps: int) -> torch.Tensor:
-    """The arithmetic of ``modules.bicycle.KinematicBicycleModel`` with differentiable params."""
+                 dt: float, substeps: int, velocity_along_heading: bool = False) -> torch.Tensor:
+    """The arithmetic of ``modules.bicycle.KinematicBicycleModel`` with differentiable params.
+
+    ``velocity_along_heading``: report the velocity as ``speed * (cos h, sin h)`` of the new
+    heading (highway-env's convention) instead of along the slip direction ``h + beta``.
+    """
     act = action.clamp(-1.0, 1.0)
     x, y = observation[..., 0], observation[..., 1]
     vx, vy, c, s = observation[..., 2], observation[..., 3], observation[..., 4], observation[..., 5]
@@ -384,7 +388,10 @@ def bicycle_step(observation: torch.Tensor, action: torch.Tensor, params: dict[s
         x = x + h * vx
         y = y + h * vy
         heading = heading + h * speed * cos_beta * tan_delta / params["wheelbase"]
-    return torch.stack([x, y, vx, vy, torch.cos(heading), torch.sin(heading)], dim=-1)
+    cos_h, sin_h = torch.cos(heading), torch.sin(heading)
+    if velocity_along_heading:
+        vx, vy = speed * cos_h, speed * sin_h
+    return torch.stack([x, y, vx, vy, cos_h, sin_h], dim=-1)
 
 
 class PriorResidualModel(WorldModel):
@@ -394,10 +401,13 @@ class PriorResidualModel(WorldModel):
     are stored as logs so they stay positive; they start at ``CarDynamics()`` defaults (or the
     values given). The residual's last layer starts at zero, so an untrained model *is* the
     prior; ``residual_scale`` bounds how far the network may move the prediction per step.
+    ``velocity_along_heading`` picks how the car reports its velocity (see ``bicycle_step``):
+    False for ParkingEnv, True for highway-env (``modules.highway_vehicle.highway_prior``).
     """
 
     def __init__(self, hidden_size: int = 32, dt: float = 0.1, substeps: int = 5,
-                 residual_scale: float = 0.1, **bicycle_params: float):
+                 residual_scale: float = 0.1, velocity_along_heading: bool = False,
+                 **bicycle_params: float):
         defaults = CarDynamics()
         allowed = LEARNED_BICYCLE_PARAMS + FIXED_BICYCLE_PARAMS
         unknown = set(bicycle_params) - set(allowed)
@@ -405,7 +415,9 @@ class PriorResidualModel(WorldModel):
             raise ValueError(f"PriorResidualModel: unknown parameter(s) {sorted(unknown)}; allowed: {list(allowed)}")
         values = {name: float(bicycle_params.get(name, getattr(defaults, name))) for name in allowed}
         super().__init__(hidden_size=hidden_size, dt=dt, substeps=substeps,
-                         residual_scale=residual_scale, **values)
+                         residual_scale=residual_scale, velocity_along_heading=bool(velocity_along_heading),
+                         **values)
+        self.velocity_along_heading = bool(velocity_along_heading)
         if substeps < 1 or not dt > 0 or hidden_size < 1 or not residual_scale >= 0:
             raise ValueError("need substeps >= 1, dt > 0, hidden_size >= 1, residual_scale >= 0")
         self.dt, self.substeps = float(dt), int(substeps)
@@ -439,7 +451,7 @@ class PriorResidualModel(WorldModel):
         ref = features[..., 0]
         params = {name: _member_view(value, ref, natural_dims=0)
                   for name, value in self.physical_params().items()}
-        prior = bicycle_step(observation, action, params, self.dt, self.substeps)
+        prior = bicycle_step(observation, action, params, self.dt, self.substeps, self.velocity_along_heading)
         h = F.relu(self.fc2(F.relu(self.fc1(body_features(observation, action)))))
         z = torch.tanh(self.fc3(h))
         z = z * _member_view(self.residual_scale, z, natural_dims=0)
@@ -453,7 +465,8 @@ class PriorResidualModel(WorldModel):
     def forward_interval(self, obs_lo, obs_hi, act_lo, act_hi):
         obs_lo, obs_hi, act_lo, act_hi = _interval_inputs(obs_lo, obs_hi, act_lo, act_hi)
         params = {k: v.detach() for k, v in self.physical_params().items()}
-        prior = iv.bicycle_interval((obs_lo, obs_hi), (act_lo, act_hi), params, self.dt, self.substeps)
+        prior = iv.bicycle_interval((obs_lo, obs_hi), (act_lo, act_hi), params, self.dt, self.substeps,
+                                    velocity_along_heading=self.velocity_along_heading)
         f = body_features_interval((obs_lo, obs_hi), (act_lo, act_hi))
         h = iv.monotone(F.relu, _ibp_mlp(f, [self.fc1, self.fc2]))
         z = iv.scale(iv.monotone(torch.tanh, iv.linear_module(h, self.fc3)), self.residual_scale)
