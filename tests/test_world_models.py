@@ -271,7 +271,11 @@ def test_model_registry_names():
 
 
 def test_highway_prior_structure_is_close_to_highway_env_car_and_its_interval_sound():
-    from torchrl_park.modules.highway_vehicle import HighwayVehicleModel, HighwayVehicleParams, highway_prior
+    from torchrl_park.modules.highway_vehicle import (
+        HighwayVehicleModel,
+        HighwayVehicleParams,
+        highway_prior,
+    )
 
     car = HighwayVehicleParams()
     # With highway-env's values (wheelbase = length, its accel, no drag) the prior differs from

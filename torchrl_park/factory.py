@@ -12,7 +12,11 @@ from torchrl_park.envs.dynamics import CarDynamics
 from torchrl_park.modules.bicycle import KinematicBicycleModel
 from torchrl_park.modules.cost import CostConfig
 from torchrl_park.modules.ensemble import make_ensemble
-from torchrl_park.modules.highway_vehicle import HighwayVehicleModel, HighwayVehicleParams, highway_prior
+from torchrl_park.modules.highway_vehicle import (
+    HighwayVehicleModel,
+    HighwayVehicleParams,
+    highway_prior,
+)
 from torchrl_park.modules.planners import (
     CEMConfig,
     CEMPlanner,
