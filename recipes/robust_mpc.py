@@ -59,8 +59,9 @@ class Options:
     max_steps: int | None = None
     """Decisions per episode at most; None = the env's own time limit."""
     horizon: int | None = None
-    """Planning horizon in decisions; None = the improved CEM preset's (40; 16 for interval,
-    whose sound hull grows with the horizon)."""
+    """Planning horizon in decisions; None = the improved CEM preset's (40; a 1.6 s look-ahead
+    for interval, 16 decisions on ParkingEnv and 8 on highway, as its sound hull grows with
+    every step)."""
     population: int | None = None
     """CEM candidates per iteration; None = the preset's."""
     iterations: int | None = None
@@ -139,7 +140,7 @@ def run(options: Options) -> Path:
     from torchrl_park.data import collect_transitions, split_by_episode
     from torchrl_park.envs import HighwayParkingEnv, ParkingEnv
     from torchrl_park.evaluation import EVAL_SEED_BASE, env_dt, evaluate_policy
-    from torchrl_park.factory import default_cem, make_planner, make_world_model, needs_fitting
+    from torchrl_park.factory import default_cem, default_drop, make_planner, make_world_model, needs_fitting
     from torchrl_park.metrics import (
         summarize,
         summary_cells,
@@ -214,10 +215,10 @@ def run(options: Options) -> Path:
     # 3. The planner, as the env.rollout policy (PlanPreview adds its predicted plan for the logs).
     overrides = {k: v for k, v in (("horizon", options.horizon), ("population", options.population),
                                    ("iterations", options.iterations)) if v is not None}
-    cem = default_cem(options.planner, seed=options.seed, **overrides)
+    cem = default_cem(options.planner, seed=options.seed, dt=dt, **overrides)
     interval = IntervalConfig(state_epsilon=options.noise_epsilon, action_epsilon=options.noise_epsilon)
     planner = PlanPreview(make_planner(options.planner, model, cem=cem, cost=cost, interval=interval,
-                                       device=options.device, dynamics=dynamics))
+                                       drop=default_drop(dt), device=options.device, dynamics=dynamics))
 
     # 4. Evaluation episodes (fixed seeds), logged headlessly to Rerun.
     logger = None

@@ -87,7 +87,7 @@ def test_ensemble_methods_are_model_sets():
     artifact = prepare_job(j)
     model = bm.load_model(j.context(artifact))
     assert isinstance(model, Ensemble) and model.num_members == bm.ENSEMBLE_SIZE
-    assert artifact["state_epsilon"] > 0
+    assert len(artifact["state_epsilon"]) == 6 and min(artifact["state_epsilon"]) > 0
 
 
 def test_oracle_set_brackets_nominal():

@@ -682,3 +682,41 @@ def test_cost_to_go_ranks_nose_in_above_nose_out_at_the_horizon_end():
     nose_out = state(x=-3.0, heading=math.pi)
     terminal = planner._terminal_cost(torch.cat([nose_in, nose_out])[None, None])  # [1, 1, 2]
     assert terminal[0, 0, 0] + 1.0 < terminal[0, 0, 1]
+
+
+def test_keep_rows_carries_warm_start_and_cost_to_go_of_the_kept_rows():
+    from tensordict import TensorDict
+
+    planner = CEMPlanner(KinematicBicycleModel(), CEMConfig.improved(population=20, iterations=1, horizon=8))
+    rows = [lot_inputs(goal_x=float(g)) for g in (0.0, 1.0, 2.0)]
+    batch = TensorDict({k: torch.cat([r[k] for r in rows]) for k in rows[0].keys()}, batch_size=[3])
+    planner(batch.clone())
+    assert planner.cost_to_go.recomputed == 3
+    plan = planner._prev_plan.clone()
+    planner.keep_rows(torch.tensor([0, 2]))
+    torch.testing.assert_close(planner._prev_plan, plan[[0, 2]])
+    td = planner(batch[torch.tensor([0, 2])].clone())
+    assert planner.cost_to_go.recomputed == 3  # the kept rows' tables were reused, not recomputed
+    assert td["action"].shape == (2, 2) and torch.isfinite(td["action"]).all()
+
+
+def test_lookahead_presets_scale_with_the_decision_period_and_per_dim_epsilon():
+    from torchrl_park.factory import DROP_EDGE_S, INTERVAL_LOOKAHEAD_S, default_cem, default_drop
+
+    assert default_cem("interval", dt=0.1).horizon == round(INTERVAL_LOOKAHEAD_S / 0.1)
+    assert default_cem("interval", dt=0.2).horizon == round(INTERVAL_LOOKAHEAD_S / 0.2)
+    assert default_cem("cem", dt=0.2).horizon == CEMConfig.improved().horizon
+    assert default_drop(0.1).action_repeat == round(DROP_EDGE_S / 0.1)
+    assert default_drop(0.2, budget=8).action_repeat == round(DROP_EDGE_S / 0.2)
+    with pytest.raises(ValueError, match="dt"):
+        default_drop(0.0)
+    eps = IntervalConfig(state_epsilon=[0.0, 0.0, 0.1, 0.1, 0.0, 0.0])
+    assert eps.state_epsilon == (0.0, 0.0, 0.1, 0.1, 0.0, 0.0)
+    with pytest.raises(ValueError, match="6 values"):
+        IntervalConfig(state_epsilon=(0.1, 0.1))
+    with pytest.raises(ValueError, match=">= 0"):
+        IntervalConfig(state_epsilon=(0.1, -0.1, 0, 0, 0, 0))
+    # a per-dim bound grows only the dims it names
+    lo, hi = rollout_interval(KinematicBicycleModel(), state(x=0.0), torch.zeros(1, 1, 1, 2), eps)
+    width = (hi - lo)[0, 0, 0]
+    assert float(width[2]) >= 0.2 - 1e-6 and float(width[0]) < 1e-6

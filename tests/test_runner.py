@@ -95,6 +95,33 @@ def test_batched_evaluation_runs_the_same_episodes_as_unbatched():
     assert [r["obstacles"][0].sum() for r in rollouts] == [r["obstacles"][0].sum() for r in single[:3]]
 
 
+class RecordingPolicy(ConstantPolicy):
+    """ConstantPolicy that records the rows it is given and the keep_rows calls."""
+
+    def __init__(self):
+        super().__init__()
+        self.sizes, self.kept = [], []
+
+    def forward(self, td):
+        self.sizes.append(td.batch_size[0])
+        return super().forward(td)
+
+    def keep_rows(self, index):
+        self.kept.append(index.tolist())
+
+
+def test_batched_evaluation_plans_only_for_running_episodes():
+    config = dataclasses.replace(SHORT, max_episode_steps=60)
+    policy = RecordingPolicy()
+    metrics, _ = evaluate_policy(make_env_factory(config, NOMINAL, batch_size=4), policy, 3,
+                                 seed=EVAL_SEED_BASE + 3, progress=False)
+    steps = [m.steps for m in metrics]
+    assert len(set(steps)) > 1, "episodes of equal length would not test the shrinking"
+    # the filler 4th row is never planned for; then a row leaves as soon as its episode ends
+    assert policy.sizes == [sum(n > t for n in steps) for t in range(max(steps))]
+    assert len(policy.kept) == len(set(steps)) - 1 and all(policy.kept)
+
+
 def test_evaluation_on_highway_env_is_seeded_and_logs():
     from torchrl_park.envs.highway import HighwayParkingConfig
 
@@ -115,6 +142,21 @@ def test_evaluation_on_highway_env_is_seeded_and_logs():
     for a, b in zip(first, again, strict=True):
         assert torch.equal(a["observation"], b["observation"])
     assert not torch.equal(first[0]["desired_goal"][0], first[1]["desired_goal"][0])
+
+
+def test_batched_highway_evaluation_runs_the_same_episodes_as_unbatched():
+    from torchrl_park.envs.highway import HighwayParkingConfig
+
+    config = HighwayParkingConfig(vehicles_count=3)
+    single_metrics, single = evaluate_policy(make_env_factory(config, NOMINAL), ConstantPolicy(), 3,
+                                             seed=7, max_steps=6, progress=False)
+    batched_metrics, batched = evaluate_policy(make_env_factory(config, NOMINAL, batch_size=2),
+                                               ConstantPolicy(), 3, seed=7, max_steps=6, progress=False)
+    assert [m.as_dict() for m in batched_metrics] == [m.as_dict() for m in single_metrics]
+    for a, b in zip(single, batched, strict=True):
+        assert torch.equal(a["obstacles"], b["obstacles"])
+        assert torch.equal(a["next", "observation"], b["next", "observation"])
+    assert not torch.equal(single[0]["desired_goal"][0], single[1]["desired_goal"][0])
 
 
 def test_evaluation_bad_arguments():

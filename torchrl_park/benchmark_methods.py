@@ -55,14 +55,16 @@ QUICK_NOTEBOOK_EPOCHS = 200
 QUICK_CEM = {"population": 40, "iterations": 2}
 """Improved-CEM overrides in quick mode."""
 QUICK_DROP_BUDGET = 24
-"""DROP leaf expansions per decision in quick mode (full mode: DROPConfig default)."""
+"""DROP leaf expansions per decision in quick mode (full mode: ``default_drop``'s)."""
 TRAIN_NOISE_OBS = (0.02, 0.06)
 """(sigma, L2 bound epsilon) of the training noise on the observation (m, m/s, cos/sin units)."""
 TRAIN_NOISE_ACTION = (0.05, 0.15)
 """(sigma, L2 bound epsilon) of the training noise on the normalised action."""
 INTERVAL_QUANTILE = 0.9
 """The interval planner's per-step state noise bound is this quantile of the held-out
-one-step error (max over state dims): the model's own measured error, not a tuned number."""
+one-step error, per state dim: the model's own measured error, not a tuned number. (One bound
+for all dims, their max, made every 1.6 s box "may crash" in a lot: the velocity error, the
+largest, was also added to positions and cos/sin.)"""
 REPORT_TRANSITIONS = 600
 """Transitions of the perturbed env collected (tuning seeds) for the multi-step model error."""
 QUICK_REPORT_TRANSITIONS = 200
@@ -101,7 +103,7 @@ def cem_config(ctx: MethodContext, notebook: bool = False, kind: str = "cem"):
 
     if notebook:
         return CEMConfig.notebook(seed=ctx.seed)
-    return default_cem(kind, seed=ctx.seed, **(QUICK_CEM if ctx.quick else {}))
+    return default_cem(kind, seed=ctx.seed, dt=ctx.dt, **(QUICK_CEM if ctx.quick else {}))
 
 
 def collect(ctx: MethodContext):
@@ -147,7 +149,7 @@ def fit(ctx: MethodContext, kind: str, ensemble_size: int = 1, notebook: bool = 
         pred = model(obs, act)
         err = (pred - val.get(("next", "observation"))).abs()
         err = err.amax(0) if ensemble_size > 1 else err  # worst member
-        state_epsilon = float(torch.quantile(err.amax(-1), INTERVAL_QUANTILE))
+        state_epsilon = torch.quantile(err.reshape(-1, err.shape[-1]), INTERVAL_QUANTILE, dim=0).tolist()
     return {"kind": kind, "ensemble_size": ensemble_size,
             "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
             "transitions": int(data.shape[0]), "epochs": len(history.val_loss),
@@ -269,14 +271,14 @@ def build_robust(ctx):
 def build_interval(ctx):
     from torchrl_park.modules.planners import IntervalConfig
 
-    eps = float(ctx.artifact["state_epsilon"])
+    eps = tuple(float(e) for e in ctx.artifact["state_epsilon"])
     return planner(ctx, "interval", load_model(ctx), interval=IntervalConfig(state_epsilon=eps))
 
 
 def build_drop(ctx):
-    from torchrl_park.modules.planners import DROPConfig
+    from torchrl_park.factory import default_drop
 
-    drop = DROPConfig(budget=QUICK_DROP_BUDGET) if ctx.quick else DROPConfig()
+    drop = default_drop(ctx.dt, **({"budget": QUICK_DROP_BUDGET} if ctx.quick else {}))
     return planner(ctx, "drop", load_model(ctx), drop=drop)
 
 
@@ -318,7 +320,7 @@ METHOD_SPECS = (
            build=build_cem, prepare=prepare_residual_noise, report=report_model_error),
     Method("ensemble+robust", "5 bootstrapped physics-prior+residual models + robust CEM (worst member)",
            build=build_robust, prepare=prepare_prior_ensemble, report=report_model_error),
-    Method("interval", "physics-prior+residual model + interval-hull CEM (eps = held-out error q90)",
+    Method("interval", "physics-prior+residual model + interval-hull CEM (eps = held-out error q90 per dim)",
            build=build_interval, prepare=prepare_prior_residual, report=report_model_error),
     Method("drop", "5 bootstrapped physics-prior+residual models + DROP tree search",
            build=build_drop, prepare=prepare_prior_ensemble, report=report_model_error),

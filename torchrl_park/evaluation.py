@@ -18,6 +18,7 @@ from collections.abc import Callable
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs.batched_envs import BatchedEnvBase
 from tqdm.auto import tqdm
 
 from torchrl_park.metrics import EpisodeMetrics, episode_metrics
@@ -38,10 +39,21 @@ def base_env(env: EnvBase) -> EnvBase:
     return env
 
 
+def _config(env: EnvBase):
+    """The ``config`` of the innermost env; of the sub-envs of a SerialEnv / ParallelEnv (which
+    dispatch attribute reads to every sub-env) when they all share one."""
+    config = getattr(base_env(env), "config", None)
+    if isinstance(config, list):
+        if not config or any(c != config[0] for c in config):
+            raise ValueError("the sub-envs of this batched env have different configs")
+        config = config[0]
+    return config
+
+
 def env_dt(env: EnvBase) -> float:
-    """Seconds per decision of a ParkingEnv / HighwayParkingEnv (possibly transformed)."""
+    """Seconds per decision of a ParkingEnv / HighwayParkingEnv (possibly transformed or batched)."""
     inner = base_env(env)
-    config = getattr(inner, "config", None)
+    config = _config(env)
     if config is not None and hasattr(config, "dt"):
         return float(config.dt)
     if config is not None and hasattr(config, "policy_frequency"):
@@ -53,7 +65,7 @@ def env_dt(env: EnvBase) -> float:
 def episode_step_limit(env: EnvBase) -> int:
     """The env's own time limit in decisions (+1 for highway-env's float clock), so a rollout
     bounded by it always ends by the env's own done."""
-    config = getattr(base_env(env), "config", None)
+    config = _config(env)
     if config is not None and hasattr(config, "max_episode_steps"):
         return int(config.max_episode_steps)
     if config is not None and hasattr(config, "duration"):
@@ -77,28 +89,78 @@ def seed_episode(env: EnvBase, seed: int) -> None:
 
 
 def seed_sub_envs(env: EnvBase, seeds) -> None:
-    """Seed each sub-env of a batched ParkingEnv on its own (sub-env j gets ``seeds[j]``).
+    """Seed each sub-env of a batched env on its own (sub-env j gets ``seeds[j]``).
 
     Sub-env j then draws exactly what an unbatched ParkingEnv seeded with ``seeds[j]`` draws
     (``ParkingEnv.seed_sub_envs``), so an episode's lot does not depend on the batch size it ran in. Noise transforms are reseeded
     with ``seeds[0]``: their draws are shared by the batch, so they depend on the batch size.
     """
     inner = base_env(env)
-    if not hasattr(inner, "seed_sub_envs"):
-        raise ValueError(f"seed_sub_envs needs a batched ParkingEnv, got {type(inner).__name__}")
     seeds = [int(s) for s in seeds]
-    inner.seed_sub_envs(seeds)
+    if hasattr(inner, "seed_sub_envs"):
+        inner.seed_sub_envs(seeds)
+    elif isinstance(inner, BatchedEnvBase):
+        # SerialEnv / ParallelEnv chain set_seed's return value through their sub-envs;
+        # HighwayParkingEnv returns seed + 1, so consecutive seeds land where they belong.
+        if seeds != list(range(seeds[0], seeds[0] + len(seeds))):
+            raise ValueError(f"a SerialEnv/ParallelEnv batch needs consecutive seeds, got {seeds}")
+        if inner.set_seed(seeds[0]) != seeds[0] + len(seeds):
+            raise ValueError("the sub-envs of this batched env do not hand out consecutive seeds "
+                             "(set_seed must return seed + 1, as HighwayParkingEnv's does)")
+    else:
+        raise ValueError(f"seed_sub_envs needs a batched ParkingEnv or a SerialEnv/ParallelEnv, "
+                         f"got {type(inner).__name__}")
     for transform in _transforms(env):
         if hasattr(transform, "reseed"):
             transform.reseed(seeds[0])
 
 
+def _act(policy, td: TensorDictBase, rows: torch.Tensor) -> TensorDictBase:
+    """Run ``policy`` on the batch rows ``rows`` of ``td`` and write what it produced into
+    ``td`` (zeros in the other rows, whose actions are never used)."""
+    sub = policy(td[rows])
+    before = set(td.keys(True, True))
+    keys = (set(sub.keys(True, True)) - before) | (set(getattr(policy, "out_keys", ())) & set(sub.keys(True, True)))
+    for key in keys:
+        value = sub.get(key)
+        if key not in before:
+            td.set(key, torch.zeros((td.batch_size[0], *value.shape[1:]), dtype=value.dtype, device=value.device))
+        td.get(key)[rows.to(value.device)] = value
+    return td
+
+
 def _run_batch(env: EnvBase, policy, seeds: list[int], steps: int) -> list[TensorDictBase]:
-    """One rollout of a batched env, cut into each row's first episode ``[T_j]``."""
-    seed_sub_envs(env, seeds + [seeds[-1] + 1 + k for k in range(env.batch_size[0] - len(seeds))])
+    """One rollout of a batched env, cut into each row's first episode ``[T_j]``.
+
+    Rows whose first episode has ended (and the filler rows of a short last batch) are no
+    longer passed to the policy: a planner then plans only for the episodes still running (its
+    carried state follows through ``keep_rows(index)``), so a batch costs what its live
+    episodes cost, not ``B x`` its longest one. Finished rows keep stepping (auto-reset) with
+    zero actions; those steps are cut away.
+    """
+    b = env.batch_size[0]
+    seed_sub_envs(env, seeds + [seeds[-1] + 1 + k for k in range(b - len(seeds))])
+    active = torch.zeros(b, dtype=torch.bool)
+    active[: len(seeds)] = True
+    rows = active.nonzero().squeeze(-1)
+    frames = []
     with torch.no_grad():
-        rollout = env.rollout(steps, policy=policy, break_when_any_done=False,
-                              break_when_all_done=True, auto_reset=True)
+        td = env.reset()
+        for _ in range(steps):
+            td = _act(policy, td, rows)
+            td, next_td = env.step_and_maybe_reset(td)
+            frames.append(td)
+            done = td.get(("next", "done")).reshape(b, -1).any(-1).cpu()
+            still = active & ~done
+            if not bool(still.any()):
+                break
+            if not torch.equal(still, active):
+                kept = still.nonzero().squeeze(-1)
+                if callable(getattr(policy, "keep_rows", None)):
+                    policy.keep_rows(torch.searchsorted(rows, kept))
+                rows, active = kept, still
+            td = next_td
+    rollout = torch.stack(frames, dim=1)
     return [split_rollout(rollout[j], "first")[0] for j in range(len(seeds))]
 
 
@@ -109,9 +171,9 @@ def evaluate_policy(env_factory: Callable[[], EnvBase], policy, num_episodes: in
 
     Args:
         env_factory: ``() -> EnvBase``: an unbatched ParkingEnv / HighwayParkingEnv, or a
-            batched ParkingEnv ``(B,)`` (B episodes at once, so a planner plans them in one
-            vectorised call; episode i keeps its lot), possibly transformed; built once and
-            closed at the end.
+            batched ParkingEnv ``(B,)`` or ``SerialEnv`` of HighwayParkingEnvs (B episodes at
+            once, so a planner plans them in one vectorised call; episode i keeps its lot),
+            possibly transformed; built once and closed at the end.
         policy: a TensorDict module writing ``action``; its ``reset()`` (planners' warm-start
             state), when it has one, is called before each episode.
         num_episodes: how many episodes.

@@ -35,17 +35,36 @@ PLANNER_KINDS = ("cem", "robust", "interval", "drop")
 """Nominal CEM, worst case over a model set, interval-hull lower bound, DROP tree search."""
 ROBUST_PLANNERS = ("robust", "drop")
 """Planners whose guarantee is over a finite model set (they want ensemble_size >= 2)."""
-INTERVAL_HORIZON = 16
-"""The interval planner's default horizon: its sound hull grows with every predicted step, and
-over the improved preset's 40 steps every candidate "may crash", so the car stops moving."""
+INTERVAL_LOOKAHEAD_S = 1.6
+"""The interval planner's default look-ahead in seconds (16 decisions on ParkingEnv, 8 on
+parking-v0): its sound hull grows with every predicted step, and over the improved preset's
+4 s every candidate "may crash", so the car stops moving."""
 
 
-def default_cem(kind: str, seed: int = 0, **overrides) -> CEMConfig:
-    """``CEMConfig.improved()`` for planner ``kind`` (a shorter horizon for ``interval``)."""
+def default_cem(kind: str, seed: int = 0, dt: float = 0.1, **overrides) -> CEMConfig:
+    """``CEMConfig.improved()`` for planner ``kind``; for ``interval`` the horizon is
+    ``INTERVAL_LOOKAHEAD_S`` at the env's decision period ``dt``."""
     check_choice("planner", kind, PLANNER_KINDS)
+    if not dt > 0:
+        raise ValueError(f"dt must be > 0, got {dt!r}")
     if kind == "interval":
-        overrides.setdefault("horizon", INTERVAL_HORIZON)
+        overrides.setdefault("horizon", max(1, round(INTERVAL_LOOKAHEAD_S / dt)))
     return CEMConfig.improved(seed=seed, **overrides)
+
+
+DROP_EDGE_S = 0.6
+"""Seconds one DROP tree edge holds its action (6 decisions on ParkingEnv, 3 on parking-v0).
+With 0.2 s edges the 64-leaf tree looks < 1 s ahead and the car stalls beside the slot
+(perpendicular, 10 tuning-seed episodes: 3/10 parked with 0.2 s edges, 7/10 with 0.4 s,
+9/10 with 0.6 s)."""
+
+
+def default_drop(dt: float = 0.1, **overrides) -> DROPConfig:
+    """``DROPConfig`` whose edges last ``DROP_EDGE_S`` at the env's decision period ``dt``."""
+    if not dt > 0:
+        raise ValueError(f"dt must be > 0, got {dt!r}")
+    overrides.setdefault("action_repeat", max(1, round(DROP_EDGE_S / dt)))
+    return DROPConfig(**overrides)
 
 
 def check_choice(name: str, value: str, allowed) -> str:

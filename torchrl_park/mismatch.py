@@ -153,14 +153,13 @@ class EnvFactory:
     device: str = "cpu"
     """Where the env's tensors live."""
     batch_size: int = 0
-    """0: an unbatched env; B > 0: a ParkingEnv of B sub-envs (highway-env is unbatched)."""
+    """0: an unbatched env; B > 0: a ParkingEnv of B sub-envs, or a ``SerialEnv`` of B
+    HighwayParkingEnvs (sub-env j seeded ``seed + j``)."""
 
     def __post_init__(self):
         kind = env_kind(self.config)
         if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int) or self.batch_size < 0:
             raise ValueError(f"EnvFactory.batch_size must be an int >= 0, got {self.batch_size!r}")
-        if self.batch_size and kind != PARKING_ENV:
-            raise ValueError("EnvFactory.batch_size > 0 needs a ParkingConfig; highway-env's env is unbatched")
         if not self.perturbation.applies_to(kind):
             raise ValueError(f"perturbation {self.perturbation.name!r} changes the car dynamics "
                              f"{sorted(self.perturbation.dynamics_changes)}, which highway-env's env "
@@ -178,9 +177,18 @@ class EnvFactory:
                              device=self.device,
                              batch_size=(self.batch_size,) if self.batch_size else ())
         else:
+            import functools
+
+            from torchrl.envs import SerialEnv
+
             from torchrl_park.envs.highway import HighwayParkingEnv
 
-            env = HighwayParkingEnv(self.config, seed=self.seed, device=self.device)
+            if self.batch_size:
+                env = SerialEnv(self.batch_size, functools.partial(HighwayParkingEnv, self.config, seed=None,
+                                                                   device=self.device), device=self.device)
+                env.set_seed(self.seed)
+            else:
+                env = HighwayParkingEnv(self.config, seed=self.seed, device=self.device)
         if not self.perturbation.has_noise:
             return env
         from torchrl.envs import TransformedEnv
@@ -199,8 +207,8 @@ class EnvFactory:
 def make_env_factory(base_config, perturbation: Perturbation = NOMINAL, seed: int = 0,
                      device: str = "cpu", batch_size: int = 0) -> EnvFactory:
     """The env factory of ``base_config`` (ParkingConfig or HighwayParkingConfig) under
-    ``perturbation``; ``batch_size > 0`` builds a batched ParkingEnv. A highway config with a
-    dynamics perturbation (or a batch size) raises ValueError."""
+    ``perturbation``; ``batch_size > 0`` builds a batched ParkingEnv (or a SerialEnv of
+    HighwayParkingEnvs). A highway config with a dynamics perturbation raises ValueError."""
     if not isinstance(perturbation, Perturbation):
         raise TypeError(f"perturbation must be a Perturbation, got {type(perturbation).__name__}")
     return EnvFactory(base_config, perturbation, seed, str(device), batch_size)

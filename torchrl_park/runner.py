@@ -95,8 +95,9 @@ class Job:
     keep_trajectories: int = 0
     """How many episodes to return as figure-ready dicts (paths, lot)."""
     episodes_per_batch: int = 1
-    """ParkingEnv episodes run side by side in one batched env (planners plan them in one
-    vectorised call; lots do not depend on it, a policy's random draws do). highway-env: 1."""
+    """Episodes run side by side in one batched env (a ParkingEnv of B lots, or a SerialEnv of
+    highway-env envs): planners plan them in one vectorised call, and only for the episodes
+    still running. Lots do not depend on it; a policy's random draws do."""
     device: str = "cpu"
     """Where the method's models and planners run."""
     artifact: Any = field(default=None, compare=False, repr=False)
@@ -178,7 +179,7 @@ def run_job(job: Job) -> JobResult:
     if isinstance(policy, torch.nn.Module):
         policy.eval()
     config = env_config(job.env, job.max_steps)
-    batch = job.episodes_per_batch if env_kind(config) == "parking" and job.episodes_per_batch > 1 else 0
+    batch = job.episodes_per_batch if job.episodes_per_batch > 1 else 0
     factory = make_env_factory(config, job.perturbation, seed=job.eval_seed, device="cpu",
                                batch_size=min(batch, job.num_episodes) if batch else 0)
     metrics, rollouts = evaluate_policy(factory, policy, job.num_episodes, job.eval_seed,

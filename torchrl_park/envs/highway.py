@@ -187,7 +187,8 @@ class HighwayParkingEnv(EnvBase):
     (+-45 deg). Episodes terminate on crash or highway success and truncate after ``duration``
     seconds.
 
-    Unbatched (``batch_size=()``): batch it with ``SerialEnv``/``ParallelEnv``.
+    Unbatched (``batch_size=()``): batch it with ``SerialEnv``/``ParallelEnv`` (``set_seed``
+    hands out consecutive seeds, so sub-env j of a batch seeded s runs the episode of seed s + j).
 
     ``fast_observation=True`` (default) advances highway-env's simulation with its own
     ``_simulate`` and computes observation, reward and flags from the vehicle state (same
@@ -331,6 +332,15 @@ class HighwayParkingEnv(EnvBase):
             terminated=torch.tensor([terminated]),
             truncated=torch.tensor([truncated]),
         )
+
+    def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
+        """Seed the next reset and return ``seed + 1`` as the next env's seed (TorchRL's default
+        returns a hash): ``SerialEnv(B, ...).set_seed(s)`` then seeds sub-env j with ``s + j``,
+        exactly the episode an unbatched env seeded ``s + j`` runs."""
+        self._set_seed(seed)
+        if seed is None or static_seed:
+            return seed
+        return int(seed) + 1
 
     def _set_seed(self, seed: int | None) -> None:
         # Applied at the next reset through gymnasium's seeding; later resets continue the stream.

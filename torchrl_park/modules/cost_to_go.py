@@ -196,6 +196,14 @@ class CostToGo:
             parts.append(slot.reshape(goal.shape[0], -1))
         return torch.cat(parts, dim=-1).to(torch.float64)
 
+    def keep_rows(self, index: torch.Tensor) -> None:
+        """Keep the tables of batch rows ``index`` only (their new order), so a caller that
+        stops planning for finished episodes does not trigger a recomputation."""
+        for name in ("values", "feasible", "_key", "_goal"):
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, value[index.to(value.device)])
+
     def update(self, goal: torch.Tensor, obstacles: torch.Tensor | None = None,
                obstacles_mask: torch.Tensor | None = None, slot: torch.Tensor | None = None) -> torch.Tensor:
         """Make the tables match ``goal [B, 6]``, ``obstacles [B, M, 6]``, ``slot [B, 6]``.

@@ -140,14 +140,21 @@ class CEMConfig:
 class IntervalConfig:
     """Bounded-noise ambiguity for the interval planner (``||delta|| <= epsilon``, l2 or linf)."""
 
-    state_epsilon: float = 0.0
-    """Bound on the additive state noise per step; each box grows by it in every dim (sound for l2 and linf)."""
+    state_epsilon: float | tuple[float, ...] = 0.0
+    """Bound on the additive state noise per step: one number (each box grows by it in every
+    dim; sound for l2 and linf) or one per state dim (6; a model's measured error per dim)."""
     action_epsilon: float = 0.0
     """Bound on the additive action noise; the action interval is ``[a - eps, a + eps]``."""
 
     def __post_init__(self):
-        if self.state_epsilon < 0 or self.action_epsilon < 0:
-            raise ValueError("IntervalConfig.state_epsilon / action_epsilon must be >= 0")
+        eps = self.state_epsilon
+        if isinstance(eps, (list, tuple)):
+            if len(eps) != K.STATE_DIM:
+                raise ValueError(f"IntervalConfig.state_epsilon needs 1 or {K.STATE_DIM} values, got {len(eps)}")
+            object.__setattr__(self, "state_epsilon", tuple(float(e) for e in eps))
+        values = self.state_epsilon if isinstance(self.state_epsilon, tuple) else (self.state_epsilon,)
+        if not all(math.isfinite(v) and v >= 0 for v in (*values, self.action_epsilon)):
+            raise ValueError("IntervalConfig.state_epsilon / action_epsilon must be finite and >= 0")
 
 
 @dataclass(frozen=True)
@@ -268,13 +275,14 @@ def rollout_interval(model: nn.Module, observation: torch.Tensor, actions: torch
     out_lo = observation.new_empty(h, b * n, observation.shape[-1])
     out_hi = torch.empty_like(out_lo)
     members = num_members(model)
+    eps = torch.as_tensor(config.state_epsilon, dtype=observation.dtype, device=observation.device)
     for t in range(h):
         a = flat_actions[t]
         nlo, nhi = model.forward_interval(lo, hi, a - config.action_epsilon, a + config.action_epsilon)
         if members and nlo.dim() == lo.dim() + 1:
             nlo, nhi = nlo.amin(dim=0), nhi.amax(dim=0)
-        lo = nlo - config.state_epsilon
-        hi = nhi + config.state_epsilon
+        lo = nlo - eps
+        hi = nhi + eps
         out_lo[t] = lo
         out_hi[t] = hi
     shape = (h, b, n, -1)
@@ -312,6 +320,12 @@ class _PlannerBase(TensorDictModuleBase):
 
     def reset(self) -> None:
         """Forget any state carried between decisions (warm starts)."""
+
+    def keep_rows(self, index: torch.Tensor) -> None:
+        """Keep the state carried for batch rows ``index`` only, in that order: the caller will
+        pass just those rows from now on (``evaluate_policy`` drops finished episodes)."""
+        if self.cost_to_go is not None:
+            self.cost_to_go.keep_rows(index)
 
     def _plan(self, obs, goal, obstacles, mask, new_episode) -> tuple[torch.Tensor, torch.Tensor]:
         """Return ``plan [B, H, 2]`` and ``ok [B]`` (False where no finite candidate was found)."""
@@ -400,6 +414,12 @@ class CEMPlanner(_PlannerBase):
         self._prev_goal = None
         if seed is not None:
             self._generator.manual_seed(int(seed))
+
+    def keep_rows(self, index: torch.Tensor) -> None:
+        super().keep_rows(index)
+        if self._prev_plan is not None:
+            self._prev_plan = self._prev_plan[index.to(self._prev_plan.device)]
+            self._prev_goal = self._prev_goal[index.to(self._prev_goal.device)]
 
     # scoring hook: [B, N, H, 2] actions -> [B, N] scores (higher is better)
     def _score(self, obs, goal, obstacles, mask, actions) -> torch.Tensor:

@@ -35,6 +35,9 @@ class PlanPreview(TensorDictModuleBase):
         self.out_keys = list(planner.out_keys) + [K.PLAN_STATES, K.CANDIDATE_STATES] + (
             [K.HULL_LO, K.HULL_HI] if self.hull else [])
 
+    def keep_rows(self, index):
+        self.planner.keep_rows(index)
+
     def reset(self, *args, **kwargs):
         return self.planner.reset(*args, **kwargs)
 
