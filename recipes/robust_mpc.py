@@ -140,7 +140,13 @@ def run(options: Options) -> Path:
     from torchrl_park.data import collect_transitions, split_by_episode
     from torchrl_park.envs import HighwayParkingEnv, ParkingEnv
     from torchrl_park.evaluation import EVAL_SEED_BASE, env_dt, evaluate_policy
-    from torchrl_park.factory import default_cem, default_drop, make_planner, make_world_model, needs_fitting
+    from torchrl_park.factory import (
+        default_cem,
+        default_drop,
+        make_planner,
+        make_world_model,
+        needs_fitting,
+    )
     from torchrl_park.metrics import (
         summarize,
         summary_cells,
