@@ -39,25 +39,25 @@ action noise singly at their severe level, and everything combined (severe). Cut
 minutes on 2 shared cores: the mild levels (``combined_mild`` included), ``drag_severe`` and
 ``max_acceleration_severe`` (speed terms, still inside ``combined_severe``); ``--perturbations``
 takes any names of ``default_suite()``."""
-FULL_ENVS = "parking-v0,perpendicular,parallel"
+FULL_ENVS = "parking-v0,perpendicular,parallel,pillars"
+FULL_SUITE_ENVS = "parking-v0,perpendicular,parallel"
+"""Envs that get the whole mismatch suite in full mode; the others (pillars) run nominal only."""
 FULL_METHODS = ",".join(("notebook", "residual+cem", "residual+noise+cem", "ensemble+robust", "interval", "drop",
                          "oracle+cem", "oracle+robust"))
 """Full mode's methods: the issue's (the brake / random floors are cut: 0% success, and on
 parking-v0's 100 headline episodes they cost as much as a planner); ``--methods`` adds them."""
-# 250 decisions = 25 s on ParkingEnv (the main job parks in a median 11 s; 100 decisions cut most
-# episodes short) and 50 s on parking-v0.
-FULL_SEEDS, FULL_SUITE_SEEDS, FULL_EPISODES, FULL_HEADLINE_EPISODES, FULL_MAX_STEPS = 2, 1, 10, 50, 250
-QUICK_MAX_STEPS = 200
-"""Full-mode defaults, sized for <= 60 minutes on 2 cores (estimated ~58 min from per-job
-times measured while the 2 cores were shared with 2 other busy processes): 2 training seeds x 50 fixed episodes
-on nominal parking-v0 (100 pooled, the headline), 1 seed x 10 episodes (one batched ParkingEnv
-call) on every other cell, 100 decisions per episode at most (10 s ParkingEnv, 20 s parking-v0;
-a cut episode counts as a timeout)."""
+FULL_SEEDS, FULL_SUITE_SEEDS, FULL_EPISODES, FULL_HEADLINE_EPISODES, FULL_MAX_SECONDS = 2, 1, 10, 50, 30.0
+QUICK_MAX_SECONDS = 20.0
+"""Full-mode defaults, sized for <= 60 minutes on 2 cores: 2 training seeds x 50 fixed
+episodes on nominal parking-v0 (100 pooled, the headline), 1 seed x 10 episodes (one batched
+call) on every other cell, episodes cut at 30 s of simulated time (ParkingEnv's own limit,
+300 decisions; 150 decisions on parking-v0, whose own limit is 100 s; a cut episode counts as
+a timeout)."""
 
 
 @dataclass
 class BenchmarkOptions:
-    """Every field is a command-line flag (``--max-steps`` for ``max_steps``)."""
+    """Every field is a command-line flag (``--max-seconds`` for ``max_seconds``)."""
 
     out: str = field(default="runs/benchmark", metadata={"help": "output folder (created)"})
     quick: bool = field(default=False, metadata={
@@ -76,11 +76,14 @@ class BenchmarkOptions:
     headline_episodes: int = field(default=0, metadata={
         "help": f"episodes of the nominal parking-v0 jobs, the headline number (default: "
                 f"{FULL_HEADLINE_EPISODES} per seed; quick: --episodes)"})
-    max_steps: int = field(default=-1, metadata={
-        "help": f"decisions per episode at most, 0 = the env's own limit (default: {FULL_MAX_STEPS}; "
-                f"quick: {QUICK_MAX_STEPS})"})
+    max_seconds: float = field(default=-1.0, metadata={
+        "help": f"simulated seconds per episode at most, 0 = the env's own limit (default: "
+                f"{FULL_MAX_SECONDS:g}; quick: {QUICK_MAX_SECONDS:g})"})
+    suite_envs: str = field(default="", metadata={
+        "help": f"envs that run every perturbation; the others run nominal only (default: all; "
+                f"full mode without --envs: {FULL_SUITE_ENVS})"})
     episodes_per_batch: int = field(default=0, metadata={
-        "help": "ParkingEnv episodes run side by side (planners plan them in one call); "
+        "help": "episodes run side by side in one batched env (planners plan them in one call); "
                 "default: min(episodes, 10)"})
     trajectories: int = field(default=6, metadata={
         "help": "nominal episodes drawn per method and env (first seed)"})
@@ -106,7 +109,8 @@ class BenchmarkOptions:
             methods=self.methods or ("" if quick else FULL_METHODS),
             headline_episodes=self.headline_episodes or (episodes if quick else FULL_HEADLINE_EPISODES),
             episodes_per_batch=self.episodes_per_batch or min(episodes, 10),
-            max_steps=self.max_steps if self.max_steps >= 0 else (QUICK_MAX_STEPS if quick else FULL_MAX_STEPS),
+            max_seconds=self.max_seconds if self.max_seconds >= 0 else (QUICK_MAX_SECONDS if quick else FULL_MAX_SECONDS),
+            suite_envs=self.suite_envs or (FULL_SUITE_ENVS if not (quick or self.envs) else ""),
         )
 
 
@@ -190,8 +194,10 @@ def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -
         f"Training seeds {options.first_seed}..{options.first_seed + options.seeds - 1}; "
         f"{options.episodes} evaluation episodes per job ({options.headline_episodes} on nominal "
         f"{HEADLINE_ENV}; env seeds from EVAL_SEED_BASE), "
-        f"max steps {options.max_steps or 'env default'}; {options.episodes_per_batch} ParkingEnv "
-        "episodes per batch (planning ms is then the time of one batched call).", "",
+        f"episodes cut at {options.max_seconds:g} s of simulated time" if options.max_seconds else
+        "episodes run to the env's own limit",
+        f"; {options.episodes_per_batch} episodes per batch (planning ms is then the time of one "
+        "batched call for the episodes still running).", "",
         f"Envs: {options.envs}. Conditions: {', '.join(sorted({r.job.perturbation.name for r in results}))}.", "",
         "Rates: percentage [95% Wilson interval]; times and errors: median [IQR]. `strict` is "
         "ParkingEnv's strict test (on highway-env: `is_success_strict`); smoothness in normalised "
@@ -228,10 +234,24 @@ def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -
     return written
 
 
+def max_steps(env: str, seconds: float) -> int | None:
+    """Decisions in ``seconds`` of ``env``'s simulated time (None: the env's own limit)."""
+    import math
+
+    from torchrl_park.runner import env_config
+
+    if not seconds:
+        return None
+    config = env_config(env)
+    dt = float(config.dt) if hasattr(config, "dt") else 1.0 / config.policy_frequency
+    return max(1, math.ceil(seconds / dt - 1e-9))
+
+
 def build_jobs(options: BenchmarkOptions) -> list:
-    """The job grid of resolved ``options``: every method x env x seed x condition, with the
-    headline cells (nominal ``parking-v0``) at ``headline_episodes`` and the other cells run
-    for the first ``suite_seeds`` training seeds only."""
+    """The job grid of resolved ``options``: every method x env x seed x condition (only nominal
+    outside ``suite_envs``), with the headline cells (nominal ``parking-v0``) at
+    ``headline_episodes`` and the other cells run for the first ``suite_seeds`` training seeds
+    only; episodes cut at ``max_seconds`` of each env's simulated time."""
     from torchrl_park.methods import get_methods
     from torchrl_park.mismatch import default_suite, select
     from torchrl_park.runner import make_grid
@@ -241,11 +261,17 @@ def build_jobs(options: BenchmarkOptions) -> list:
     if options.perturbations:
         suite = select(default_suite(quick=False), _names(options.perturbations))
     seeds = list(range(options.first_seed, options.first_seed + options.seeds))
-    jobs = make_grid(methods, _names(options.envs), seeds, suite, num_episodes=options.episodes,
-                     max_steps=options.max_steps or None, quick=options.quick,
+    envs = _names(options.envs)
+    jobs = make_grid(methods, envs, seeds, suite, num_episodes=options.episodes, quick=options.quick,
                      episodes_per_batch=options.episodes_per_batch)
     if not jobs:
         raise ValueError("the grid is empty: no method supports the chosen envs")
+    suite_envs = set(_names(options.suite_envs) or envs)
+    unknown = sorted(suite_envs - set(envs))
+    if unknown:
+        raise ValueError(f"--suite-envs {unknown} are not among --envs {envs}")
+    jobs = [dataclasses.replace(j, max_steps=max_steps(j.env, options.max_seconds)) for j in jobs
+            if j.env in suite_envs or j.perturbation.name == "nominal"]
 
     def headline(job):
         return job.env == HEADLINE_ENV and job.perturbation.name == "nominal"
