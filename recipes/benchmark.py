@@ -40,8 +40,10 @@ minutes on 2 shared cores: the mild levels (``combined_mild`` included), ``drag_
 ``max_acceleration_severe`` (speed terms, still inside ``combined_severe``); ``--perturbations``
 takes any names of ``default_suite()``."""
 FULL_ENVS = "parking-v0,perpendicular,parallel,pillars"
-FULL_SUITE_ENVS = "parking-v0,perpendicular,parallel"
-"""Envs that get the whole mismatch suite in full mode; the others (pillars) run nominal only."""
+FULL_SUITE_ENVS = "parking-v0,perpendicular"
+"""Envs that get the whole mismatch suite in full mode; the others (parallel, pillars) run
+nominal only. Parallel's suite alone would cost ~25 min on 2 cores (its robust-planner
+episodes run to the 30 s limit); ``--suite-envs parking-v0,perpendicular,parallel`` runs it."""
 FULL_METHODS = ",".join(("notebook", "residual+cem", "residual+noise+cem", "ensemble+robust", "interval", "drop",
                          "oracle+cem", "oracle+robust"))
 """Full mode's methods: the issue's (the brake / random floors are cut: 0% success, and on

@@ -193,7 +193,7 @@ def test_full_mode_grid_is_the_planned_one():
     assert not any(j.env == "parking-v0" and j.perturbation.dynamics_changes for j in jobs)
     names = {j.perturbation.name for j in jobs if j.env == "perpendicular"}
     assert {"nominal", "combined_severe", "steering_gain_severe", "obs_noise_severe"} <= names
-    assert {j.perturbation.name for j in jobs if j.env == "pillars"} == {"nominal"}
+    assert {j.perturbation.name for j in jobs if j.env in ("pillars", "parallel")} == {"nominal"}
     assert {j.max_steps for j in jobs if j.env == "perpendicular"} == {300}  # 30 s at 10 Hz
     assert {j.max_steps for j in jobs if j.env == "parking-v0"} == {150}  # 30 s at 5 Hz
     quick = recipe.build_jobs(recipe.parse_options(["--quick"]).resolved())
