@@ -321,6 +321,19 @@ def test_ray_backend_without_ray_is_a_clear_error(monkeypatch):
         run_jobs([], backend="ray")
 
 
+def test_process_workers_get_single_threaded_math_libraries(monkeypatch):
+    import os
+
+    from torchrl_park.runner import WORKER_ENV, _Executor
+
+    monkeypatch.setenv("MKL_NUM_THREADS", "7")
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    with _Executor("process", 1, None, progress=False) as executor:
+        seen = executor.map(os.getenv, list(WORKER_ENV), desc="env")
+    assert seen == list(WORKER_ENV.values())
+    assert os.environ["MKL_NUM_THREADS"] == "7" and "OMP_NUM_THREADS" not in os.environ  # restored
+
+
 def test_pooled_and_robustness_rows(serial_results):
     rows = pooled_rows(serial_results)
     assert len(rows) == 4  # 2 methods x 2 perturbations, pooled over 2 seeds

@@ -22,6 +22,7 @@ import contextlib
 import dataclasses
 import math
 import multiprocessing
+import os
 import random
 import time
 import zlib
@@ -198,6 +199,13 @@ def run_job(job: Job) -> JobResult:
 
 
 # ---- backends ------------------------------------------------------------------------------
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+"""Set for worker processes before they start. ``torch.set_num_threads(1)`` does not reach
+MKL's vector-math threading (``vmsCos`` etc. ran an OpenMP team of 2 in every worker): two
+workers on two cores then spun against each other, and a DROP job on parking-v0 ran ~25x slower
+than alone (2.5 s instead of 0.1 s per decision)."""
+
+
 def _init_worker() -> None:
     torch.set_num_threads(1)
 
@@ -229,6 +237,10 @@ class _Executor:
 
     def __enter__(self):
         if self.backend == "process":
+            # Workers spawn lazily (at submit) and inherit the environment then: keep WORKER_ENV
+            # set while the pool lives, restore the caller's values on exit.
+            self._saved_env = {key: os.environ.get(key) for key in WORKER_ENV}
+            os.environ.update(WORKER_ENV)
             self._pool = ProcessPoolExecutor(max_workers=self.workers, initializer=_init_worker,
                                              mp_context=multiprocessing.get_context("spawn"))
         elif self.backend == "ray":
@@ -245,6 +257,11 @@ class _Executor:
     def __exit__(self, *exc):
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
+            for key, value in self._saved_env.items():
+                if value is None:
+                    os.environ.pop(key, None)
+                else:
+                    os.environ[key] = value
         if self._started_ray:
             self._ray.shutdown()
         return False
@@ -264,7 +281,7 @@ class _Executor:
                     out[futures[future]] = future.result()
                     bar.update()
             else:
-                remote = self._ray.remote(num_cpus=1)(_call_single_threaded)
+                remote = self._ray.remote(num_cpus=1, runtime_env={"env_vars": WORKER_ENV})(_call_single_threaded)
                 refs = {remote.remote(fn, item): i for i, item in enumerate(items)}
                 pending = list(refs)
                 while pending:
