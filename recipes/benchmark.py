@@ -44,8 +44,8 @@ FULL_SUITE_ENVS = "parking-v0,perpendicular"
 """Envs that get the whole mismatch suite in full mode; the others (parallel, pillars) run
 nominal only. Parallel's suite alone would cost ~25 min on 2 cores (its robust-planner
 episodes run to the 30 s limit); ``--suite-envs parking-v0,perpendicular,parallel`` runs it."""
-FULL_METHODS = ",".join(("notebook", "residual+cem", "residual+noise+cem", "ensemble+robust", "interval", "drop",
-                         "oracle+cem", "oracle+robust"))
+FULL_METHODS = ",".join(("notebook", "residual+cem", "residual+noise+cem", "prior+cem", "ensemble+robust",
+                         "interval", "drop", "oracle+cem", "oracle+robust"))
 """Full mode's methods: the issue's (the brake / random floors are cut: 0% success, and on
 parking-v0's 100 headline episodes they cost as much as a planner); ``--methods`` adds them."""
 FULL_SEEDS, FULL_SUITE_SEEDS, FULL_EPISODES, FULL_HEADLINE_EPISODES, FULL_MAX_SECONDS = 2, 1, 10, 50, 30.0

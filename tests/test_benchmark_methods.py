@@ -34,7 +34,7 @@ def job(name, env="perpendicular", seed=0, **kwargs):
 
 
 def test_all_issue_methods_registered():
-    expected = {"notebook", "residual+cem", "residual+noise+cem", "ensemble+robust", "interval", "drop",
+    expected = {"notebook", "residual+cem", "residual+noise+cem", "prior+cem", "ensemble+robust", "interval", "drop",
                 "oracle+cem", "oracle+robust"}
     assert expected <= set(METHODS)
     assert METHODS["oracle+cem"].supports("highway") and METHODS["oracle+cem"].supports("parking")

@@ -12,6 +12,7 @@ method              model                                        planner
 notebook            StructuredModel, notebook schedule           CEM, notebook settings
 residual+cem        ResidualModel                                improved CEM
 residual+noise+cem  ResidualModel, bounded-noise training loss   improved CEM
+prior+cem           PriorResidualModel [1]                       improved CEM
 ensemble+robust     5 x PriorResidualModel (bootstrapped) [1]    robust CEM (min over set)
 interval            PriorResidualModel [1]                       interval-hull CEM
 drop                5 x PriorResidualModel (bootstrapped) [1]    DROP
@@ -318,6 +319,8 @@ METHOD_SPECS = (
            build=build_cem, prepare=prepare_residual, report=report_model_error),
     Method("residual+noise+cem", "residual model trained with bounded Gaussian input noise + improved CEM",
            build=build_cem, prepare=prepare_residual_noise, report=report_model_error),
+    Method("prior+cem", "physics-prior+residual model + improved CEM (ensemble+robust's nominal counterpart)",
+           build=build_cem, prepare=prepare_prior_residual, report=report_model_error),
     Method("ensemble+robust", "5 bootstrapped physics-prior+residual models + robust CEM (worst member)",
            build=build_robust, prepare=prepare_prior_ensemble, report=report_model_error),
     Method("interval", "physics-prior+residual model + interval-hull CEM (eps = held-out error q90 per dim)",
