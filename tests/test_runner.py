@@ -102,8 +102,11 @@ class RecordingPolicy(ConstantPolicy):
         super().__init__()
         self.sizes, self.kept = [], []
 
+    out_keys = ["action", "call"]
+
     def forward(self, td):
         self.sizes.append(td.batch_size[0])
+        td.set("call", torch.full((*td.batch_size, 1), float(len(self.sizes))))
         return super().forward(td)
 
     def keep_rows(self, index):
@@ -113,9 +116,11 @@ class RecordingPolicy(ConstantPolicy):
 def test_batched_evaluation_plans_only_for_running_episodes():
     config = dataclasses.replace(SHORT, max_episode_steps=60)
     policy = RecordingPolicy()
-    metrics, _ = evaluate_policy(make_env_factory(config, NOMINAL, batch_size=4), policy, 3,
-                                 seed=EVAL_SEED_BASE + 3, progress=False)
+    metrics, rollouts = evaluate_policy(make_env_factory(config, NOMINAL, batch_size=4), policy, 3,
+                                        seed=EVAL_SEED_BASE + 3, progress=False)
     steps = [m.steps for m in metrics]
+    for r in rollouts:  # each recorded step keeps the output of its own policy call
+        assert r["call"].squeeze(-1).tolist() == [float(t + 1) for t in range(r.batch_size[0])]
     assert len(set(steps)) > 1, "episodes of equal length would not test the shrinking"
     # the filler 4th row is never planned for; then a row leaves as soon as its episode ends
     assert policy.sizes == [sum(n > t for n in steps) for t in range(max(steps))]

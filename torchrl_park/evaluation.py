@@ -123,9 +123,12 @@ def _act(policy, td: TensorDictBase, rows: torch.Tensor) -> TensorDictBase:
     keys = (set(sub.keys(True, True)) - before) | (set(getattr(policy, "out_keys", ())) & set(sub.keys(True, True)))
     for key in keys:
         value = sub.get(key)
-        if key not in before:
-            td.set(key, torch.zeros((td.batch_size[0], *value.shape[1:]), dtype=value.dtype, device=value.device))
-        td.get(key)[rows.to(value.device)] = value
+        if key in before:  # a fresh tensor: the carried one is shared with the last recorded step
+            full = td.get(key).clone()
+        else:
+            full = torch.zeros((td.batch_size[0], *value.shape[1:]), dtype=value.dtype, device=value.device)
+        full[rows.to(value.device)] = value
+        td.set(key, full)
     return td
 
 
