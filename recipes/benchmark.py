@@ -240,13 +240,12 @@ def max_steps(env: str, seconds: float) -> int | None:
     """Decisions in ``seconds`` of ``env``'s simulated time (None: the env's own limit)."""
     import math
 
+    from torchrl_park.evaluation import config_dt
     from torchrl_park.runner import env_config
 
     if not seconds:
         return None
-    config = env_config(env)
-    dt = float(config.dt) if hasattr(config, "dt") else 1.0 / config.policy_frequency
-    return max(1, math.ceil(seconds / dt - 1e-9))
+    return max(1, math.ceil(seconds / config_dt(env_config(env)) - 1e-9))
 
 
 def build_jobs(options: BenchmarkOptions) -> list:

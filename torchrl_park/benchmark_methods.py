@@ -206,14 +206,10 @@ def exact_car_model(dynamics, dt: float):
 
 def exact_dynamics(ctx: MethodContext):
     """The env's own car: its nominal CarDynamics (ParkingEnv) or HighwayVehicleParams."""
-    from torchrl_park.modules.highway_vehicle import HighwayVehicleParams
-    from torchrl_park.runner import env_config
-
-    if ctx.env_kind == "highway":
-        return HighwayVehicleParams.from_config(env_config(ctx.env_name))
-    if ctx.nominal_dynamics is None:
+    car = model_dynamics(ctx) or ctx.nominal_dynamics
+    if car is None:
         raise ValueError(f"oracle methods need the env's exact dynamics; {ctx.env_name!r} has none")
-    return ctx.nominal_dynamics
+    return car
 
 
 # ---- prepare / build / report (module-level so they pickle by reference) ---------------------
@@ -229,18 +225,12 @@ def prepare_residual_noise(ctx):
     return fit(ctx, "residual", noise=True)
 
 
-def set_model_kind(ctx: MethodContext) -> str:
-    """The model of the robust / interval / DROP methods: the physics prior + residual. On
-    highway-env the prior has highway-env's structure (``model_dynamics``): with ParkingEnv's
-    structure (slip-direction velocity, 3 m/s cap) the held-out one-step MSE was 0.72 against
-    0.0065 with it (training data of seed 0; no evaluation episode involved)."""
-    return "prior_residual"
-
-
 def model_dynamics(ctx: MethodContext):
     """What ``make_world_model`` is told about the env's car: ``HighwayVehicleParams`` on
     highway-env (the prior's structure and documented limits; its *values* are learned), None on
-    ParkingEnv (``PriorResidualModel``'s defaults)."""
+    ParkingEnv (``PriorResidualModel``'s defaults). With ParkingEnv's structure (slip-direction
+    velocity, 3 m/s cap) the prior's held-out one-step MSE on highway-env was 0.72 against 0.0065
+    with highway-env's (training data of seed 0; no evaluation episode involved)."""
     from torchrl_park.modules.highway_vehicle import HighwayVehicleParams
     from torchrl_park.runner import env_config
 
@@ -250,11 +240,11 @@ def model_dynamics(ctx: MethodContext):
 
 
 def prepare_prior_ensemble(ctx):
-    return fit(ctx, set_model_kind(ctx), ensemble_size=ENSEMBLE_SIZE)
+    return fit(ctx, "prior_residual", ensemble_size=ENSEMBLE_SIZE)
 
 
 def prepare_prior_residual(ctx):
-    return fit(ctx, set_model_kind(ctx))
+    return fit(ctx, "prior_residual")
 
 
 def build_notebook(ctx):

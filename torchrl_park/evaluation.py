@@ -50,16 +50,23 @@ def _config(env: EnvBase):
     return config
 
 
+def config_dt(config) -> float | None:
+    """Seconds per decision of a ParkingConfig (``dt``) or HighwayParkingConfig
+    (``1 / policy_frequency``); None for anything else."""
+    if hasattr(config, "dt"):
+        return float(config.dt)
+    if hasattr(config, "policy_frequency"):
+        return 1.0 / float(config.policy_frequency)
+    return None
+
+
 def env_dt(env: EnvBase) -> float:
     """Seconds per decision of a ParkingEnv / HighwayParkingEnv (possibly transformed or batched)."""
-    inner = base_env(env)
-    config = _config(env)
-    if config is not None and hasattr(config, "dt"):
-        return float(config.dt)
-    if config is not None and hasattr(config, "policy_frequency"):
-        return 1.0 / float(config.policy_frequency)
-    raise ValueError(f"cannot tell the decision period of {type(inner).__name__}: it has no "
-                     "config.dt or config.policy_frequency")
+    dt = config_dt(_config(env))
+    if dt is None:
+        raise ValueError(f"cannot tell the decision period of {type(base_env(env)).__name__}: it has "
+                         "no config.dt or config.policy_frequency")
+    return dt
 
 
 def episode_step_limit(env: EnvBase) -> int:

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from torchrl_park.evaluation import EVAL_SEED_BASE, evaluate_policy
+from torchrl_park.evaluation import EVAL_SEED_BASE, config_dt, evaluate_policy
 from torchrl_park.methods import Method, MethodContext
 from torchrl_park.metrics import TIMING_FIELDS, EpisodeMetrics, summarize
 from torchrl_park.mismatch import NOMINAL, Perturbation, env_kind, make_env_factory
@@ -134,7 +134,7 @@ class Job:
         kind = env_kind(config)
         return MethodContext(
             env_name=self.env, env_kind=kind, seed=self.seed,
-            dt=float(config.dt) if hasattr(config, "dt") else 1.0 / config.policy_frequency,
+            dt=config_dt(config),
             env_factory=make_env_factory(config, NOMINAL, seed=self.seed),
             nominal_dynamics=getattr(config, "dynamics", None), quick=self.quick,
             device=self.device, artifact=artifact,
