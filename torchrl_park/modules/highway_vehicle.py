@@ -92,8 +92,8 @@ class HighwayVehicleModel(nn.Module):
         beta = torch.atan(0.5 * torch.tan(act[..., 1] * self.max_steering))
         h = 1.0 / self.params.simulation_frequency
         for _ in range(self.substeps):
-            a = torch.minimum(accel, self.max_speed - speed)  # clip_actions' soft speed limit
-            a = torch.where(speed > self.max_speed, a, accel)
+            # clip_actions' soft speed limit
+            a = torch.where(speed > self.max_speed, torch.minimum(accel, self.max_speed - speed), accel)
             a = torch.where(speed < -self.max_speed, torch.maximum(accel, -self.max_speed - speed), a)
             x = x + h * speed * torch.cos(heading + beta)
             y = y + h * speed * torch.sin(heading + beta)
