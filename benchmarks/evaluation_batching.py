@@ -26,10 +26,10 @@ def main() -> None:
     torch.set_num_threads(1)
 
     from torchrl_park.envs import ParkingConfig
-    from torchrl_park.evaluation import EVAL_SEED_BASE, evaluate_policy
-    from torchrl_park.mismatch import NOMINAL, make_env_factory
-    from torchrl_park.modules.bicycle import KinematicBicycleModel
-    from torchrl_park.modules.planners import CEMConfig, CEMPlanner
+    from torchrl_park.evaluation.episodes import EVAL_SEED_BASE, evaluate_policy
+    from torchrl_park.evaluation.mismatch import NOMINAL, make_env_factory
+    from torchrl_park.models.bicycle import KinematicBicycleModel
+    from torchrl_park.planning.planners import CEMConfig, CEMPlanner
 
     config = ParkingConfig(scenario=args.scenario, max_episode_steps=args.max_steps)
     timings, lots = {}, {}

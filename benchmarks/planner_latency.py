@@ -29,8 +29,8 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from torchrl_park.modules.cost import CostConfig, goal_reward
-from torchrl_park.modules.planners import CEMConfig, CEMPlanner, RobustCEMPlanner
+from torchrl_park.planning.cost import CostConfig, goal_reward
+from torchrl_park.planning.planners import CEMConfig, CEMPlanner, RobustCEMPlanner
 
 
 class StandInMLPEnsemble(nn.Module):
@@ -59,8 +59,8 @@ class StandInMLPEnsemble(nn.Module):
 def make_model(kind: str, members: int) -> nn.Module:
     if kind == "mlp":
         return StandInMLPEnsemble(members)
-    from torchrl_park.modules.ensemble import make_ensemble
-    from torchrl_park.modules.world_models import ResidualModel
+    from torchrl_park.models.ensemble import make_ensemble
+    from torchrl_park.models.world_models import ResidualModel
 
     ensemble = make_ensemble(ResidualModel, members, hidden_size=64, num_blocks=2)
     # Latency only, no training: a damped output layer keeps the untrained members' predicted
@@ -230,9 +230,9 @@ def collision_cost_rows(k: int, n: int, h: int, repeats: int) -> None:
     """Cost of scoring one iteration's [K, N, H] predicted states on realistic (bicycle) motion,
     with and without the lot's obstacles (culling + broad phase + exact test included)."""
     from torchrl_park.envs.dynamics import CarDynamics
-    from torchrl_park.modules.bicycle import KinematicBicycleModel
-    from torchrl_park.modules.cost import cull_obstacles, footprint_reach, trajectory_return
-    from torchrl_park.modules.planners import centre_region, rollout_members
+    from torchrl_park.models.bicycle import KinematicBicycleModel
+    from torchrl_park.planning.cost import cull_obstacles, footprint_reach, trajectory_return
+    from torchrl_park.planning.planners import centre_region, rollout_members
 
     gen = torch.Generator().manual_seed(0)
     members = [CarDynamics(steering_gain=0.8 + 0.1 * i) for i in range(k)]
@@ -261,7 +261,7 @@ def quality(args) -> None:
     from tqdm import tqdm
 
     from torchrl_park.envs.parking import ParkingEnv
-    from torchrl_park.modules.bicycle import KinematicBicycleModel
+    from torchrl_park.models.bicycle import KinematicBicycleModel
 
     model = KinematicBicycleModel()
     print(f"quality: scenario={args.scenario} episodes={args.episodes} max_steps={args.max_steps} (oracle model)")

@@ -12,7 +12,7 @@ evaluation episodes (env seeds ``EVAL_SEED_BASE + i``) of the perturbed env. Wri
 ``results.csv`` (pooled over training seeds), ``results_per_seed.csv``,
 ``success_vs_mismatch_<env>.png`` and ``trajectories_<env>_<method>.png``.
 
-Methods come from the registry in ``torchrl_park.methods``; modules listed in
+Methods come from the registry in ``torchrl_park.evaluation.methods``; modules listed in
 ``METHOD_MODULES`` (and ``--method-modules``) are imported first so that their
 ``register_method`` calls run. Adding a method needs no change here.
 """
@@ -28,7 +28,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-METHOD_MODULES = ("torchrl_park.methods", "torchrl_park.benchmark_methods")
+METHOD_MODULES = ("torchrl_park.evaluation.methods", "torchrl_park.evaluation.catalogue")
 """Imported before the grid is built; a module that does not exist (yet) is skipped."""
 QUICK_ENVS = "perpendicular,parking-v0"
 HEADLINE_ENV = "parking-v0"
@@ -144,7 +144,7 @@ def import_method_modules(extra: list[str]) -> None:
 
 def display_row(row: dict, extra_keys=()) -> dict:
     """The human-readable cells of one pooled row (+ the methods' ``report`` numbers)."""
-    from torchrl_park.metrics import summary_cells
+    from torchrl_park.evaluation.metrics import summary_cells
 
     return {
         "method": row["method"], "perturbation": row["perturbation"],
@@ -178,9 +178,9 @@ def timing_lines(results) -> list[str]:
 
 
 def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -> list[Path]:
-    from torchrl_park.methods import METHODS
-    from torchrl_park.metrics import to_markdown, write_csv, write_text_atomic
-    from torchrl_park.runner import mismatch_curve, pooled_rows, robustness_rows
+    from torchrl_park.evaluation.methods import METHODS
+    from torchrl_park.evaluation.metrics import to_markdown, write_csv, write_text_atomic
+    from torchrl_park.evaluation.runner import mismatch_curve, pooled_rows, robustness_rows
     from torchrl_park.viz.figures import plot_success_vs_mismatch, plot_trajectories
 
     written = []
@@ -203,7 +203,7 @@ def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -
         f"Envs: {options.envs}. Conditions: {', '.join(sorted({r.job.perturbation.name for r in results}))}.", "",
         "Rates: percentage [95% Wilson interval]; times and errors: median [IQR]. `strict` is "
         "ParkingEnv's strict test (on highway-env: `is_success_strict`); smoothness in normalised "
-        "action units (see torchrl_park.metrics).", "",
+        "action units (see torchrl_park.evaluation.metrics).", "",
         "## Methods", "",
         *[f"- `{m}`: {METHODS[m].description if m in METHODS else ''}" for m in methods], "",
         "## Robustness over the mismatch suite (mean and worst case)", "",
@@ -240,8 +240,8 @@ def max_steps(env: str, seconds: float) -> int | None:
     """Decisions in ``seconds`` of ``env``'s simulated time (None: the env's own limit)."""
     import math
 
-    from torchrl_park.evaluation import config_dt
-    from torchrl_park.runner import env_config
+    from torchrl_park.evaluation.episodes import config_dt
+    from torchrl_park.evaluation.runner import env_config
 
     if not seconds:
         return None
@@ -253,9 +253,9 @@ def build_jobs(options: BenchmarkOptions) -> list:
     outside ``suite_envs``), with the headline cells (nominal ``parking-v0``) at
     ``headline_episodes`` and the other cells run for the first ``suite_seeds`` training seeds
     only; episodes cut at ``max_seconds`` of each env's simulated time."""
-    from torchrl_park.methods import get_methods
-    from torchrl_park.mismatch import default_suite, select
-    from torchrl_park.runner import make_grid
+    from torchrl_park.evaluation.methods import get_methods
+    from torchrl_park.evaluation.mismatch import default_suite, select
+    from torchrl_park.evaluation.runner import make_grid
 
     methods = get_methods(_names(options.methods) or None)
     suite = default_suite(quick=options.quick)
@@ -289,7 +289,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     options = parse_options(argv).resolved()
     import_method_modules(_names(options.method_modules))
 
-    from torchrl_park.runner import BACKENDS, run_jobs
+    from torchrl_park.evaluation.runner import BACKENDS, run_jobs
 
     if options.backend not in BACKENDS:
         raise ValueError(f"--backend must be one of {list(BACKENDS)}, got {options.backend!r}")

@@ -136,10 +136,10 @@ def main(argv: list[str] | None = None) -> Path:
 
 def run(options: Options) -> Path:
     # Heavy imports after validation, so a bad option fails in a fraction of a second.
-    from torchrl_park.checkpoint import save_checkpoint
+    from torchrl_park.models.checkpoint import save_checkpoint
     from torchrl_park.data import collect_transitions, split_by_episode
     from torchrl_park.envs import HighwayParkingEnv, ParkingEnv
-    from torchrl_park.evaluation import EVAL_SEED_BASE, env_dt, evaluate_policy
+    from torchrl_park.evaluation.episodes import EVAL_SEED_BASE, env_dt, evaluate_policy
     from torchrl_park.factory import (
         default_cem,
         default_drop,
@@ -147,20 +147,20 @@ def run(options: Options) -> Path:
         make_world_model,
         needs_fitting,
     )
-    from torchrl_park.metrics import (
+    from torchrl_park.evaluation.metrics import (
         summarize,
         summary_cells,
         to_markdown,
         write_csv,
         write_text_atomic,
     )
-    from torchrl_park.modules.cost import HIGHWAY_REWARD_WEIGHTS_METRES, CostConfig
-    from torchrl_park.modules.highway_vehicle import HighwayVehicleParams
-    from torchrl_park.modules.noise import BoundedGaussianNoise, NoiseAugmentation
-    from torchrl_park.modules.planners import IntervalConfig
-    from torchrl_park.modules.preview import PlanPreview
-    from torchrl_park.train import TrainConfig, fit_world_model, one_step_mse, open_loop_error
-    from torchrl_park.viz.episodes import episodes_from_rollout
+    from torchrl_park.planning.cost import HIGHWAY_REWARD_WEIGHTS_METRES, CostConfig
+    from torchrl_park.models.highway_vehicle import HighwayVehicleParams
+    from torchrl_park.models.noise import BoundedGaussianNoise, NoiseAugmentation
+    from torchrl_park.planning.planners import IntervalConfig
+    from torchrl_park.planning.preview import PlanPreview
+    from torchrl_park.models.train import TrainConfig, fit_world_model, one_step_mse, open_loop_error
+    from torchrl_park.evaluation.rollouts import episodes_from_rollout
     from torchrl_park.viz.figures import plot_loss_curves, plot_trajectories
 
     started = time.perf_counter()

@@ -6,7 +6,7 @@ Writes, under ``--output-dir``:
 * ``loss_curves.png`` — train and validation loss per epoch for the three models;
 * ``errors.md`` — one-step validation MSE and open-loop errors over 10/25/50 steps;
 * ``metrics.json`` — the same numbers plus the loss histories;
-* ``<model>.pt`` — checkpoints (``torchrl_park.checkpoint.load_checkpoint``).
+* ``<model>.pt`` — checkpoints (``torchrl_park.models.checkpoint.load_checkpoint``).
 
     python recipes/train_world_model.py --num-transitions 4000 --output-dir runs/world_model
 """
@@ -26,11 +26,11 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_park.checkpoint import save_checkpoint
+from torchrl_park.models.checkpoint import save_checkpoint
 from torchrl_park.cli import parse_dataclass
-from torchrl_park.modules.noise import BoundedGaussianNoise, NoiseAugmentation
-from torchrl_park.modules.world_models import ResidualModel, StructuredModel
-from torchrl_park.train import TrainConfig, fit_world_model, one_step_mse, open_loop_error
+from torchrl_park.models.noise import BoundedGaussianNoise, NoiseAugmentation
+from torchrl_park.models.world_models import ResidualModel, StructuredModel
+from torchrl_park.models.train import TrainConfig, fit_world_model, one_step_mse, open_loop_error
 
 
 @dataclass

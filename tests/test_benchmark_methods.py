@@ -9,9 +9,9 @@ import sys
 import pytest
 import torch
 
-from torchrl_park import benchmark_methods as bm
-from torchrl_park.methods import METHODS
-from torchrl_park.runner import Job, prepare_job
+from torchrl_park.evaluation import catalogue as bm
+from torchrl_park.evaluation.methods import METHODS
+from torchrl_park.evaluation.runner import Job, prepare_job
 
 NAMES = [m.name for m in bm.METHOD_SPECS]
 LEARNED = [m.name for m in bm.METHOD_SPECS if m.prepare is not None]
@@ -81,7 +81,7 @@ def test_learned_methods_share_one_data_budget():
 
 
 def test_ensemble_methods_are_model_sets():
-    from torchrl_park.modules.ensemble import Ensemble
+    from torchrl_park.models.ensemble import Ensemble
 
     j = job("ensemble+robust")
     artifact = prepare_job(j)
@@ -92,7 +92,7 @@ def test_ensemble_methods_are_model_sets():
 
 def test_oracle_set_brackets_nominal():
     from torchrl_park.envs.dynamics import CarDynamics
-    from torchrl_park.modules.bicycle import KinematicBicycleModel
+    from torchrl_park.models.bicycle import KinematicBicycleModel
 
     car = CarDynamics()
     models = bm.oracle_model_set(car, dt=0.1)
@@ -105,7 +105,7 @@ def test_oracle_set_brackets_nominal():
 
 
 def test_oracle_set_on_highway_scales_the_highway_car():
-    from torchrl_park.modules.highway_vehicle import HighwayVehicleModel, HighwayVehicleParams
+    from torchrl_park.models.highway_vehicle import HighwayVehicleModel, HighwayVehicleParams
 
     car = HighwayVehicleParams()
     models = bm.oracle_model_set(car, dt=car.dt)
@@ -134,7 +134,7 @@ def test_oracle_methods_use_the_exact_car_on_highway(name):
 
 
 def test_report_gives_multi_step_error_on_the_perturbed_env():
-    from torchrl_park.mismatch import default_suite, select
+    from torchrl_park.evaluation.mismatch import default_suite, select
 
     perturbation = select(default_suite(), ["steering_gain_severe"])[0]
     j = job("residual+cem", perturbation=perturbation)

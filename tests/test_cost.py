@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_park.modules.cost import (
+from torchrl_park.planning.cost import (
     CostConfig,
     collides_box,
     goal_reward,
@@ -17,7 +17,7 @@ from torchrl_park.modules.cost import (
     interval_trajectory_return,
     trajectory_return,
 )
-from torchrl_park.modules.geometry import (
+from torchrl_park.planning.geometry import (
     box_corners,
     boxes_overlap,
     ego_boxes,
@@ -225,7 +225,7 @@ def test_config_validation_and_env_defaults():
 
 
 def test_culling_far_obstacles_changes_no_score():
-    from torchrl_park.modules.cost import cull_obstacles, footprint_reach
+    from torchrl_park.planning.cost import cull_obstacles, footprint_reach
 
     config = CostConfig(gamma=0.9, safety_margin=0.2)
     gen = torch.Generator().manual_seed(7)

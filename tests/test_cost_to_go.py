@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from torchrl_park.modules.cost import CostConfig, trajectory_return
-from torchrl_park.modules.cost_to_go import CostToGo, CostToGoConfig, motion_primitives
+from torchrl_park.planning.cost import CostConfig, trajectory_return
+from torchrl_park.planning.cost_to_go import CostToGo, CostToGoConfig, motion_primitives
 
 # A small lattice keeps every test well under a second.
 SMALL = CostToGoConfig(cell_size=0.5, headings=16, extent=10.0)

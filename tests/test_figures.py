@@ -151,7 +151,7 @@ def test_trajectories_from_real_rollout(tmp_path):
     parking = pytest.importorskip("torchrl_park.envs.parking", reason="ParkingEnv not available")
     import torch
 
-    from torchrl_park.viz.episodes import episodes_from_rollout
+    from torchrl_park.evaluation.rollouts import episodes_from_rollout
 
     steps, batch = 10, 2
     env = parking.ParkingEnv("perpendicular", batch_size=(batch,), seed=0)

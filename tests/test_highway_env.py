@@ -18,7 +18,7 @@ from torchrl_park.envs.highway import (
     strict_parking_success,
 )
 from torchrl_park.envs.simulator import SuccessCriterion
-from torchrl_park.modules.geometry import box_corners
+from torchrl_park.planning.geometry import box_corners
 
 N_PARKED = 6
 

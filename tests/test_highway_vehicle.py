@@ -8,7 +8,7 @@ import torch
 
 from torchrl_park import contract as K
 from torchrl_park.envs.highway import HighwayParkingEnv
-from torchrl_park.modules.highway_vehicle import HighwayVehicleModel, HighwayVehicleParams
+from torchrl_park.models.highway_vehicle import HighwayVehicleModel, HighwayVehicleParams
 
 
 def test_model_matches_highway_env_in_free_space():

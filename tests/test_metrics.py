@@ -7,7 +7,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_park.metrics import (
+from torchrl_park.evaluation.metrics import (
     EpisodeMetrics,
     episode_metrics,
     summarize,

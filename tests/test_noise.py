@@ -6,7 +6,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase, TransformedEnv
 
-from torchrl_park.modules.noise import (
+from torchrl_park.models.noise import (
     BoundedGaussianNoise,
     BoundedNoiseTransform,
     NoiseAugmentation,

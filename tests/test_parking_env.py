@@ -20,7 +20,7 @@ from torchrl_park.envs import (
 from torchrl_park.envs.geometry import box_corners, make_box, points_in_box
 from torchrl_park.envs.scenarios import Layout, _walls
 from torchrl_park.envs.simulator import ParkingSimulator
-from torchrl_park.modules.bicycle import KinematicBicycleModel
+from torchrl_park.models.bicycle import KinematicBicycleModel
 
 CAR = CarDynamics()
 

@@ -10,9 +10,9 @@ from tensordict import TensorDict
 from torch import nn
 
 from torchrl_park.envs.dynamics import CarDynamics
-from torchrl_park.modules.bicycle import KinematicBicycleModel, speed_from_observation
-from torchrl_park.modules.cost import CostConfig, collides, trajectory_return
-from torchrl_park.modules.planners import (
+from torchrl_park.models.bicycle import KinematicBicycleModel, speed_from_observation
+from torchrl_park.planning.cost import CostConfig, collides, trajectory_return
+from torchrl_park.planning.planners import (
     CEMConfig,
     CEMPlanner,
     DROPConfig,
@@ -379,7 +379,7 @@ def test_interval_planner_needs_forward_interval():
 
 
 def test_bicycle_interval_soundness_if_available():
-    from torchrl_park.modules import interval as iv
+    from torchrl_park.models import interval as iv
 
     if not hasattr(iv, "kinematic_bicycle_interval"):
         pytest.skip("no bicycle forward_interval yet")
@@ -598,8 +598,8 @@ def test_world_model_runs_under_torchrl_model_based_env_and_cem_planner():
 
 
 def test_planners_run_on_the_project_ensemble():
-    from torchrl_park.modules.ensemble import make_ensemble
-    from torchrl_park.modules.world_models import ResidualModel
+    from torchrl_park.models.ensemble import make_ensemble
+    from torchrl_park.models.world_models import ResidualModel
 
     ensemble = make_ensemble(ResidualModel, 3, seed=0, hidden_size=16, num_blocks=1)
     obs = torch.cat([state(speed=1.0), state(x=2.0)])

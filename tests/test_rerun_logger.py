@@ -17,7 +17,7 @@ from rerun.chunk import RrdReader
 from tensordict import TensorDict
 
 from torchrl_park.envs.dynamics import CarDynamics
-from torchrl_park.viz.episodes import split_rollout
+from torchrl_park.evaluation.rollouts import split_rollout
 from torchrl_park.viz.rerun_logger import RolloutLogger
 
 OBSTACLES = torch.tensor([

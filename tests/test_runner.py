@@ -12,8 +12,8 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_park.envs import ParkingConfig
-from torchrl_park.evaluation import EVAL_SEED_BASE, TUNING_SEED_BASE, evaluate_policy
-from torchrl_park.methods import (
+from torchrl_park.evaluation.episodes import EVAL_SEED_BASE, TUNING_SEED_BASE, evaluate_policy
+from torchrl_park.evaluation.methods import (
     METHODS,
     BrakePolicy,
     Method,
@@ -21,14 +21,14 @@ from torchrl_park.methods import (
     get_methods,
     register_method,
 )
-from torchrl_park.mismatch import (
+from torchrl_park.evaluation.mismatch import (
     NOMINAL,
     Perturbation,
     default_suite,
     make_env_factory,
     select,
 )
-from torchrl_park.runner import (
+from torchrl_park.evaluation.runner import (
     Job,
     env_config,
     fingerprint,
@@ -201,7 +201,7 @@ def test_mismatch_suite_changes_the_dynamics_and_keeps_the_layout():
 def test_noise_perturbation_perturbs_observations_reproducibly():
     noisy = select(default_suite(), ["obs_noise_severe"])[0]
     env = make_env_factory(SHORT, noisy)()
-    from torchrl_park.evaluation import seed_episode
+    from torchrl_park.evaluation.episodes import seed_episode
 
     seed_episode(env, 5)
     first = env.reset()
@@ -329,7 +329,7 @@ def test_ray_backend_without_ray_is_a_clear_error(monkeypatch):
 def test_process_workers_get_single_threaded_math_libraries(monkeypatch):
     import os
 
-    from torchrl_park.runner import WORKER_ENV, _Executor
+    from torchrl_park.evaluation.runner import WORKER_ENV, _Executor
 
     monkeypatch.setenv("MKL_NUM_THREADS", "7")
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)

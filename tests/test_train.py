@@ -5,13 +5,13 @@ import math
 import pytest
 import torch
 
-from torchrl_park.checkpoint import load_checkpoint, load_into, save_checkpoint
+from torchrl_park.models.checkpoint import load_checkpoint, load_into, save_checkpoint
 from torchrl_park.data import synthetic_bicycle_dataset
-from torchrl_park.modules.bicycle import KinematicBicycleModel
-from torchrl_park.modules.ensemble import make_ensemble
-from torchrl_park.modules.noise import BoundedGaussianNoise, NoiseAugmentation
-from torchrl_park.modules.world_models import PriorResidualModel, ResidualModel, StructuredModel
-from torchrl_park.train import TrainConfig, fit_world_model, one_step_mse, open_loop_error
+from torchrl_park.models.bicycle import KinematicBicycleModel
+from torchrl_park.models.ensemble import make_ensemble
+from torchrl_park.models.noise import BoundedGaussianNoise, NoiseAugmentation
+from torchrl_park.models.world_models import PriorResidualModel, ResidualModel, StructuredModel
+from torchrl_park.models.train import TrainConfig, fit_world_model, one_step_mse, open_loop_error
 
 
 def bicycle_dataset(num_episodes=20, steps=30, action_repeat=2, seed=0):

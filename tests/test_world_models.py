@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from torchrl_park.envs.dynamics import CarDynamics
-from torchrl_park.modules import interval as iv
-from torchrl_park.modules.bicycle import KinematicBicycleModel
-from torchrl_park.modules.ensemble import Ensemble, make_ensemble
-from torchrl_park.modules.world_models import (
+from torchrl_park.models import interval as iv
+from torchrl_park.models.bicycle import KinematicBicycleModel
+from torchrl_park.models.ensemble import Ensemble, make_ensemble
+from torchrl_park.models.world_models import (
     MODEL_TYPES,
     PriorResidualModel,
     ResidualModel,
@@ -271,7 +271,7 @@ def test_model_registry_names():
 
 
 def test_highway_prior_structure_is_close_to_highway_env_car_and_its_interval_sound():
-    from torchrl_park.modules.highway_vehicle import (
+    from torchrl_park.models.highway_vehicle import (
         HighwayVehicleModel,
         HighwayVehicleParams,
         highway_prior,

@@ -290,7 +290,7 @@ def synthetic_bicycle_dataset(num_episodes: int, steps: int, action_repeat: int 
     tests, benchmarks and sanity checks of the world models. Starts are uniform in a 20 m square
     with a uniform heading, at rest.
     """
-    from torchrl_park.modules.bicycle import KinematicBicycleModel
+    from torchrl_park.models.bicycle import KinematicBicycleModel
 
     if num_episodes < 1 or steps < 1 or action_repeat < 1:
         raise ValueError(f"num_episodes, steps and action_repeat must be >= 1, got "

@@ -9,15 +9,15 @@ import torch
 from torch import nn
 
 from torchrl_park.envs.dynamics import CarDynamics
-from torchrl_park.modules.bicycle import KinematicBicycleModel
-from torchrl_park.modules.cost import CostConfig
-from torchrl_park.modules.ensemble import make_ensemble
-from torchrl_park.modules.highway_vehicle import (
+from torchrl_park.models.bicycle import KinematicBicycleModel
+from torchrl_park.planning.cost import CostConfig
+from torchrl_park.models.ensemble import make_ensemble
+from torchrl_park.models.highway_vehicle import (
     HighwayVehicleModel,
     HighwayVehicleParams,
     highway_prior,
 )
-from torchrl_park.modules.planners import (
+from torchrl_park.planning.planners import (
     CEMConfig,
     CEMPlanner,
     DROPConfig,
@@ -26,7 +26,7 @@ from torchrl_park.modules.planners import (
     IntervalPlanner,
     RobustCEMPlanner,
 )
-from torchrl_park.modules.world_models import PriorResidualModel, ResidualModel, StructuredModel
+from torchrl_park.models.world_models import PriorResidualModel, ResidualModel, StructuredModel
 
 MODEL_KINDS = ("structured", "residual", "prior_residual", "oracle")
 """``oracle`` is the env's exact free-space dynamics (ParkingEnv's bicycle for a ``CarDynamics``,

@@ -1,7 +1,7 @@
 """Car geometry and kinematic-bicycle dynamics parameters, in one typed config.
 
 The same equations are implemented twice on purpose: in NumPy here (the simulator drives a
-pymunk control body with them) and in torch in ``torchrl_park.modules.bicycle`` (the oracle
+pymunk control body with them) and in torch in ``torchrl_park.models.bicycle`` (the oracle
 world model used by planners). A test checks that the two agree in free space.
 """
 

@@ -2,7 +2,7 @@
 
 A box is ``(cx, cy, half_length, half_width, cos h, sin h)``: the layout of the ``obstacles``
 and ``goal_slot`` keys. The planners have a batched torch counterpart in
-``torchrl_park.modules.geometry``.
+``torchrl_park.planning.geometry``.
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_park import contract as K
 from torchrl_park.envs.simulator import SuccessCriterion
-from torchrl_park.modules.geometry import box_corners
+from torchrl_park.planning.geometry import box_corners
 
 HIGHWAY_SCALES = np.array([100.0, 100.0, 5.0, 5.0, 1.0, 1.0])
 """highway-env's normalisation of the ego/goal vector (``parking-v0`` default config)."""

@@ -13,8 +13,8 @@ _EXPORTS = {
     "plot_trajectories": "torchrl_park.viz.figures",
     "plot_success_vs_mismatch": "torchrl_park.viz.figures",
     "wilson_interval": "torchrl_park.viz.figures",
-    "episodes_from_rollout": "torchrl_park.viz.episodes",
-    "split_rollout": "torchrl_park.viz.episodes",
+    "episodes_from_rollout": "torchrl_park.evaluation.rollouts",
+    "split_rollout": "torchrl_park.evaluation.rollouts",
 }
 
 __all__ = sorted(_EXPORTS)

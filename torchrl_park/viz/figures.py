@@ -18,7 +18,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
 from torchrl_park.io import atomic_open
-from torchrl_park.viz.episodes import box_polygons, pose_boxes
+from torchrl_park.evaluation.rollouts import box_polygons, pose_boxes
 
 CAR_LENGTH, CAR_WIDTH = 4.7, 1.9  # CarDynamics' default footprint (m)
 _Z_95 = 1.959963984540054
@@ -146,7 +146,7 @@ def plot_trajectories(episodes, path, *, title: str = "Evaluation episodes (top-
     Episodes on the same lot (same obstacles and slot, e.g. the same seed under several
     methods) share a panel; each distinct lot gets its own, up to ``max_panels`` (the rest are
     counted in the title), because paths drawn over another episode's parked cars mislead.
-    :func:`torchrl_park.viz.episodes.episodes_from_rollout` builds these from a rollout.
+    :func:`torchrl_park.evaluation.rollouts.episodes_from_rollout` builds these from a rollout.
     """
     if isinstance(episodes, Mapping):
         groups = {str(k): list(v) for k, v in episodes.items()}

@@ -30,7 +30,7 @@ import rerun.blueprint as rrb
 from tensordict import TensorDictBase
 
 from torchrl_park import contract
-from torchrl_park.viz.episodes import (
+from torchrl_park.evaluation.rollouts import (
     EPISODE_MODES,
     box_polygons,
     pose_boxes,

@@ -15,7 +15,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_park import contract as K
-from torchrl_park.modules.planners import (
+from torchrl_park.planning.planners import (
     IntervalConfig,
     IntervalPlanner,
     num_members,

@@ -7,7 +7,7 @@ below any non-crashing one) at that step and every later step of the horizon.
 
 Optionally (``cost_to_go_weight > 0``, the default) the last predicted state also pays
 ``cost_to_go_weight * V``, the obstacle-aware non-holonomic cost-to-go of
-``torchrl_park.modules.cost_to_go`` (metres of driving still needed), which is what lets a
+``torchrl_park.planning.cost_to_go`` (metres of driving still needed), which is what lets a
 4 s look-ahead park in a cluttered lot instead of stalling in a local minimum of the reward.
 
 Two flavours: point trajectories ``[..., H, 6]`` (nominal / robust CEM, DROP) and interval
@@ -23,8 +23,8 @@ from dataclasses import dataclass, field, fields
 import torch
 
 from torchrl_park.envs.dynamics import CarDynamics
-from torchrl_park.modules.cost_to_go import CostToGoConfig
-from torchrl_park.modules.geometry import boxes_overlap, ego_boxes, footprint_hull_of_state_box
+from torchrl_park.planning.cost_to_go import CostToGoConfig
+from torchrl_park.planning.geometry import boxes_overlap, ego_boxes, footprint_hull_of_state_box
 
 # highway-env parking-v0 weights [1, .3, 0, 0, .02, .02] act on [x/100, y/100, vx/5, vy/5, cos,
 # sin]; on our metre / m/s observation the same reward needs these weights.

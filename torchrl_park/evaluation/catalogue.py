@@ -37,7 +37,7 @@ import time
 
 import torch
 
-from torchrl_park.methods import Method, MethodContext, register_method
+from torchrl_park.evaluation.methods import Method, MethodContext, register_method
 
 NUM_TRANSITIONS = 2000
 """Random transitions per (env, training seed) in full mode (the issue's <= 2,000 budget)."""
@@ -90,8 +90,8 @@ HIGHWAY_ORACLE_FIELDS = {"wheelbase": "length", "steering_gain": "max_steering",
 # ---- shared pieces --------------------------------------------------------------------------
 def cost_config(ctx: MethodContext):
     """The planners' cost: the env's own reward weights and car size."""
-    from torchrl_park.modules.cost import HIGHWAY_REWARD_WEIGHTS_METRES, CostConfig
-    from torchrl_park.runner import env_config
+    from torchrl_park.planning.cost import HIGHWAY_REWARD_WEIGHTS_METRES, CostConfig
+    from torchrl_park.evaluation.runner import env_config
 
     if ctx.env_kind == "highway":
         return CostConfig(reward_weights=HIGHWAY_REWARD_WEIGHTS_METRES, car_length=5.0, car_width=2.0)
@@ -100,7 +100,7 @@ def cost_config(ctx: MethodContext):
 
 def cem_config(ctx: MethodContext, notebook: bool = False, kind: str = "cem"):
     from torchrl_park.factory import default_cem
-    from torchrl_park.modules.planners import CEMConfig
+    from torchrl_park.planning.planners import CEMConfig
 
     if notebook:
         return CEMConfig.notebook(seed=ctx.seed)
@@ -119,7 +119,7 @@ def collect(ctx: MethodContext):
 
 
 def train_config(ctx: MethodContext, notebook: bool = False):
-    from torchrl_park.train import TrainConfig
+    from torchrl_park.models.train import TrainConfig
 
     if notebook:
         return TrainConfig.notebook(seed=ctx.seed, **({"epochs": QUICK_NOTEBOOK_EPOCHS} if ctx.quick else {}))
@@ -131,8 +131,8 @@ def fit(ctx: MethodContext, kind: str, ensemble_size: int = 1, notebook: bool = 
     """Collect, fit a ``kind`` model (or ensemble) and return a picklable artifact dict."""
     from torchrl_park.data import split_by_episode
     from torchrl_park.factory import make_world_model
-    from torchrl_park.modules.noise import BoundedGaussianNoise, NoiseAugmentation
-    from torchrl_park.train import fit_world_model, one_step_mse
+    from torchrl_park.models.noise import BoundedGaussianNoise, NoiseAugmentation
+    from torchrl_park.models.train import fit_world_model, one_step_mse
 
     started = time.perf_counter()
     data = collect(ctx)
@@ -181,8 +181,8 @@ def planner(ctx: MethodContext, kind: str, model, notebook: bool = False, **kwar
 def oracle_model_set(dynamics, dt: float):
     """An Ensemble of exact models around ``dynamics`` (``CarDynamics`` or
     ``HighwayVehicleParams``), one per entry of ``ORACLE_SET``."""
-    from torchrl_park.modules.ensemble import Ensemble
-    from torchrl_park.modules.highway_vehicle import HighwayVehicleParams
+    from torchrl_park.models.ensemble import Ensemble
+    from torchrl_park.models.highway_vehicle import HighwayVehicleParams
 
     members = []
     for change in ORACLE_SET:
@@ -231,8 +231,8 @@ def model_dynamics(ctx: MethodContext):
     ParkingEnv (``PriorResidualModel``'s defaults). With ParkingEnv's structure (slip-direction
     velocity, 3 m/s cap) the prior's held-out one-step MSE on highway-env was 0.72 against 0.0065
     with highway-env's (training data of seed 0; no evaluation episode involved)."""
-    from torchrl_park.modules.highway_vehicle import HighwayVehicleParams
-    from torchrl_park.runner import env_config
+    from torchrl_park.models.highway_vehicle import HighwayVehicleParams
+    from torchrl_park.evaluation.runner import env_config
 
     if ctx.env_kind == "highway":
         return HighwayVehicleParams.from_config(env_config(ctx.env_name))
@@ -260,7 +260,7 @@ def build_robust(ctx):
 
 
 def build_interval(ctx):
-    from torchrl_park.modules.planners import IntervalConfig
+    from torchrl_park.planning.planners import IntervalConfig
 
     eps = tuple(float(e) for e in ctx.artifact["state_epsilon"])
     return planner(ctx, "interval", load_model(ctx), interval=IntervalConfig(state_epsilon=eps))
@@ -285,8 +285,8 @@ def report_model_error(ctx, policy) -> dict:
     """Multi-step open-loop error of the job's model on the *perturbed* env (tuning seeds): the
     median position error after h steps and the fraction of windows whose prediction overflowed."""
     from torchrl_park.data import collect_transitions
-    from torchrl_park.evaluation import TUNING_SEED_BASE
-    from torchrl_park.train import open_loop_error
+    from torchrl_park.evaluation.episodes import TUNING_SEED_BASE
+    from torchrl_park.models.train import open_loop_error
 
     if ctx.eval_env_factory is None:
         return {}

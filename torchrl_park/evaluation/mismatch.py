@@ -2,7 +2,7 @@
 
 Models are fitted on nominal dynamics; each ``Perturbation`` changes the evaluation env's
 ``CarDynamics`` (wheelbase, steering gain, acceleration limit, drag, actuation lag) and/or adds
-bounded Gaussian observation/action noise (``torchrl_park.modules.noise.BoundedNoiseTransform``,
+bounded Gaussian observation/action noise (``torchrl_park.models.noise.BoundedNoiseTransform``,
 drawn from its own generator, reseeded per evaluation episode). The layouts do not change:
 a perturbed env with the same seed draws the same lot and start pose as the nominal one.
 
@@ -193,7 +193,7 @@ class EnvFactory:
             return env
         from torchrl.envs import TransformedEnv
 
-        from torchrl_park.modules.noise import BoundedGaussianNoise, BoundedNoiseTransform
+        from torchrl_park.models.noise import BoundedGaussianNoise, BoundedNoiseTransform
 
         def noise(sigma):
             return BoundedGaussianNoise(sigma=sigma, epsilon=NOISE_BOUND_SIGMAS * sigma)

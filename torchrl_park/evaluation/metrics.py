@@ -31,7 +31,7 @@ from tensordict import TensorDictBase
 
 from torchrl_park import contract as K
 from torchrl_park.io import atomic_open
-from torchrl_park.viz.episodes import EPISODE_MODES, split_rollout, to_numpy
+from torchrl_park.evaluation.rollouts import EPISODE_MODES, split_rollout, to_numpy
 from torchrl_park.viz.figures import wilson_interval
 
 IS_SUCCESS_STRICT = "is_success_strict"

@@ -28,7 +28,7 @@ from torch import nn
 
 from torchrl_park.contract import ACTION, ACTION_DIM, OBSERVATION, STATE_DIM
 from torchrl_park.envs.dynamics import CarDynamics
-from torchrl_park.modules import interval as iv
+from torchrl_park.models import interval as iv
 
 
 def _broadcast(observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

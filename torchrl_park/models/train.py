@@ -3,7 +3,7 @@
 A dataset is a TensorDict ``[N]`` with ``observation``, ``action``, ``("next", "observation")``
 and an int64 ``episode`` id (the layout of ``torchrl_park.data``); a TorchRL replay buffer is
 accepted too (its whole storage is used). ``fit_world_model`` fits any model of
-``torchrl_park.modules.world_models`` or an ``Ensemble`` of them (all members in one vectorised
+``torchrl_park.models.world_models`` or an ``Ensemble`` of them (all members in one vectorised
 optimiser step, each on its own bootstrap resample), with early stopping on the validation
 split and the per-epoch losses recorded for the loss curves of the report.
 """
@@ -21,8 +21,8 @@ from torch import nn
 from tqdm.auto import trange
 
 from torchrl_park.contract import ACTION, OBSERVATION
-from torchrl_park.modules.ensemble import Ensemble
-from torchrl_park.modules.noise import NoiseAugmentation
+from torchrl_park.models.ensemble import Ensemble
+from torchrl_park.models.noise import NoiseAugmentation
 
 NEXT_OBSERVATION = ("next", OBSERVATION)
 EPISODE = "episode"

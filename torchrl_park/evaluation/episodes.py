@@ -21,8 +21,8 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.batched_envs import BatchedEnvBase
 from tqdm.auto import tqdm
 
-from torchrl_park.metrics import EpisodeMetrics, episode_metrics
-from torchrl_park.viz.episodes import split_rollout
+from torchrl_park.evaluation.metrics import EpisodeMetrics, episode_metrics
+from torchrl_park.evaluation.rollouts import split_rollout
 
 EVAL_SEED_BASE = 1_000_000
 """First env seed of evaluation episodes (episode i uses EVAL_SEED_BASE + i)."""

@@ -74,6 +74,6 @@ class KinematicBicycleModel(nn.Module):
     def forward_interval(self, obs_lo: torch.Tensor, obs_hi: torch.Tensor, act_lo: torch.Tensor,
                          act_hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Sound bounds on ``forward`` over a box of observations and actions (interval arithmetic)."""
-        from torchrl_park.modules.interval import kinematic_bicycle_interval
+        from torchrl_park.models.interval import kinematic_bicycle_interval
 
         return kinematic_bicycle_interval(self, obs_lo, obs_hi, act_lo, act_hi)

@@ -25,7 +25,7 @@ from torch import nn
 from torch.func import functional_call, stack_module_state
 
 from torchrl_park.contract import STATE_DIM
-from torchrl_park.modules.interval import check_interval
+from torchrl_park.models.interval import check_interval
 
 
 def _set(module: nn.Module, name: str, value: torch.Tensor, parameter: bool) -> None:

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import torch
 
 from torchrl_park.envs.dynamics import CarDynamics
-from torchrl_park.modules.geometry import boxes_overlap
+from torchrl_park.planning.geometry import boxes_overlap
 
 
 @dataclass(frozen=True)

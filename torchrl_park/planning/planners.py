@@ -7,7 +7,7 @@ and writes ``action [*B, 2]``, ``plan [*B, H, 2]`` (the chosen action sequence),
 ``env.rollout`` and TorchRL collectors.
 
 Cost-to-go: when the cost's ``cost_to_go_weight > 0`` (default) and the input carries
-``obstacles``, each planner keeps a :class:`~torchrl_park.modules.cost_to_go.CostToGo` table
+``obstacles``, each planner keeps a :class:`~torchrl_park.planning.cost_to_go.CostToGo` table
 per env-batch element (recomputed only when that element's goal / obstacles / ``goal_slot``
 change, i.e. once per episode) and scores the last predicted state by it: CEM and robust CEM
 per member (the robust score is still the whole-trajectory min), the interval planner at the
@@ -39,8 +39,8 @@ from torch import nn
 
 from torchrl_park import contract as K
 from torchrl_park.envs.dynamics import CarDynamics
-from torchrl_park.modules.bicycle import speed_from_observation
-from torchrl_park.modules.cost import (
+from torchrl_park.models.bicycle import speed_from_observation
+from torchrl_park.planning.cost import (
     CostConfig,
     collides,
     cull_obstacles,
@@ -49,7 +49,7 @@ from torchrl_park.modules.cost import (
     interval_trajectory_return,
     trajectory_return,
 )
-from torchrl_park.modules.cost_to_go import CostToGo
+from torchrl_park.planning.cost_to_go import CostToGo
 
 DROP_COST_TO_GO_SCALE = 40.0
 """DROP maps the cost-to-go to a [0, 1] progress reward ``1 - min(V, scale) / scale`` (metres)."""

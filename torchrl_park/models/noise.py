@@ -6,7 +6,7 @@ seeds only the base env):
 * ``BoundedNoiseTransform`` — a TorchRL ``Transform``: noisy observations (at step *and* reset)
   and noisy actions sent to the simulator, while the action logged in the rollout stays clean;
 * ``NoiseAugmentation`` — the training-side perturbation of the modified loss
-  ``E||T(s + ds, a + da) - s'||^2`` used by ``torchrl_park.train.fit_world_model``.
+  ``E||T(s + ds, a + da) - s'||^2`` used by ``torchrl_park.models.train.fit_world_model``.
 
 ``sigma == 0`` or ``epsilon == 0`` returns the input tensor itself and draws nothing, so the
 noiseless path is reproduced bit for bit.

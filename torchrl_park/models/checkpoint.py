@@ -15,8 +15,8 @@ import torch
 from torch import nn
 
 from torchrl_park.io import atomic_open
-from torchrl_park.modules.ensemble import Ensemble
-from torchrl_park.modules.world_models import MODEL_TYPES
+from torchrl_park.models.ensemble import Ensemble
+from torchrl_park.models.world_models import MODEL_TYPES
 
 FORMAT_VERSION = 1
 

@@ -35,10 +35,10 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from torchrl_park.evaluation import EVAL_SEED_BASE, config_dt, evaluate_policy
-from torchrl_park.methods import Method, MethodContext
-from torchrl_park.metrics import TIMING_FIELDS, EpisodeMetrics, summarize
-from torchrl_park.mismatch import NOMINAL, Perturbation, env_kind, make_env_factory
+from torchrl_park.evaluation.episodes import EVAL_SEED_BASE, config_dt, evaluate_policy
+from torchrl_park.evaluation.methods import Method, MethodContext
+from torchrl_park.evaluation.metrics import TIMING_FIELDS, EpisodeMetrics, summarize
+from torchrl_park.evaluation.mismatch import NOMINAL, Perturbation, env_kind, make_env_factory
 
 HIGHWAY_ENV_NAME = "parking-v0"
 PARKING_SCENARIOS = ("empty", "perpendicular", "parallel", "pillars")
@@ -171,7 +171,7 @@ def prepare_job(job: Job) -> Any:
 
 def run_job(job: Job) -> JobResult:
     """Build the policy (seeded from the job key) and run the job's evaluation episodes."""
-    from torchrl_park.viz.episodes import episode_from_rollout, split_rollout
+    from torchrl_park.evaluation.rollouts import episode_from_rollout, split_rollout
 
     started = time.perf_counter()
     seed_everything(stable_seed("job", *job.key))

@@ -67,7 +67,7 @@ class MethodContext:
     eval_env_factory: Callable | None = None
     """The job's *perturbed* env factory (None in ``prepare``): for ``report`` diagnostics such
     as the model's multi-step error under the mismatch. Collect from it with tuning seeds
-    (``torchrl_park.evaluation.TUNING_SEED_BASE``), never the evaluation seeds."""
+    (``torchrl_park.evaluation.episodes.TUNING_SEED_BASE``), never the evaluation seeds."""
 
 
 @dataclass(frozen=True)
@@ -87,7 +87,7 @@ class Method:
     report: Callable[[MethodContext, Any], dict] | None = None
     """Optional ``(context, policy) -> {name: number}`` added to the job's result row (and
     averaged over seeds in the pooled table), e.g. ``model_error_h10`` from
-    ``torchrl_park.train.open_loop_error`` on transitions of ``context.eval_env_factory``."""
+    ``torchrl_park.models.train.open_loop_error`` on transitions of ``context.eval_env_factory``."""
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name or "," in self.name:
@@ -146,7 +146,7 @@ class BrakePolicy(TensorDictModuleBase):
         self.gain = float(gain)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        from torchrl_park.modules.bicycle import speed_from_observation
+        from torchrl_park.models.bicycle import speed_from_observation
 
         obs = tensordict.get(K.OBSERVATION)
         accel = (-self.gain * speed_from_observation(obs)).clamp(-1.0, 1.0)

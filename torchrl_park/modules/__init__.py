@@ -1,1 +1,0 @@
-"""TensorDict modules: world models, ensembles, noise, costs and planners."""
