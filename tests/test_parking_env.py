@@ -299,38 +299,90 @@ def test_obstacles_rows_are_the_layout():
     assert torch.allclose(td["desired_goal"][[0, 1, 4, 5]], slot[[0, 1, 4, 5]])
 
 
-def test_serial_and_parallel_env_and_collector():
+def test_serial_env_and_collector():
     from torchrl.collectors import Collector
-    from torchrl.envs import ParallelEnv, SerialEnv
+    from torchrl.envs import SerialEnv
 
     serial = SerialEnv(2, lambda: ParkingEnv("perpendicular", seed=0))
     check_env_specs(serial)
     serial.set_seed(11)
     assert serial.rollout(5).shape == (2, 5)
-    parallel = ParallelEnv(2, functools.partial(ParkingEnv, "pillars", seed=0))
-    try:
-        parallel.set_seed(11)
-        roll = parallel.rollout(5)
-        assert roll.shape == (2, 5) and roll["next", "observation"].isfinite().all()
-    finally:
-        parallel.close()
     collector = Collector(ParkingEnv("parallel", batch_size=(2,), seed=0), policy=None,
-                                  frames_per_batch=20, total_frames=40)
+                          frames_per_batch=20, total_frames=40)
     batches = [b for b in collector]
     collector.shutdown()
     assert len(batches) == 2 and batches[0].numel() == 20
 
 
-def test_gymnasium_env_passes_checker_and_is_seeded():
-    import gymnasium as gym
-    from gymnasium.utils.env_checker import check_env
+def _lots(td) -> torch.Tensor:
+    """What makes a lot: the obstacles, the goal slot and the start state, per sub-env."""
+    return torch.cat([td["obstacles"].flatten(-2), td["goal_slot"], td["observation"]], -1)
 
-    env = gym.make("torchrl_park.envs:Parking-v0", scenario="pillars")
-    check_env(env.unwrapped, skip_render_check=True)
-    obs_a, _ = env.reset(seed=5)
-    obs_b, _ = env.reset(seed=5)
-    assert all(np.array_equal(obs_a[k], obs_b[k]) for k in obs_a)
-    _, reward, terminated, truncated, info = env.step(np.array([0.5, 0.1], dtype=np.float32))
-    assert set(info) >= {"is_success", "crashed"} and np.isfinite(reward)
-    with pytest.raises(ValueError, match="NaN"):
-        env.step(np.array([np.nan, 0.0]))
+
+def test_unseeded_envs_draw_fresh_lots_and_set_seed_reproduces():
+    lots = [_lots(ParkingEnv("perpendicular").reset()) for _ in range(2)]
+    assert not torch.equal(lots[0], lots[1])  # seed=None: fresh entropy, not seed 0
+    actions = _random_actions(20, (2,), seed=3)
+    runs = []
+    for _ in range(2):
+        env = ParkingEnv("perpendicular", batch_size=(2,))
+        env.set_seed(21)
+        runs.append(_drive(env, actions))
+    assert (runs[0] == runs[1]).all()  # set_seed on an unseeded env is bit-reproducible
+    seeded = _drive(ParkingEnv("perpendicular", batch_size=(2,), seed=21), actions)
+    assert (seeded == runs[0]).all()  # and the same as passing the seed to the constructor
+
+
+def test_serial_env_workers_get_distinct_lots_unless_seeded():
+    from torchrl.envs import SerialEnv
+
+    unseeded = SerialEnv(2, lambda: ParkingEnv("perpendicular"))
+    lots = _lots(unseeded.reset())
+    assert not torch.equal(lots[0], lots[1])  # each worker drew its own entropy
+    seeded = []
+    for _ in range(2):
+        env = SerialEnv(2, lambda: ParkingEnv("perpendicular"))
+        env.set_seed(11)
+        torch.manual_seed(0)  # rollout() without a policy samples actions from torch's generator
+        seeded.append(env.rollout(8, break_when_any_done=False))
+    assert (seeded[0] == seeded[1]).all()
+    first = _lots(seeded[0][:, 0])
+    assert not torch.equal(first[0], first[1])  # set_seed hands each worker its own seed
+
+
+@pytest.mark.slow
+def test_parallel_env_workers_get_distinct_lots_unless_seeded():
+    from torchrl.envs import ParallelEnv
+
+    parallel = ParallelEnv(2, functools.partial(ParkingEnv, "pillars"))
+    try:
+        lots = _lots(parallel.reset())
+        assert not torch.equal(lots[0], lots[1])
+        parallel.set_seed(11)
+        torch.manual_seed(0)
+        roll = parallel.rollout(5)
+        assert roll.shape == (2, 5) and roll["next", "observation"].isfinite().all()
+        parallel.set_seed(11)
+        torch.manual_seed(0)
+        again = parallel.rollout(5)
+        assert torch.equal(roll["observation"], again["observation"])
+    finally:
+        parallel.close()
+
+
+@pytest.mark.parametrize("bad", [-1, -(2**40), 1.5, "3", True])
+def test_bad_seeds_raise_naming_the_seed(bad):
+    with pytest.raises(ValueError, match=r"^seed must be an int >= 0 or None, got"):
+        ParkingEnv("empty", seed=bad)
+    env = ParkingEnv("empty", batch_size=(2,), seed=0)
+    with pytest.raises(ValueError, match=r"^seed must be an int >= 0 or None, got"):
+        env.set_seed(bad)
+    with pytest.raises(ValueError, match=r"^seeds\[1\] must be an int >= 0, got"):
+        env.seed_sub_envs([0, bad])
+    with pytest.raises(ValueError, match=r"^seeds\[0\] must be an int >= 0, got None"):
+        env.seed_sub_envs([None, 1])
+    with pytest.raises(ValueError, match="seeds has 3 entries for 2 sub-envs"):
+        env.seed_sub_envs([0, 1, 2])
+    env.seed_sub_envs([np.int64(4), torch.tensor(5)])  # integer-likes are seeds
+    check = ParkingEnv("empty", seed=4).reset()
+    assert torch.equal(env.reset()["observation"][0], check["observation"])

@@ -6,11 +6,16 @@ custom envs do; ``_step``/``_reset``/``_set_seed`` are thin, and the physics liv
 
 Actions outside [-1, 1] are clipped to the spec (documented behaviour, not an error); NaN/inf
 or a wrongly shaped action raises ``ValueError`` naming the ``action`` key.
+
+Seeding follows TorchRL and gymnasium: an env built without a seed draws fresh OS entropy, so
+the workers of a ``ParallelEnv``/``SerialEnv`` or a multi-process collector get distinct lots;
+an explicit ``seed`` (or ``set_seed``) makes every rollout bit-reproducible.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import operator
 
 import numpy as np
 import torch
@@ -22,6 +27,24 @@ from torchrl_park import contract as K
 from torchrl_park.envs.simulator import ParkingConfig, ParkingSimulator
 
 
+def _check_seed(seed, name: str = "seed", allow_none: bool = True) -> int | None:
+    """None (fresh entropy) or an int >= 0, refused in our words: NumPy's own message for a
+    negative seed does not say which argument it was. ValueError for every bad seed, as
+    HighwayParkingEnv and ParkingSimulator raise."""
+    if seed is None and allow_none:
+        return None
+    allowed = "an int >= 0 or None" if allow_none else "an int >= 0"
+    try:
+        if isinstance(seed, bool):
+            raise TypeError
+        value = operator.index(seed)  # ints, NumPy ints, integer tensors; not floats or strings
+    except TypeError:
+        value = None
+    if value is None or value < 0:
+        raise ValueError(f"{name} must be {allowed}, got {seed!r}")
+    return value
+
+
 class ParkingEnv(EnvBase):
     """A 2-D parking lot with pymunk contact, speaking the torchrl_park key contract.
 
@@ -29,7 +52,9 @@ class ParkingEnv(EnvBase):
         scenario: layout name (``empty``, ``perpendicular``, ``parallel``, ``pillars``); overrides
             ``config.scenario`` when given.
         batch_size: ``()`` for one env or ``(B,)`` for B independent sub-envs stepped together.
-        seed: seeds every sub-env's own generator (same seed -> bit-identical rollouts).
+        seed: seeds every sub-env's own generator (same seed -> bit-identical rollouts); None,
+            the default, draws fresh entropy, so separately built envs (the workers of a
+            ``ParallelEnv``) get different lots. ``set_seed`` reseeds either way.
         device: where the output tensors live (the simulation runs on the CPU).
         config: the rest of the environment definition, see ``ParkingConfig``.
         **overrides: shortcuts for ``ParkingConfig`` fields, e.g. ``max_episode_steps=100``.
@@ -41,8 +66,9 @@ class ParkingEnv(EnvBase):
 
     batch_locked = True
 
-    def __init__(self, scenario: str | None = None, batch_size=(), seed: int | None = 0,
+    def __init__(self, scenario: str | None = None, batch_size=(), seed: int | None = None,
                  device="cpu", config: ParkingConfig | None = None, **overrides):
+        seed = _check_seed(seed)
         config = config or ParkingConfig()
         if scenario is not None:
             overrides["scenario"] = scenario
@@ -91,12 +117,17 @@ class ParkingEnv(EnvBase):
 
     # ------------------------------------------------------------- interface
     def _set_seed(self, seed: int | None) -> None:
+        seed = _check_seed(seed)
         self.sim.seed(seed)
         self._seed = seed
 
     def seed_sub_envs(self, seeds) -> None:
         """Seed each sub-env on its own: sub-env j then replays an unbatched env seeded ``seeds[j]``."""
-        self.sim.seed_sub_envs(seeds)
+        seeds = list(seeds)
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"seeds has {len(seeds)} entries for {self.num_envs} sub-envs")
+        self.sim.seed_sub_envs([_check_seed(s, f"seeds[{j}]", allow_none=False)
+                                for j, s in enumerate(seeds)])
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         mask = None
