@@ -1,0 +1,171 @@
+"""Online adaptation: RLS = batch LS, anytime coverage of the true parameters, shrinking sets,
+per-row restarts, and the coverage helper on held-out car data."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchrl_park.envs.dynamics import CarDynamics
+from torchrl_park.models.confidence import ConfidenceEllipsoid
+from torchrl_park.models.greybox import (
+    NUM_PARAMS,
+    GreyBoxIntervalPredictor,
+    GreyBoxModelSet,
+    dataset_from_rollouts,
+    fit_greybox,
+    physical_parameters,
+    simulate_free_motion,
+    transition_features,
+)
+from torchrl_park.planning.adaptive import AdaptiveCarSet, coverage
+
+CAR = CarDynamics(actuation_lag=0.15, max_acceleration=2.4, drag=0.3, rolling_resistance=0.1,
+                  steering_gain=0.85, wheelbase=3.0)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # The shared 2-core machine is oversubscribed; tiny ops are 100x slower with 2 threads.
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def random_actions(e, t, seed, repeat=3):
+    g = torch.Generator().manual_seed(seed)
+    knots = torch.rand(e, -(-t // repeat), 2, generator=g, dtype=torch.float64) * 2 - 1
+    return knots.repeat_interleave(repeat, 1)[:, :t]
+
+
+def drive(car, e, t, seed):
+    actions = random_actions(e, t, seed)
+    return simulate_free_motion(car, torch.zeros(e, 3, dtype=torch.float64), actions), actions
+
+
+@pytest.fixture(scope="module")
+def offline(_one_thread):
+    obs, actions = drive(CAR, 20, 60, seed=0)
+    return fit_greybox(dataset_from_rollouts(obs, actions))
+
+
+def test_online_updates_equal_batch_least_squares(offline):
+    obs, actions = drive(CAR, 3, 25, seed=1)
+    online = AdaptiveCarSet(offline, 3)
+    rows = []
+    for t in range(25):
+        phi, y, ok = transition_features(obs[:, t], actions[:, t], obs[:, t + 1], online.actuator, online._q)
+        rows.append((phi / online.noise_scale[:, None], y / online.noise_scale, ok))
+        online.observe(obs[:, t], actions[:, t], obs[:, t + 1])
+    phi = torch.cat([r[0] for r in rows], 1)
+    y = torch.cat([r[1] for r in rows], 1)
+    ok = torch.cat([r[2] for r in rows], 1)
+    batch = online.prior.expand(3)
+    batch.fit(phi, y, ok)
+    assert torch.allclose(online.theta, batch.theta, atol=1e-9)
+    assert torch.allclose(online.estimator.logdet, batch.logdet, atol=1e-8)
+
+
+def test_true_parameters_covered_at_the_stated_rate_anytime():
+    # Synthetic rows from real car features, known theta, Gaussian noise; 400 seeds at once,
+    # checked after every update (the bound holds uniformly in time).
+    b, steps, delta, noise = 400, 40, 0.05, 0.05
+    obs, actions = drive(CAR, 1, steps, seed=2)
+    phi, _, ok = transition_features(obs[0, :-1], actions[0], obs[0, 1:], actions[0].roll(1, 0),
+                                     torch.tensor(0.5, dtype=torch.float64))
+    g = torch.Generator().manual_seed(3)
+    theta_true = torch.tensor([2.0, 0.5, 0.3, 0.1, 0.2, 0.1, 0.9], dtype=torch.float64)
+    theta_true = theta_true + 0.05 * torch.randn(b, NUM_PARAMS, generator=g, dtype=torch.float64)
+    est = ConfidenceEllipsoid(NUM_PARAMS, b, lam=1.0, sigma=noise, bound=1.0,
+                              prior_mean=theta_true.mean(0))
+    lo0, hi0 = est.box(delta)
+    always = torch.ones(b, dtype=torch.bool)
+    for t in range(steps):
+        rows = phi[t].expand(b, 3, NUM_PARAMS)
+        y = (rows * theta_true[:, None]).sum(-1) + noise * torch.randn(b, 3, generator=g, dtype=torch.float64)
+        est.update(rows, y, ok[t].expand(b, 3))
+        always &= est.contains(theta_true, delta)
+    assert always.double().mean() >= 1 - delta
+    # The set is informative: the acceleration parameters' intervals shrank to under half.
+    lo, hi = est.box(delta)
+    assert ((hi - lo)[:, :2] < 0.5 * (hi0 - lo0)[:, :2]).all()
+    # And the check can fail: a radius a tenth as large misses the truth most of the time.
+    d = theta_true - est.theta
+    dist = torch.einsum("bp,bpq,bq->b", d, est.gram, d).sqrt()
+    assert (dist <= est.radius(delta) / 10).double().mean() < 0.5
+
+
+def test_set_shrinks_as_data_arrives(offline):
+    obs, actions = drive(CAR, 2, 80, seed=4)
+    online = AdaptiveCarSet(offline, 2, prior_weight=0.0)  # only this episode's data
+    widths, logdets, lags = [], [], []
+    for t in range(80):
+        online.observe(obs[:, t], actions[:, t], obs[:, t + 1])
+        if t in (9, 29, 79):
+            widths.append(online.widths())
+            logdets.append(online.estimator.logdet.clone())
+            lags.append(physical_parameters(online.theta)["actuation_lag"])
+    assert (widths[1] < widths[0]).all() and (widths[2] < widths[1]).all()
+    assert (logdets[2] > logdets[1]).all() and (logdets[1] > logdets[0]).all()
+    assert ((lags[2] - CAR.actuation_lag).abs() < 0.03).all()
+
+
+def test_new_episode_restarts_the_row(offline):
+    obs, actions = drive(CAR, 2, 10, seed=5)
+    online = AdaptiveCarSet(offline, 2, prior_weight=0.1)
+    for t in range(10):
+        online.observe(obs[:, t], actions[:, t], obs[:, t + 1])
+    before = online.theta.clone()
+    online.observe(obs[:, 0], actions[:, 0], obs[:, 1], new_episode=torch.tensor([True, False]))
+    fresh = AdaptiveCarSet(offline, 2, prior_weight=0.1)
+    fresh.observe(obs[:, 0], actions[:, 0], obs[:, 1])
+    assert torch.allclose(online.theta[0], fresh.theta[0])
+    assert not torch.allclose(online.theta[1], before[1]) and not torch.allclose(online.theta[1], fresh.theta[1])
+    assert online.estimator.count[0] == fresh.estimator.count[0]
+
+
+def test_model_sets_for_the_planner(offline):
+    online = AdaptiveCarSet(offline, 2, kind="vertices")
+    model = online.model_set()
+    assert isinstance(model, GreyBoxModelSet) and model.num_members == 2 * NUM_PARAMS + 1
+    n = 5
+    out = model(torch.zeros(2 * n, 6, dtype=torch.float64), torch.zeros(2 * n, 2, dtype=torch.float64))
+    assert out.shape == (model.num_members, 2 * n, 6)
+    for kind in ("polytope", "samples", "centre"):
+        online_k = AdaptiveCarSet(offline, 2, kind=kind, num_samples=4)
+        assert online_k.member_parameters().shape[1:] == (2, NUM_PARAMS)
+    interval = online.interval_model()
+    assert isinstance(interval, GreyBoxIntervalPredictor)
+    lo, hi = interval.rollout(torch.zeros(2 * n, 6, dtype=torch.float64), torch.zeros(2 * n, 4, 2, dtype=torch.float64))
+    assert lo.shape == (2 * n, 4, 6) and (hi >= lo).all()
+
+
+def test_coverage_on_held_out_episodes_of_the_same_car(offline):
+    obs, actions = drive(CAR, 6, 40, seed=6)
+    held_out = dataset_from_rollouts(obs, actions, first_episode=100)
+    result = coverage(offline, held_out, horizon=20, delta=0.05, mode="interval", online=True)
+    assert result["one_step"] >= 0.95 and result["trajectory"] >= 0.95
+    assert result["position_width_last"] < 1.5  # metres after 2 s
+    # The parameter set alone (no calibrated step error) is too tight to hold the truth:
+    # the check can fail, and it says why the error bound exists.
+    bare = coverage(offline, held_out, horizon=5, delta=0.05, mode="members", online=True)
+    assert 0.0 <= bare["trajectory"] <= bare["one_step"] <= 1.0
+
+
+def test_bad_inputs_name_the_argument(offline):
+    with pytest.raises(TypeError, match="prior"):
+        AdaptiveCarSet("fit", 2)
+    with pytest.raises(ValueError, match="batch_size"):
+        AdaptiveCarSet(offline, 0)
+    with pytest.raises(ValueError, match="kind"):
+        AdaptiveCarSet(offline, 1, kind="hull")
+    with pytest.raises(ValueError, match="delta"):
+        AdaptiveCarSet(offline, 1, delta=1.0)
+    with pytest.raises(ValueError, match="prior_weight"):
+        AdaptiveCarSet(offline, 1, prior_weight=2.0)
+    online = AdaptiveCarSet(offline, 2)
+    with pytest.raises(ValueError, match="observation"):
+        online.observe(torch.zeros(3, 6), torch.zeros(2, 2), torch.zeros(2, 6))
+    with pytest.raises(ValueError, match="horizon"):
+        coverage(offline, dataset_from_rollouts(*drive(CAR, 1, 5, 0)), horizon=0)

@@ -1,0 +1,242 @@
+"""The grey-box car: exactness, identification (lag included), model-set layout, interval soundness."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from highway_env.interval import LPV
+
+from torchrl_park.envs.dynamics import CarDynamics
+from torchrl_park.models.greybox import (
+    NUM_PARAMS,
+    GenericCar,
+    GreyBoxIntervalPredictor,
+    GreyBoxModelSet,
+    actuator_states,
+    dataset_from_rollouts,
+    episodes_from_dataset,
+    filter_rate,
+    fit_greybox,
+    greybox_step,
+    interval_rollout,
+    lag_from_weight,
+    lag_weight,
+    lpv_interval_step,
+    physical_parameters,
+    simulate_free_motion,
+    theta_from_dynamics,
+)
+
+LAGGED = CarDynamics(actuation_lag=0.2, max_acceleration=2.2, drag=0.35, rolling_resistance=0.15,
+                     steering_gain=0.85, wheelbase=3.1)
+
+
+def random_actions(e, t, seed, repeat=3):
+    g = torch.Generator().manual_seed(seed)
+    knots = torch.rand(e, -(-t // repeat), 2, generator=g, dtype=torch.float64) * 2 - 1
+    return knots.repeat_interleave(repeat, 1)[:, :t]
+
+
+def drive(car, e, t, seed):
+    actions = random_actions(e, t, seed)
+    return simulate_free_motion(car, torch.zeros(e, 3, dtype=torch.float64), actions), actions
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # The shared 2-core machine is oversubscribed; tiny ops are 100x slower with 2 threads.
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="module")
+def lagged_fit(_one_thread):
+    obs, actions = drive(LAGGED, 30, 60, seed=0)
+    return fit_greybox(dataset_from_rollouts(obs, actions))
+
+
+def test_generic_prior_is_not_the_nominal_car():
+    nominal = physical_parameters(theta_from_dynamics(CarDynamics()))
+    generic = physical_parameters(GenericCar().theta())
+    for name in ("accel_gain", "drag", "steering_gain", "wheelbase"):
+        rel = abs(float(generic[name]) / float(nominal[name]) - 1.0)
+        assert 0.15 <= rel <= 0.6, (name, rel)
+    assert float(generic["actuation_lag"]) == pytest.approx(GenericCar().actuation_lag, rel=1e-6)
+    assert float(nominal["actuation_lag"]) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_lag_weight_inverts():
+    lags = torch.tensor([0.0, 0.02, 0.1, 0.25, 0.6], dtype=torch.float64)
+    back = lag_from_weight(lag_weight(lags))
+    assert torch.allclose(back, lags, atol=1e-6)
+
+
+def test_point_model_is_the_simulator_without_lag():
+    # Gain 1, no lag: the grey-box structure is the simulator's arithmetic exactly.
+    car = CarDynamics(max_acceleration=2.5, drag=0.3, rolling_resistance=0.2, wheelbase=3.0)
+    obs, actions = drive(car, 8, 40, seed=1)
+    theta = theta_from_dynamics(car)
+    pred, _ = greybox_step(theta, obs[:, :-1], actions, torch.zeros_like(actions))
+    assert (pred - obs[:, 1:]).abs().max() < 1e-9
+
+
+def test_identifies_the_lagged_car(lagged_fit):
+    est = lagged_fit.physical()
+    assert est["actuation_lag"] == pytest.approx(LAGGED.actuation_lag, abs=0.01)
+    assert est["accel_gain"] == pytest.approx(LAGGED.max_acceleration, rel=0.02)
+    assert est["drag"] == pytest.approx(LAGGED.drag, abs=0.02)
+    assert est["rolling_resistance"] == pytest.approx(LAGGED.rolling_resistance, abs=0.02)
+    assert est["steering_gain"] == pytest.approx(LAGGED.steering_gain, rel=0.03)
+    assert est["wheelbase"] == pytest.approx(LAGGED.wheelbase, rel=0.03)
+    # ... and starting from the generic prior, not from the truth.
+    assert abs(GenericCar().actuation_lag - LAGGED.actuation_lag) > 0.05
+
+
+def test_lag_matters_for_prediction(lagged_fit):
+    obs, actions = drive(LAGGED, 10, 50, seed=2)
+    theta = lagged_fit.theta
+    s = actuator_states(actions, filter_rate(theta))
+    with_memory, _ = greybox_step(theta, obs[:, :-1], actions, s)
+    # The same car with its actuators assumed at the command (no memory), as the 6-d models do.
+    no_memory, _ = greybox_step(theta, obs[:, :-1], actions, actions)
+    err_mem = (with_memory - obs[:, 1:])[..., :4].abs().amax()
+    err_none = (no_memory - obs[:, 1:])[..., :4].abs().amax()
+    assert err_mem < 0.01 and err_none > 5 * err_mem
+
+
+def test_episodes_split_on_discontinuity():
+    obs, actions = drive(CarDynamics(), 2, 5, seed=3)
+    ds = dataset_from_rollouts(obs, actions)
+    ds["episode"][:] = 0  # one id for both rollouts: continuity must still split them
+    ep = episodes_from_dataset(ds)
+    assert ep["valid"].shape == (2, 5) and ep["valid"].all()
+    assert torch.equal(ep["action"], actions)
+
+
+def test_model_set_rows_belong_to_env_rows_and_memory_is_carried():
+    k, b, n, h = 3, 2, 4, 6
+    base = theta_from_dynamics(LAGGED)
+    g = torch.Generator().manual_seed(4)
+    theta = base * (1 + 0.2 * (torch.rand(k, b, NUM_PARAMS, generator=g, dtype=torch.float64) - 0.5))
+    actuator = torch.tensor([[0.5, -0.3], [-0.2, 0.8]], dtype=torch.float64)
+    model = GreyBoxModelSet(theta, actuator=actuator)
+    obs0 = torch.tensor([[0.0, 0.0, 1.0, 0.0, 1.0, 0.0], [1.0, 2.0, 0.0, -0.5, 0.0, -1.0]], dtype=torch.float64)
+    state = obs0[:, None].expand(b, n, 6).reshape(b * n, 6)
+    actions = random_actions(b * n, h, seed=5)
+    states, s = [], state
+    for t in range(h):
+        s = model(s, actions[:, t])
+        states.append(s)
+    traj = torch.stack(states, 2)  # [K, B*N, H, 6]
+    assert traj.shape == (k, b * n, h, 6)
+    # Reference: member k of env row r // n, stepped with an explicit actuator state.
+    for kk in range(k):
+        for row in range(b * n):
+            env = row // n
+            x, a = obs0[env], actuator[env]
+            for t in range(h):
+                x, a = greybox_step(theta[kk, env], x, actions[row, t], a)
+                assert torch.allclose(traj[kk, row, t], x, atol=1e-12)
+    # A new shared state restarts from the stored actuator state.
+    again = model(state, actions[:, 0])
+    assert torch.allclose(again, traj[:, :, 0])
+
+
+def _sample_box(lo, hi, m, g):
+    return lo + (hi - lo) * torch.rand(m, *lo.shape, generator=g, dtype=torch.float64)
+
+
+def test_interval_predictor_is_sound_by_sampling(lagged_fit):
+    g = torch.Generator().manual_seed(6)
+    lo_p, hi_p = lagged_fit.estimator.box(0.05)
+    # Widen the box so the test exercises real parameter spread (and clamped ranges).
+    mid, half = 0.5 * (lo_p + hi_p), 0.5 * (hi_p - lo_p) + 0.05 * theta_from_dynamics(LAGGED).abs()
+    lo_p, hi_p = mid - half, mid + half
+    m, h = 400, 20
+    thetas = _sample_box(lo_p[0], hi_p[0], m, g)
+    # Half the coordinates snapped to an end of their interval: the extremes are where a
+    # bound is most likely to break.
+    ends = torch.where(torch.rand(m, NUM_PARAMS, generator=g) < 0.5, lo_p[0], hi_p[0])
+    thetas = torch.where(torch.rand(m, NUM_PARAMS, generator=g) < 0.5, ends, thetas)
+    x = _sample_box(torch.tensor([-0.1, -0.1, 0.3, -0.2]), torch.tensor([0.1, 0.1, 0.5, 0.4]), m, g)
+    obs = torch.stack([x[:, 0], x[:, 1], x[:, 3] * torch.cos(x[:, 2]), x[:, 3] * torch.sin(x[:, 2]),
+                       torch.cos(x[:, 2]), torch.sin(x[:, 2])], -1)
+    act_state = _sample_box(torch.tensor([-0.3, 0.2]), torch.tensor([0.1, 0.5]), m, g)
+    actions = random_actions(1, h, seed=7)[0]
+    lo, hi = interval_rollout(lo_p[0], hi_p[0], obs.amin(0), obs.amax(0), actions,
+                              act_state.amin(0), act_state.amax(0))
+    state, s = obs, act_state
+    fill = []
+    for t in range(h):
+        state, s = greybox_step(thetas, state, actions[t].expand(m, 2), s)
+        assert ((state >= lo[t] - 1e-9) & (state <= hi[t] + 1e-9)).all(), t
+        fill.append((state.amax(0) - state.amin(0))[:2] / (hi[t] - lo[t])[:2])
+    # Not vacuous: the samples fill most of the position box (measured ~0.87 after one step,
+    # ~0.47 after 2 s).
+    assert (fill[0] > 0.7).all() and (fill[-1] > 0.3).all()
+
+
+def test_interval_box_stays_tight_over_three_seconds(lagged_fit):
+    obs, actions = drive(LAGGED, 6, 30, seed=8)
+    lo_p, hi_p = lagged_fit.estimator.box(0.05)
+    s0 = torch.zeros(6, 2, dtype=torch.float64)
+    model = GreyBoxIntervalPredictor(lo_p.expand(6, NUM_PARAMS), hi_p.expand(6, NUM_PARAMS), actuator=s0,
+                                     step_error=lagged_fit.step_error)
+    lo, hi = model.rollout(obs[:, 0], actions)
+    width = (hi - lo)[..., :2].amax(-1)  # [6, 30]
+    assert width[:, -1].max() < 1.0  # metres after 3 s at 10 Hz
+    truth = obs[:, 1:]
+    assert ((truth >= lo - 1e-9) & (truth <= hi + 1e-9)).all()
+    # The 6-d one-step form, chained, re-derives heading/speed each step and grows faster.
+    blo, bhi = obs[:, 0], obs[:, 0]
+    for t in range(30):
+        blo, bhi = model.forward_interval(blo, bhi, actions[:, t], actions[:, t])
+    assert ((bhi - blo)[:, :2].amax(-1) >= width[:, -1] - 1e-9).all()
+
+
+def test_lpv_step_matches_highway_env():
+    rng = np.random.default_rng(9)
+    n, m, r = 3, 1, 2
+    cases, refs = [], []
+    for _ in range(4):
+        a0 = -np.diag(rng.uniform(0.5, 2.0, n)) + np.abs(rng.normal(0, 0.3, (n, n))) * (1 - np.eye(n))
+        da = [rng.normal(0, 0.2, (n, n)) for _ in range(3)]
+        b, d = rng.normal(size=(n, m)), rng.normal(size=(n, r))
+        u, omega = rng.normal(size=m), np.sort(rng.normal(size=(2, r)), axis=0)
+        x0 = rng.normal(size=n)
+        x_i = np.stack([x0 - 0.3, x0 + 0.2])
+        lpv = LPV(x0, a0, da, b=b, d=d, omega_i=omega, u=u[:, None], x_i=x_i)
+        refs.append(lpv.step_interval_predictor(lpv.x_i_t, 0.1))
+        cases.append((x_i, a0, np.stack(da), b, u, d, omega))
+    stack = [torch.tensor(np.stack(z)) for z in zip(*cases, strict=True)]
+    x_i, a0, da, b, u, d, omega = stack
+    lo, hi = lpv_interval_step(x_i[:, 0], x_i[:, 1], a0, da, b, u, d, omega[:, 0], omega[:, 1], 0.1)
+    ref = np.stack(refs)
+    np.testing.assert_allclose(lo.numpy(), ref[:, 0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(hi.numpy(), ref[:, 1], rtol=1e-12, atol=1e-12)
+
+
+def test_bad_inputs_name_the_argument():
+    with pytest.raises(ValueError, match="theta"):
+        GreyBoxModelSet(torch.zeros(3, 2, 5))
+    with pytest.raises(TypeError, match="theta"):
+        GreyBoxModelSet(np.zeros((3, 2, 7)))
+    model = GreyBoxModelSet(theta_from_dynamics(CarDynamics()).expand(2, 3, NUM_PARAMS))
+    with pytest.raises(ValueError, match="multiple"):
+        model(torch.zeros(4, 6, dtype=torch.float64), torch.zeros(4, 2))
+    with pytest.raises(ValueError, match="actuator"):
+        model.set_actuator(torch.zeros(2, 2))
+    with pytest.raises(ValueError, match="iterations"):
+        fit_greybox(dataset_from_rollouts(*drive(CarDynamics(), 1, 3, 0)), iterations=0)
+    with pytest.raises(ValueError, match="theta_lo"):
+        interval_rollout(torch.ones(7), torch.zeros(7), torch.zeros(6), torch.zeros(6),
+                         torch.zeros(2, 2), torch.zeros(2), torch.zeros(2))
+    with pytest.raises(ValueError, match="substeps"):
+        from torchrl_park.models.greybox import GreyBoxConfig
+        GreyBoxConfig(substeps=0)
+    assert math.isfinite(float(GenericCar().theta().sum()))

@@ -1,0 +1,269 @@
+"""Online adaptation of the grey-box car's confidence set, one estimator per env row.
+
+The planner-side half of robust-adaptive control (Leurent, Efimov, Maillard 2020): every new
+transition of env row b updates row b's ridge estimate (Woodbury, O(p^2) per transition) and
+the set shrinks; at each decision the planner asks for the current model set (a
+``GreyBoxModelSet`` of ellipsoid points for worst-case CEM/DROP, or a
+``GreyBoxIntervalPredictor`` of the parameter box for interval planning). A new episode
+restarts its row from the offline prior (``fit_greybox``'s G and moment, optionally discounted
+with ``prior_weight`` when the offline car may not be this car). The actuator state each
+rollout starts from is tracked here too: as a point (the current lag estimate's filter) and as a
+sound box over the parameter box's lags.
+
+``coverage`` measures what the sets promise: the fraction of true next states and of true
+H-step trajectories inside the predicted set along held-out episodes.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_park.models import interval as iv
+from torchrl_park.models.confidence import ConfidenceEllipsoid
+from torchrl_park.models.greybox import (
+    GreyBoxFit,
+    GreyBoxIntervalPredictor,
+    GreyBoxModelSet,
+    _param_boxes,
+    episodes_from_dataset,
+    filter_rate,
+    interval_rollout,
+    transition_features,
+)
+
+SET_KINDS = ("vertices", "polytope", "samples", "centre")
+
+__all__ = ["AdaptiveCarSet", "SET_KINDS", "coverage"]
+
+
+def _check_delta(delta) -> float:
+    if isinstance(delta, bool) or not isinstance(delta, (int, float)) or not 0.0 < delta < 1.0:
+        raise ValueError(f"delta must be a number in (0, 1), got {delta!r}")
+    return float(delta)
+
+
+def discounted_prior(fit: GreyBoxFit, prior_weight: float) -> ConfidenceEllipsoid:
+    """The offline estimator with its data counted ``prior_weight`` times (1 = same car).
+
+    ``G = lambda I + w Phi^T Phi``, moment ``w Phi^T (y - Phi theta_0)``: the same estimate
+    for w > 0, a wider set, so that data from this car moves it within a few decisions.
+    """
+    if not (isinstance(prior_weight, (int, float)) and 0.0 <= prior_weight <= 1.0):
+        raise ValueError(f"prior_weight must be in [0, 1], got {prior_weight!r}")
+    est = fit.estimator.clone()
+    eye = torch.eye(est.dim, dtype=est.dtype, device=est.device)
+    est.gram = est.lam * eye + prior_weight * (est.gram - est.lam * eye)
+    est.moment = prior_weight * est.moment
+    est.count = (est.count.double() * prior_weight).round().long()
+    est.refresh()
+    return est
+
+
+class AdaptiveCarSet:
+    """B online grey-box estimators (one per env row) and the model sets they imply.
+
+    ``observe(observation, action, next_observation, new_episode)`` once per env step;
+    ``model_set()`` / ``interval_model()`` before each planning call. Tensors ``[B, ...]``.
+    """
+
+    def __init__(self, prior: GreyBoxFit, batch_size: int, delta: float = 0.05, prior_weight: float = 1.0,
+                 kind: str = "vertices", num_samples: int = 16, seed: int = 0):
+        if not isinstance(prior, GreyBoxFit):
+            raise TypeError(f"prior must be a GreyBoxFit (fit_greybox), got {type(prior).__name__}")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+        if kind not in SET_KINDS:
+            raise ValueError(f"kind must be one of {SET_KINDS}, got {kind!r}")
+        if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
+            raise ValueError(f"num_samples must be an int >= 1, got {num_samples!r}")
+        self.delta = _check_delta(delta)
+        self.fit = prior
+        self.config = prior.config
+        self.noise_scale = prior.noise_scale.to(torch.float64)
+        self.prior = discounted_prior(prior, prior_weight)
+        self.batch_size = batch_size
+        self.kind, self.num_samples = kind, num_samples
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self.estimator = self.prior.expand(batch_size)
+        self._q = filter_rate(self.estimator.theta, self.config)
+        self.actuator = torch.zeros(batch_size, 2, dtype=torch.float64)
+        self.actuator_lo = torch.zeros_like(self.actuator)
+        self.actuator_hi = torch.zeros_like(self.actuator)
+
+    # --- state -----------------------------------------------------------------------------
+    def reset(self, rows: torch.Tensor | None = None) -> None:
+        """Restart ``rows`` (bool ``[B]``, all when None) from the prior, actuators at rest."""
+        if rows is None:
+            rows = torch.ones(self.batch_size, dtype=torch.bool)
+        rows = torch.as_tensor(rows)
+        if rows.dtype != torch.bool or rows.shape != (self.batch_size,):
+            raise ValueError(f"rows must be a bool tensor [{self.batch_size}], got {rows.dtype} {tuple(rows.shape)}")
+        self.estimator.reset_rows(rows, self.prior)
+        self._q = filter_rate(self.estimator.theta, self.config)
+        zero = torch.zeros_like(self.actuator)
+        for name in ("actuator", "actuator_lo", "actuator_hi"):
+            setattr(self, name, torch.where(rows[:, None], zero, getattr(self, name)))
+
+    def keep_rows(self, index: torch.Tensor) -> None:
+        """Keep only the env rows ``index`` (evaluation drops finished episodes)."""
+        index = torch.as_tensor(index, dtype=torch.long)
+        est = self.estimator
+        for name in ("gram", "gram_inv", "moment", "logdet", "count", "prior_mean"):
+            setattr(est, name, getattr(est, name)[index])
+        est.batch_size = len(index)
+        self.batch_size = len(index)
+        self._q = self._q[index]
+        for name in ("actuator", "actuator_lo", "actuator_hi"):
+            setattr(self, name, getattr(self, name)[index])
+
+    def _check_rows(self, name: str, value: torch.Tensor, last: int) -> torch.Tensor:
+        if not torch.is_tensor(value):
+            raise TypeError(f"{name} must be a tensor, got {type(value).__name__}")
+        if value.shape != (self.batch_size, last):
+            raise ValueError(f"{name} must be [{self.batch_size}, {last}], got {tuple(value.shape)}")
+        return value.to(torch.float64)
+
+    def observe(self, observation: torch.Tensor, action: torch.Tensor, next_observation: torch.Tensor,
+                new_episode: torch.Tensor | None = None, valid: torch.Tensor | None = None,
+                learn: bool = True) -> None:
+        """Add one transition per env row; ``new_episode [B]`` marks rows whose ``observation``
+        starts an episode (restarted first), ``valid [B]`` rows to skip (e.g. in contact).
+        ``learn=False`` only advances the actuator states (a frozen set)."""
+        obs = self._check_rows("observation", observation, 6)
+        act = self._check_rows("action", action, 2).clamp(-1.0, 1.0)
+        nxt = self._check_rows("next_observation", next_observation, 6)
+        if new_episode is not None:
+            self.reset(torch.as_tensor(new_episode).reshape(self.batch_size).bool())
+        phi, y, ok = transition_features(obs, act, nxt, self.actuator, self._q, self.config)
+        if valid is not None:
+            ok = ok & torch.as_tensor(valid).reshape(self.batch_size, 1).bool()
+        # The actuator box follows the current parameter box's lags (before this update).
+        _, (q_lo, q_hi) = _param_boxes(*self.estimator.box(self.delta), self.config)
+        n = self.config.substeps
+        r_box = (q_lo[:, None] ** n, q_hi[:, None] ** n)
+        lo, hi = iv.add((act, act), iv.mul(iv.sub((self.actuator_lo, self.actuator_hi), (act, act)), r_box))
+        self.actuator_lo, self.actuator_hi = lo, hi
+        self.actuator = act + (self.actuator - act) * (self._q[:, None] ** n)
+        if learn:
+            self.estimator.update(phi / self.noise_scale[:, None], y / self.noise_scale, ok)
+            self._q = filter_rate(self.estimator.theta, self.config)
+
+    # --- sets ------------------------------------------------------------------------------
+    @property
+    def theta(self) -> torch.Tensor:
+        return self.estimator.theta
+
+    def parameter_box(self, delta: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.estimator.box(self.delta if delta is None else _check_delta(delta))
+
+    def member_parameters(self, delta: float | None = None) -> torch.Tensor:
+        """The finite model set ``[K, B, 7]`` of kind ``self.kind`` (estimate first)."""
+        delta = self.delta if delta is None else _check_delta(delta)
+        est = self.estimator
+        if self.kind == "vertices":
+            points = est.vertices(delta)
+        elif self.kind == "polytope":
+            points = torch.cat([est.theta[:, None], est.polytope(delta)], 1)
+        elif self.kind == "samples":
+            points = torch.cat([est.theta[:, None], est.samples(delta, self.num_samples, self.generator)], 1)
+        else:
+            points = est.theta[:, None]
+        return points.transpose(0, 1).contiguous()
+
+    def model_set(self, delta: float | None = None) -> GreyBoxModelSet:
+        """The current model set for the planner; rollouts start from each row's actuator state."""
+        return GreyBoxModelSet(self.member_parameters(delta), self.config, self.actuator)
+
+    def interval_model(self, delta: float | None = None, step_error: bool = True) -> GreyBoxIntervalPredictor:
+        """The parameter box as an interval model, from each row's actuator box, widened each
+        step by the fit's calibrated one-step error unless ``step_error=False``."""
+        lo, hi = self.parameter_box(delta)
+        return GreyBoxIntervalPredictor(lo, hi, self.config, self.actuator_lo, self.actuator_hi,
+                                        self.fit.step_error if step_error else None)
+
+    def widths(self, delta: float | None = None) -> torch.Tensor:
+        """Parameter-box widths ``[B, 7]`` (for logging the shrinking set)."""
+        lo, hi = self.parameter_box(delta)
+        return hi - lo
+
+
+# --------------------------------------------------------------------------------------------
+# Coverage on held-out episodes
+# --------------------------------------------------------------------------------------------
+def _inside(lo: torch.Tensor, hi: torch.Tensor, truth: torch.Tensor, tolerance: float) -> torch.Tensor:
+    return ((truth >= lo - tolerance) & (truth <= hi + tolerance)).all(-1)
+
+
+def coverage(prior: GreyBoxFit, data: TensorDictBase | dict, horizon: int, delta: float = 0.05,
+             mode: str = "interval", online: bool = True, prior_weight: float = 1.0,
+             tolerance: float = 1e-6, kind: str = "vertices", step_error: bool = True) -> dict[str, float]:
+    """Fraction of true next states and true ``horizon``-step trajectories inside the predicted set.
+
+    Every held-out episode runs through its own ``AdaptiveCarSet`` row (``online=True``: the
+    set is updated with each transition, as during an episode; ``False``: the prior set only).
+    At each step whose next ``horizon`` transitions lie in the episode, the set predicts the
+    trajectory from the true state along the true actions: ``mode="interval"`` the sound box
+    of the parameter box (actuator box included; widened by the fit's calibrated one-step error
+    unless ``step_error=False``), ``"members"`` the per-dimension hull of the finite model set's
+    trajectories (parameters only). A step counts as covered when every coordinate of every
+    true state is inside (``tolerance`` for float round-off). Also returns the mean widths of
+    the predicted position box at the first and last step.
+    """
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
+    if mode not in ("interval", "members"):
+        raise ValueError(f"mode must be 'interval' or 'members', got {mode!r}")
+    ep = episodes_from_dataset(data) if isinstance(data, TensorDictBase) else data
+    if not isinstance(ep, dict) or "observation" not in ep:
+        raise TypeError("data must be a dataset TensorDict or episodes_from_dataset's dict")
+    obs, act, nxt = ep["observation"], ep["action"], ep["next_observation"]
+    ok = ep["valid"] & ~ep.get("crashed", torch.zeros_like(ep["valid"]))
+    e, steps = ok.shape
+    online_set = AdaptiveCarSet(prior, e, delta=delta, prior_weight=prior_weight, kind=kind)
+    # A window is usable when all its transitions are valid (padding and contact excluded).
+    contiguous = torch.zeros(e, steps, dtype=torch.long)  # length of the valid run starting at t
+    acc = torch.zeros(e, dtype=torch.long)
+    for t in range(steps - 1, -1, -1):
+        acc = torch.where(ok[:, t], acc + 1, torch.zeros_like(acc))
+        contiguous[:, t] = acc
+    hits1 = hitsH = count = 0
+    width_first, width_last = [], []
+    pad = torch.zeros(e, horizon, 2, dtype=torch.float64)
+    for t in range(steps):
+        window = contiguous[:, t] >= horizon
+        if window.any():
+            acts = torch.cat([act[:, t:t + horizon], pad], 1)[:, :horizon]
+            truth = nxt[:, t:t + horizon]
+            if mode == "interval":
+                lo_p, hi_p = online_set.parameter_box()
+                lo, hi = interval_rollout(lo_p, hi_p, obs[:, t], obs[:, t], acts, online_set.actuator_lo,
+                                          online_set.actuator_hi, online_set.config,
+                                          step_error=prior.step_error if step_error else None)
+            else:
+                model = online_set.model_set()
+                states, state = [], obs[:, t]
+                for h in range(horizon):
+                    state = model(state, acts[:, h])
+                    states.append(state)
+                traj = torch.stack(states, 2)  # [K, E, H, 6]
+                lo, hi = traj.amin(0), traj.amax(0)
+            inside = _inside(lo, hi, truth, tolerance)  # [E, H]
+            hits1 += int((inside[:, 0] & window).sum())
+            hitsH += int((inside.all(-1) & window).sum())
+            count += int(window.sum())
+            span = (hi - lo)[..., :2].norm(dim=-1)
+            width_first.append(span[window, 0])
+            width_last.append(span[window, -1])
+        online_set.observe(obs[:, t], act[:, t], nxt[:, t], valid=ok[:, t], learn=online)
+    if count == 0:
+        raise ValueError(f"no window of {horizon} valid transitions in the data")
+    return {
+        "one_step": hits1 / count,
+        "trajectory": hitsH / count,
+        "windows": float(count),
+        "position_width_first": float(torch.cat(width_first).mean()),
+        "position_width_last": float(torch.cat(width_last).mean()),
+        "level": 1.0 - delta,
+        "horizon_s": horizon * prior.config.dt,
+    }
