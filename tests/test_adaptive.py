@@ -125,6 +125,18 @@ def test_new_episode_restarts_the_row(offline):
     assert online.estimator.count[0] == fresh.estimator.count[0]
 
 
+def test_keep_rows_follows_the_live_episodes(offline):
+    obs, actions = drive(CAR, 3, 8, seed=7)
+    online = AdaptiveCarSet(offline, 3, prior_weight=0.0)
+    for t in range(8):
+        online.observe(obs[:, t], actions[:, t], obs[:, t + 1])
+    theta, act = online.theta.clone(), online.actuator.clone()
+    online.keep_rows(torch.tensor([2, 0]))
+    assert online.batch_size == 2 and torch.equal(online.theta, theta[[2, 0]])
+    assert torch.equal(online.actuator, act[[2, 0]])
+    online.observe(obs[[2, 0], 0], actions[[2, 0], 0], obs[[2, 0], 1])  # still usable
+
+
 def test_model_sets_for_the_planner(offline):
     online = AdaptiveCarSet(offline, 2, kind="vertices")
     model = online.model_set()

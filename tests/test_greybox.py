@@ -97,6 +97,21 @@ def test_identifies_the_lagged_car(lagged_fit):
     assert abs(GenericCar().actuation_lag - LAGGED.actuation_lag) > 0.05
 
 
+def test_identifies_lag_on_parking_env():
+    # The real env (pymunk contact solver, TorchRL collector, dataset layout), free lot.
+    from torchrl_park.data import collect_transitions
+    from torchrl_park.envs.parking import ParkingEnv
+    from torchrl_park.envs.simulator import ParkingConfig
+
+    env = ParkingEnv(config=ParkingConfig(scenario="empty", dynamics=LAGGED, max_episode_steps=100),
+                     batch_size=(4,), seed=0)
+    data = collect_transitions(env, 1200, seed=0, action_repeat=3, progress=False)
+    est = fit_greybox(data).physical()
+    assert est["actuation_lag"] == pytest.approx(LAGGED.actuation_lag, abs=0.015)
+    assert est["accel_gain"] == pytest.approx(LAGGED.max_acceleration, rel=0.03)
+    assert est["wheelbase"] == pytest.approx(LAGGED.wheelbase, rel=0.05)
+
+
 def test_lag_matters_for_prediction(lagged_fit):
     obs, actions = drive(LAGGED, 10, 50, seed=2)
     theta = lagged_fit.theta
