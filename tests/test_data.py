@@ -196,9 +196,63 @@ def test_collect_cli_writes_a_loadable_dataset(tmp_path, capsys):
     sys.modules[spec.name] = recipe  # dataclasses look the module up while building the class
     spec.loader.exec_module(recipe)
     out = tmp_path / "hw.pt"
-    recipe.main(["--env", "highway", "--num-transitions", "25", "--duration", "2",
+    # The highway env's CLI name is the recipe's default (the name moved to the env registry).
+    import dataclasses
+
+    highway = next(f.default for f in dataclasses.fields(recipe.CollectOptions) if f.name == "env")
+    recipe.main(["--env", highway, "--num-transitions", "25", "--duration", "2",
                  "--out", str(out)])
     assert len(D.load_dataset(out)) == 25
     assert "wrote 25 transitions" in capsys.readouterr().out
-    with pytest.raises(ValueError, match="--env"):
+    with pytest.raises(ValueError, match=r"env.*carla|carla.*env"):
         recipe.parse_options(["--env", "carla", "--out", str(out)])
+
+
+def _raw_save(td, path):
+    """Write ``td`` in the dataset format without save_dataset's checks (a damaged file)."""
+    keys = [list(k) if isinstance(k, tuple) else [k] for k in td.keys(True, True)]
+    torch.save({"format": D.FORMAT, "version": D.FORMAT_VERSION, "num_transitions": len(td),
+                "keys": keys, "tensors": [td.get(tuple(k)) for k in keys]}, path)
+    return path
+
+
+@pytest.mark.parametrize("key, rows, value", [
+    (("next", "observation"), [41], float("nan")),
+    (("action",), [5, 9], float("inf")),
+    (("observation",), [12, 3, 60], -float("inf")),
+    (("next", "reward"), [0], float("nan")),
+])
+def test_non_finite_values_are_refused_at_load_with_count_index_and_key(dataset, tmp_path, key,
+                                                                         rows, value):
+    bad = dataset.clone()
+    bad.get(key)[rows, 0] = value
+    path = _raw_save(bad, tmp_path / "bad.pt")
+    name = key[0] if len(key) == 1 else key
+    with pytest.raises(ValueError) as info:
+        D.load_dataset(path)
+    message = str(info.value)
+    assert str(path) in message
+    assert f"{len(rows)} non-finite (NaN/inf) value(s) in {len(rows)} of {N} transitions" in message
+    assert f"the first is transition {min(rows)}, key {name!r}" in message
+    # the same guard on save, so a bad dataset is never written
+    with pytest.raises(ValueError, match=f"first is transition {min(rows)}"):
+        D.save_dataset(bad, tmp_path / "other.pt")
+    assert not (tmp_path / "other.pt").exists()
+
+
+def test_first_offending_transition_wins_across_keys(dataset):
+    bad = dataset.clone()
+    bad["action"][30, 1] = float("nan")
+    bad["next", "observation"][7, :] = float("nan")
+    with pytest.raises(ValueError, match=r"7 non-finite .* in 2 of 70 transitions; the first is "
+                                         r"transition 7, key \('next', 'observation'\)"):
+        D.check_dataset_layout(bad)
+    D.check_dataset_layout(bad, finite=False)  # the layout itself is fine
+
+
+def test_damaged_file_message_never_advises_unsafe_loading(tmp_path):
+    path = tmp_path / "random.pt"
+    path.write_bytes(bytes(range(256)) * 20)
+    with pytest.raises(ValueError, match="not a readable torchrl_park dataset") as info:
+        D.load_dataset(path)
+    assert "weights_only" not in str(info.value)

@@ -1,17 +1,18 @@
 """Fitting, evaluation and checkpoints of world models, on data rolled from the bicycle model."""
 
 import math
+import re
 
 import pytest
 import torch
 
-from torchrl_park.models.checkpoint import load_checkpoint, load_into, save_checkpoint
 from torchrl_park.data import synthetic_bicycle_dataset
 from torchrl_park.models.bicycle import KinematicBicycleModel
+from torchrl_park.models.checkpoint import load_checkpoint, load_into, save_checkpoint
 from torchrl_park.models.ensemble import make_ensemble
 from torchrl_park.models.noise import BoundedGaussianNoise, NoiseAugmentation
-from torchrl_park.models.world_models import PriorResidualModel, ResidualModel, StructuredModel
 from torchrl_park.models.train import TrainConfig, fit_world_model, one_step_mse, open_loop_error
+from torchrl_park.models.world_models import PriorResidualModel, ResidualModel, StructuredModel
 
 
 def bicycle_dataset(num_episodes=20, steps=30, action_repeat=2, seed=0):
@@ -201,3 +202,54 @@ def test_recipe_writes_figure_table_and_checkpoints(tmp_path):
     assert "residual + noise" in table and "MSE@10" in table
     assert set(metrics["results"]) == {"baseline (notebook)", "residual", "residual + noise"}
     assert isinstance(load_checkpoint(tmp_path / "residual_noise.pt").model, ResidualModel)
+
+
+@pytest.mark.parametrize("split, key, row", [("training", "observation", 11),
+                                             ("training", "action", 0),
+                                             ("validation", ("next", "observation"), 230)])
+def test_fit_refuses_non_finite_data_naming_count_index_and_key(data, split, key, row):
+    train, val = (t.clone() for t in data)
+    target = train if split == "training" else val
+    target.get(key)[row, 0] = float("nan")
+    target.get(key)[row + 1, :] = float("inf")
+    model = ResidualModel(hidden_size=8)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    with pytest.raises(ValueError, match=rf"the {split} data holds \d+ non-finite .* in 2 of "
+                                         rf"{len(target)} transitions; the first is transition "
+                                         rf"{row}, key {re.escape(repr(key))}"):
+        fit_world_model(model, train, val, FAST, progress=False)
+    # refused before any work: not even the normalisation was fitted
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+
+
+class _Scale(torch.nn.Module):
+    """``next = w * obs``: with huge (finite) states the squared error overflows float32."""
+
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.tensor(0.5))
+
+    def forward(self, observation, action):
+        return self.w * observation
+
+
+def test_fit_stops_when_the_training_loss_becomes_non_finite(data):
+    train, val = (t.clone() for t in data)
+    for td in (train, val):
+        td["next", "observation"] = td["next", "observation"] * 1e20  # finite, but (.)^2 = inf
+    model = _Scale()
+    with pytest.raises(ValueError, match=r"training loss became inf at epoch 0 \(0-based\); the "
+                                         r"model keeps its initial weights.*lower TrainConfig.lr"):
+        fit_world_model(model, train, val, FAST, progress=False)
+    assert model.w.item() == 0.5
+
+
+
+def test_fit_stops_when_the_validation_loss_becomes_non_finite(data):
+    train, val = (t.clone() for t in data)
+    val["next", "observation"] = val["next", "observation"] * 1e20
+    model = _Scale()
+    with pytest.raises(ValueError, match=r"validation loss became inf at epoch 0 \(0-based\); "
+                                         r"the model keeps its initial weights"):
+        fit_world_model(model, train, val, FAST, progress=False)
+    assert model.w.item() == 0.5

@@ -177,8 +177,12 @@ def _to_dataset_layout(batch: TensorDictBase) -> TensorDict:
 # ----------------------------------------------------------------------------------------------
 # Layout check, split, replay buffer
 # ----------------------------------------------------------------------------------------------
-def check_dataset_layout(td: TensorDictBase) -> None:
-    """Raise ValueError naming the first key with a missing entry, wrong shape or dtype."""
+def check_dataset_layout(td: TensorDictBase, finite: bool = True) -> None:
+    """Raise ValueError naming the first key with a missing entry, wrong shape or dtype.
+
+    ``finite=True`` also refuses NaN/inf in any floating-point key (``check_finite``): one
+    such row silently turns every training loss into NaN.
+    """
     if not isinstance(td, TensorDictBase):
         raise ValueError(f"a dataset is a TensorDict, got {type(td)}")
     if td.batch_dims != 1:
@@ -193,6 +197,35 @@ def check_dataset_layout(td: TensorDictBase) -> None:
         if tuple(value.shape[1:]) != shape or value.dtype not in dtypes:
             raise ValueError(f"dataset key {name!r} must have shape [N, {', '.join(map(str, shape))}]"
                              f" and dtype in {list(dtypes)}, got {list(value.shape)} {value.dtype}")
+    if finite:
+        check_finite(td)
+
+
+def check_finite(td: TensorDictBase, what: str = "dataset") -> None:
+    """Raise ValueError if any floating-point entry of ``td`` ``[N, ...]`` is NaN or inf.
+
+    The message gives the number of non-finite values, how many transitions hold one, and the
+    first such transition (lowest index) with its key, so the bad rows can be found and dropped.
+    """
+    n = td.shape[0] if td.batch_dims else 1
+    total, rows, first = 0, None, None
+    for key in td.keys(include_nested=True, leaves_only=True):
+        value = td.get(key)
+        if not (isinstance(value, torch.Tensor) and value.is_floating_point()):
+            continue
+        bad = ~torch.isfinite(value)
+        if not bool(bad.any()):
+            continue
+        per_row = bad.reshape(n, -1).any(-1)
+        index = int(per_row.nonzero()[0, 0])
+        total += int(bad.sum())
+        rows = per_row if rows is None else rows | per_row
+        if first is None or index < first[0]:
+            first = (index, key if isinstance(key, str) or len(key) > 1 else key[0])
+    if first is not None:
+        raise ValueError(f"{what} holds {total} non-finite (NaN/inf) value(s) in "
+                         f"{int(rows.sum())} of {n} transitions; the first is transition "
+                         f"{first[0]}, key {first[1]!r}: drop or repair those transitions")
 
 
 def split_by_episode(td: TensorDictBase, val_fraction: float, seed: int
@@ -262,8 +295,11 @@ def load_dataset(path: str | os.PathLike) -> TensorDict:
     except FileNotFoundError:
         raise
     except Exception as err:  # torch raises RuntimeError, UnpicklingError, EOFError, ...
-        raise ValueError(f"{path} is not a readable torchrl_park dataset (not a torch file, "
-                         f"truncated or corrupted): {err}") from err
+        from torchrl_park.models.checkpoint import torch_load_error_reason
+
+        # torch's own text may advise weights_only=False (unsafe for a hostile file): not shown.
+        raise ValueError(f"{path} is not a readable torchrl_park dataset: "
+                         f"{torch_load_error_reason(err)}") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path} is not a torchrl_park dataset (no {FORMAT!r} format marker)")
     if payload.get("version") != FORMAT_VERSION:
@@ -273,12 +309,20 @@ def load_dataset(path: str | os.PathLike) -> TensorDict:
     if not (isinstance(keys, list) and isinstance(tensors, list) and len(keys) == len(tensors)
             and isinstance(n, int)):
         raise ValueError(f"{path}: dataset layout is damaged (keys/tensors/num_transitions)")
+    if n < 0:
+        raise ValueError(f"{path}: dataset layout is damaged (num_transitions = {n})")
     td = TensorDict({}, batch_size=[n])
     for key, value in zip(keys, tensors, strict=True):
+        if not (isinstance(key, list) and key and all(isinstance(k, str) for k in key)):
+            raise ValueError(f"{path}: dataset layout is damaged (key {key!r} is not a list of "
+                             f"names)")
         if not (isinstance(value, torch.Tensor) and value.ndim >= 1 and value.shape[0] == n):
             raise ValueError(f"{path}: dataset key {key} does not hold {n} transitions")
         td.set(tuple(key), value)
-    check_dataset_layout(td)
+    try:
+        check_dataset_layout(td)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
     return td
 
 

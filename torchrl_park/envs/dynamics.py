@@ -72,6 +72,10 @@ class CarDynamics:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"CarDynamics.{name} must be finite and >= 0, got {value!r}")
+        if self.max_steering >= math.pi / 2:
+            # tan(delta) blows up at 90 degrees and flips sign beyond: the bicycle turns backwards.
+            raise ValueError(f"CarDynamics.max_steering must be < pi/2 rad (90 deg), got "
+                             f"{self.max_steering!r} rad ({math.degrees(self.max_steering):.1f} deg)")
         if self.wheelbase > self.length:
             raise ValueError(
                 f"CarDynamics.wheelbase ({self.wheelbase}) cannot exceed length ({self.length})"

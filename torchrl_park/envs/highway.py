@@ -25,7 +25,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_park import contract as K
-from torchrl_park.envs.simulator import SuccessCriterion
+from torchrl_park.envs.simulator import SuccessCriterion, check_seed
 from torchrl_park.planning.geometry import box_corners
 
 HIGHWAY_SCALES = np.array([100.0, 100.0, 5.0, 5.0, 1.0, 1.0])
@@ -184,8 +184,9 @@ class HighwayParkingEnv(EnvBase):
     ``is_success_strict`` (ParkingEnv's own ``SuccessCriterion``: whole footprint in the goal
     spot, |heading error| <= 10 deg, speed <= 0.2 m/s) ``[1]``.
     Actions ``[2]`` in [-1, 1] map to highway-env's acceleration (+-5 m/s^2) and steering
-    (+-45 deg). Episodes terminate on crash or highway success and truncate after ``duration``
-    seconds.
+    (+-45 deg); as in ParkingEnv they are clipped to [-1, 1], any float dtype is converted,
+    and a wrong shape, a non-float dtype or NaN/inf raises naming ``action``. Episodes
+    terminate on crash or highway success and truncate after ``duration`` seconds.
 
     Unbatched (``batch_size=()``): batch it with ``SerialEnv``/``ParallelEnv`` (``set_seed``
     hands out consecutive seeds, so sub-env j of a batch seeded s runs the episode of seed s + j).
@@ -202,7 +203,14 @@ class HighwayParkingEnv(EnvBase):
     def __init__(self, config: HighwayParkingConfig | dict | None = None, *,
                  seed: int | None = 0, max_obstacles: int | None = None,
                  fast_observation: bool = True, strict: SuccessCriterion | None = None,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", batch_size=()):
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, tuple, list, torch.Size)):
+            raise TypeError(f"batch_size must be () (HighwayParkingEnv is unbatched), got "
+                            f"{batch_size!r}")
+        if isinstance(batch_size, int) or len(batch_size) != 0:
+            raise ValueError(f"HighwayParkingEnv is unbatched: batch_size must be (), got "
+                             f"{batch_size!r}; batch it with SerialEnv/ParallelEnv(B, "
+                             f"lambda: HighwayParkingEnv(...))")
         if config is None:
             config = HighwayParkingConfig()
         elif isinstance(config, dict):
@@ -302,8 +310,30 @@ class HighwayParkingEnv(EnvBase):
         return self._to_tensordict(state, bool(info["is_success"]), done=false.clone(),
                                    terminated=false.clone(), truncated=false.clone())
 
+    def _validated_action(self, action) -> np.ndarray:
+        """The action as float64 ``[2]`` clipped to [-1, 1], as ParkingEnv takes it.
+
+        Any float dtype is accepted (bfloat16/float16 are converted: NumPy has no bfloat16);
+        a wrong shape, a non-float dtype or NaN/inf is refused before highway-env sees it.
+        """
+        expected = (K.ACTION_DIM,)
+        if action is None:
+            raise ValueError(f"the input tensordict has no {K.ACTION!r} key (expected shape "
+                             f"{expected})")
+        if not isinstance(action, torch.Tensor) or not action.is_floating_point():
+            raise TypeError(f"{K.ACTION!r} must be a floating-point tensor, got "
+                            f"{getattr(action, 'dtype', type(action))}")
+        if tuple(action.shape) != expected:
+            raise ValueError(f"{K.ACTION!r} must have shape {expected} (acceleration, steering), "
+                             f"got {tuple(action.shape)}")
+        array = action.detach().to("cpu", torch.float64).numpy()
+        if not np.isfinite(array).all():
+            raise ValueError(f"{K.ACTION!r} contains NaN or inf ({array.tolist()}); actions must "
+                             f"be finite")
+        return np.minimum(np.maximum(array, -1.0), 1.0)  # clip to the spec
+
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
-        action = tensordict.get(K.ACTION).detach().cpu().numpy().astype(np.float64)
+        action = self._validated_action(tensordict.get(K.ACTION, None))
         if self.fast_observation:
             hw = self.highway
             hw.time += 1 / hw.config["policy_frequency"]
@@ -344,7 +374,7 @@ class HighwayParkingEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         # Applied at the next reset through gymnasium's seeding; later resets continue the stream.
-        self._next_seed = None if seed is None else int(seed)
+        self._next_seed = check_seed(seed)  # ValueError naming seed, as ParkingEnv
 
     def close(self, *, raise_if_closed: bool = True):
         gym_env = getattr(self, "gym_env", None)

@@ -173,7 +173,8 @@ def _parallel(rng: np.random.Generator, clearance: float, car: CarDynamics) -> L
     # Start in the lane, upstream of the gap, roughly aligned with the street.
     start = _aisle_start(rng, (max(-half_x + 3.0, slot_x - 14), slot_x - 3),
                          (lane_y, lane_y + 1.2), (-math.radians(10), math.radians(10)))
-    return Layout((half_x, half_y), _walls(half_x, half_y), np.stack(obstacles), slot, start)
+    obstacles = np.stack(obstacles) if obstacles else np.zeros((0, 6))
+    return Layout((half_x, half_y), _walls(half_x, half_y), obstacles, slot, start)
 
 
 def _rows_capacity(clearance: float, car: CarDynamics, pillars: bool) -> int:
@@ -198,6 +199,57 @@ SCENARIOS: dict[str, ScenarioSpec] = {
 }
 
 
+LOT_DESCRIPTION = {
+    "empty": "the 40 x 30 m walled lot (the slot must lie inside it whatever its heading)",
+    "perpendicular": "the 40 x 30 m lot with two rows of bays (car width + clearance wide, "
+                     "car length + 0.8 m deep, at least 3 per 38 m row) around an aisle",
+    "pillars": "the 40 x 30 m garage with two rows of bays (car width + clearance wide, car "
+               "length + 0.8 m deep, at least 3 per 38 m row) around an aisle",
+    "parallel": "the 40 x 13 m street (a start lane between both kerbside rows, and room "
+                "upstream of the gap)",
+}
+
+
+def car_fit_problem(name: str, clearance: float, car: CarDynamics) -> str | None:
+    """Why the car cannot be placed in scenario ``name`` with ``clearance``, or None if it can.
+
+    Checked up front (``ParkingConfig``, ``build_layout``) so an oversized car is a clear
+    ValueError rather than NumPy's ``low >= high`` deep inside a layout draw.
+    """
+    if name == "empty":
+        half_diagonal = math.hypot(car.length + clearance, car.width + clearance) / 2
+        if half_diagonal > 7.0:  # slot centres reach 12 m / 8 m of the 20 m / 15 m half-sizes
+            return f"the slot's half-diagonal is {half_diagonal:.2f} m (at most 7 m)"
+    elif name in ("perpendicular", "pillars"):
+        bays = _bay_row_count(20.0, car.width + clearance)
+        if bays < 3:
+            return f"{bays} bay(s) of {car.width + clearance:.2f} m fit a row (at least 3 needed)"
+        bay_depth = car.length + 0.8
+        aisle = 2 * (15.0 - bay_depth)
+        if 15.0 - bay_depth - 3.0 < 0 or aisle < car.width + 0.6:
+            return (f"bays {bay_depth:.2f} m deep leave a {aisle:.2f} m aisle (the car needs "
+                    f"length <= 11.2 m and width + 0.6 m <= aisle)")
+    elif name == "parallel":
+        if car.width > 3.9:
+            return f"a {car.width:.2f} m wide car leaves no free start lane (width <= 3.9 m)"
+        if car.length > 11.4:
+            return (f"a {car.length:.2f} m long car does not fit between the wall and the gap "
+                    f"(length <= 11.4 m)")
+    return None
+
+
+def check_car_fits(name: str, clearance: float | None, car: CarDynamics) -> None:
+    """Raise ValueError naming the car size and the lot when ``car_fit_problem`` finds one."""
+    spec = get_scenario(name)
+    clearance = spec.default_clearance if clearance is None else clearance
+    problem = car_fit_problem(name, clearance, car)
+    if problem is not None:
+        raise ValueError(
+            f"a car of {car.length:g} x {car.width:g} m (CarDynamics length x width) with "
+            f"slot_clearance {clearance:g} m does not fit scenario {name!r}, "
+            f"{LOT_DESCRIPTION[name]}: {problem}")
+
+
 def get_scenario(name: str) -> ScenarioSpec:
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; allowed: {sorted(SCENARIOS)}")
@@ -213,11 +265,14 @@ def build_layout(name: str, rng: np.random.Generator, clearance: float | None,
         raise ValueError(
             f"slot_clearance for scenario {name!r} must be in [{spec.min_clearance}, 3.0] m, got {clearance!r}"
         )
+    check_car_fits(name, clearance, car)
     for _ in range(1000):
         layout = spec.build(rng, clearance, car)
         if start_is_free(layout, car):
             return layout
-    raise RuntimeError(f"scenario {name!r} found no free start pose in 1000 draws")  # pragma: no cover
+    raise ValueError(  # pragma: no cover - check_car_fits is meant to catch this first
+        f"scenario {name!r} ({LOT_DESCRIPTION[name]}) found no free start pose in 1000 draws "
+        f"for a car of {car.length:g} x {car.width:g} m with slot_clearance {clearance:g} m")
 
 
 def start_is_free(layout: Layout, car: CarDynamics, margin: float = 0.3) -> bool:

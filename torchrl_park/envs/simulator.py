@@ -12,6 +12,12 @@ into the car's velocity, which makes free motion an exact explicit-Euler bicycle
 ``KinematicBicycleModel`` oracle repeats it); once a contact begins only the joints push, and
 the speed state is read back from the body so a car that hits a wall stops.
 
+Contact depth. Chipmunk finds a contact only after it has moved the car, so a whole physics
+sub-step's travel (6 cm at 3 m/s) could end up inside an obstacle. The sub-step in which a
+contact begins is undone and replayed in slices of at most ``CONTACT_SLICE`` (1 cm), and while
+the car touches something every sub-step is sliced the same way; free motion is untouched.
+Deepest overlap over ~1,000 randomised crash trials: about 1 cm at 3 and 5 m/s (tested < 1.5 cm).
+
 The hot loop calls the Chipmunk functions that pymunk's own ``Body.velocity`` /
 ``Space.step`` wrap (``pymunk._chipmunk.lib``): the Python wrappers cost more than the physics
 here (about 1 us per attribute), and we use none of the extra bookkeeping ``Space.step`` does
@@ -21,6 +27,7 @@ here (about 1 us per attribute), and we use none of the extra bookkeeping ``Spac
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,10 +41,12 @@ from torchrl_park.envs.dynamics import (
     plan_substeps,
 )
 from torchrl_park.envs.geometry import box_corners
-from torchrl_park.envs.scenarios import Layout, build_layout, get_scenario
+from torchrl_park.envs.scenarios import Layout, build_layout, check_car_fits, get_scenario
 
 EGO = 1
 OBSTACLE = 2
+CONTACT_SLICE = 0.01
+"""Longest move (m) of the physics step in which a contact begins (see ``_refine_first_contact``)."""
 PARAM_NAMES = ("wheelbase", "max_steering", "steering_gain", "max_acceleration", "max_speed",
                "max_reverse_speed", "drag", "rolling_resistance", "actuation_lag")
 
@@ -150,8 +159,12 @@ class ParkingConfig:
             raise ValueError(f"max_episode_steps must be an int >= 1, got {self.max_episode_steps!r}")
         if not (isinstance(self.range_sensor_rays, int) and 0 <= self.range_sensor_rays <= 360):
             raise ValueError(f"range_sensor_rays must be an int in [0, 360], got {self.range_sensor_rays!r}")
-        if not self.range_sensor_max > 0:
-            raise ValueError(f"range_sensor_max must be > 0, got {self.range_sensor_max!r}")
+        if isinstance(self.range_sensor_max, bool) or not isinstance(self.range_sensor_max, (int, float)) \
+                or not (math.isfinite(self.range_sensor_max) and self.range_sensor_max > 0):
+            # inf would make every ray miss and the observation all-inf.
+            raise ValueError(f"range_sensor_max must be a finite number of metres > 0, got "
+                             f"{self.range_sensor_max!r}")
+        check_car_fits(self.scenario, clearance, self.dynamics)
         capacity = spec.max_obstacles(clearance, self.dynamics)
         if self.max_obstacles is not None and not (
                 isinstance(self.max_obstacles, int) and self.max_obstacles >= capacity):
@@ -229,6 +242,23 @@ class _World:
         self.contacts -= 1
 
 
+def check_seed(seed, name: str = "seed", allow_none: bool = True) -> int | None:
+    """None or an int >= 0 (NumPy ints and integer tensors too), else a ValueError naming
+    ``name``: NumPy's own message for a negative seed does not say which argument it was."""
+    if seed is None and allow_none:
+        return None
+    try:
+        if isinstance(seed, bool):
+            raise TypeError
+        value = operator.index(seed)  # not floats or strings
+    except TypeError:
+        value = None
+    if value is None or value < 0:
+        allowed = "an int >= 0 or None" if allow_none else "an int >= 0"
+        raise ValueError(f"{name} must be {allowed}, got {seed!r}")
+    return value
+
+
 class ParkingSimulator:
     """B independent parking worlds stepped together; NumPy arrays in and out."""
 
@@ -262,6 +292,7 @@ class ParkingSimulator:
 
     def seed(self, seed: int | None) -> None:
         """One NumPy generator per sub-env, spawned from ``seed`` (None = fresh entropy)."""
+        seed = check_seed(seed)
         children = np.random.SeedSequence(seed).spawn(self.num_envs)
         self.rngs = [np.random.default_rng(child) for child in children]
 
@@ -270,7 +301,7 @@ class ParkingSimulator:
 
         Lets a batch of evaluation episodes reproduce episode-by-episode unbatched runs.
         """
-        seeds = [int(s) for s in seeds]
+        seeds = [check_seed(s, f"seeds[{j}]", allow_none=False) for j, s in enumerate(seeds)]
         if len(seeds) != self.num_envs:
             raise ValueError(f"seeds has {len(seeds)} entries for {self.num_envs} sub-envs")
         self.rngs = [np.random.default_rng(np.random.SeedSequence(s).spawn(1)[0]) for s in seeds]
@@ -341,6 +372,8 @@ class ParkingSimulator:
                 chipmunk.cpBodySetVelocity(body, (cvx[k], cvy[k]))
                 chipmunk.cpBodySetAngularVelocity(body, cw[k])
                 chipmunk.cpSpaceStep(space, dt)
+                if world.contacts:
+                    self._refine_first_contact(world, cvx[k], cvy[k], cw[k], dt)
             p = chipmunk.cpBodyGetPosition(world.body_ptr)
             v = chipmunk.cpBodyGetVelocity(world.body_ptr)
             self.pose[i] = (p.x, p.y, chipmunk.cpBodyGetAngle(world.body_ptr))
@@ -350,6 +383,34 @@ class ParkingSimulator:
         self.steps += 1
         self._update_observation()
         self.success = self.config.success(self.ego_box(), self.speed, self.goal_slot)
+
+    @staticmethod
+    def _refine_first_contact(world: _World, vx: float, vy: float, omega: float, dt: float) -> None:
+        """Redo the free sub-step in which a contact began, in slices of <= ``CONTACT_SLICE`` m.
+
+        Chipmunk detects contact after it has moved the car, so a car arriving at speed v sinks
+        up to ``v * dt`` into the obstacle before the solver can act (6 cm at 3 m/s and 50 Hz
+        physics). Moving the car back along the velocity it was given and replaying the sub-step
+        in short slices finds the contact within one slice; from there the joints drive it, as
+        in ``_contact_substeps``. Free motion is untouched: this runs once per new contact.
+        """
+        body, space = world.body_ptr, world.space_ptr
+        p = chipmunk.cpBodyGetPosition(body)
+        chipmunk.cpBodySetPosition(body, (p.x - vx * dt, p.y - vy * dt))
+        chipmunk.cpBodySetAngle(body, chipmunk.cpBodyGetAngle(body) - omega * dt)
+        slices = max(1, math.ceil(math.hypot(vx, vy) * dt / CONTACT_SLICE))
+        h = dt / slices
+        for j in range(slices):
+            # Slice 0 starts from the pose before the contact: the count there is stale.
+            if j and world.contacts:
+                if not world.engaged:
+                    world.engage(True)
+                chipmunk.cpBodySetVelocity(world.control_ptr, (vx, vy))
+                chipmunk.cpBodySetAngularVelocity(world.control_ptr, omega)
+            else:
+                chipmunk.cpBodySetVelocity(body, (vx, vy))
+                chipmunk.cpBodySetAngularVelocity(body, omega)
+            chipmunk.cpSpaceStep(space, h)
 
     def _contact_substeps(self, i: int, world: _World, plan, start: int, dt: float) -> float:
         """Sub-steps ``start..`` of sub-env ``i`` once it touches something; returns its speed.
@@ -372,10 +433,15 @@ class ParkingSimulator:
             velocity = (speed * math.cos(direction), speed * math.sin(direction))
             chipmunk.cpBodySetVelocity(world.control_ptr, velocity)
             chipmunk.cpBodySetAngularVelocity(world.control_ptr, omega)
-            if not world.contacts:
-                chipmunk.cpBodySetVelocity(world.body_ptr, velocity)
-                chipmunk.cpBodySetAngularVelocity(world.body_ptr, omega)
-            chipmunk.cpSpaceStep(world.space_ptr, dt)
+            # Around obstacles the step is sliced too (<= CONTACT_SLICE m of motion each), so
+            # a car that bounces off and comes back, or slides into a second obstacle, does not
+            # sink a whole sub-step's travel into it. Only contact episodes pay for this.
+            slices = max(1, math.ceil(abs(speed) * dt / CONTACT_SLICE))
+            for _ in range(slices):
+                if not world.contacts:
+                    chipmunk.cpBodySetVelocity(world.body_ptr, velocity)
+                    chipmunk.cpBodySetAngularVelocity(world.body_ptr, omega)
+                chipmunk.cpSpaceStep(world.space_ptr, dt / slices)
         return speed
 
     # ---------------------------------------------------------------- queries

@@ -19,11 +19,42 @@ from torchrl_park.models.ensemble import Ensemble
 from torchrl_park.models.world_models import MODEL_TYPES
 
 FORMAT_VERSION = 1
+MAX_MEMBERS = 1024
+"""Largest ensemble a checkpoint may declare; checked before anything is built."""
+MAX_SIZE = 1 << 16
+"""Largest int constructor argument (hidden size, block count, sub-steps) a checkpoint may
+declare; checked before anything is built, so a small hostile header cannot make the loader
+build a huge model."""
+_PLAIN_KWARG_TYPES = (bool, int, float, str, type(None))
 
 
 class Checkpoint(NamedTuple):
     model: nn.Module
     metadata: dict[str, Any]
+
+
+def torch_load_error_reason(err: BaseException) -> str:
+    """One line saying why ``torch.load(..., weights_only=True)`` failed, for a user.
+
+    torch's own messages are empty (``EOFError``), cryptic (``[Errno 22]``, ``KeyError: 101``) or
+    advise retrying with ``weights_only=False``, which would run whatever code a hostile file
+    holds; none of that reaches the user.
+    """
+    message = str(err)
+    if isinstance(err, EOFError):
+        return "the file is empty or ends early (truncated)"
+    if "Weights only load failed" in message:
+        detail = ""
+        marker = "WeightsUnpickler error:"
+        if marker in message:
+            detail = message.split(marker, 1)[1].strip().splitlines()[0].strip()
+        detail = f" ({detail})" if detail and "weights_only" not in detail else ""
+        return ("it is not a torch file of tensors and plain values, or it is corrupted: the "
+                f"safe loader refused its content{detail}; such a file is never loaded unsafely")
+    if isinstance(err, (OSError, KeyError, IndexError, RuntimeError, ValueError)) or \
+            "PytorchStreamReader" in message:
+        return "not a readable torch archive (truncated or corrupted, or another kind of file)"
+    return f"unreadable ({type(err).__name__})"
 
 
 def _describe(model: nn.Module) -> dict[str, Any]:
@@ -68,40 +99,131 @@ def _expected_name(expected_type) -> str | None:
     raise TypeError(f"expected_type must be a class, a class name or None, got {expected_type!r}")
 
 
+def _fail(path: Path, what: str) -> ValueError:
+    return ValueError(f"{path}: not a torchrl_park checkpoint, or a damaged one: {what}")
+
+
+def _field(payload: dict, name: str, types, path: Path):
+    if name not in payload:
+        raise _fail(path, f"field {name!r} is missing")
+    value = payload[name]
+    if isinstance(value, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
+        raise _fail(path, f"field {name!r} must be {_type_names(types)}, got bool")
+    if not isinstance(value, types):
+        raise _fail(path, f"field {name!r} must be {_type_names(types)}, got {type(value).__name__}")
+    return value
+
+
+def _type_names(types) -> str:
+    types = types if isinstance(types, tuple) else (types,)
+    return " or ".join(t.__name__ for t in types)
+
+
+def _check_kwargs(kwargs: dict, path: Path) -> None:
+    """Plain values only, and every int bounded by ``MAX_SIZE`` (before anything is built)."""
+    for key, value in kwargs.items():
+        if not isinstance(key, str):
+            raise _fail(path, f"kwargs key {key!r} is not a string")
+        if not isinstance(value, _PLAIN_KWARG_TYPES):
+            raise _fail(path, f"kwargs[{key!r}] must be a number, bool, str or None, got "
+                              f"{type(value).__name__}")
+        if isinstance(value, int) and not isinstance(value, bool) and not -MAX_SIZE <= value <= MAX_SIZE:
+            raise _fail(path, f"kwargs[{key!r}] = {value} is out of range (|value| <= {MAX_SIZE})")
+
+
+def _expected_shapes(cls, kwargs: dict, num_members: int | None, path: Path) -> dict[str, tuple]:
+    """State-dict names and shapes the header implies, from a weightless (meta) build."""
+    try:
+        with torch.device("meta"):
+            member = cls(**kwargs)
+    except Exception as err:  # TypeError for an unknown/mistyped kwarg, ValueError for a bad value
+        raise _fail(path, f"kwargs {kwargs} do not build a {cls.__name__}: {err}") from err
+    shapes = {name: tuple(t.shape) for name, t in member.state_dict().items()}
+    if num_members is None:
+        return shapes
+    return {f"stacked.{name}": (num_members, *shape) for name, shape in shapes.items()}
+
+
+def _check_state_dict(state: dict, expected: dict[str, tuple], found: str, path: Path) -> None:
+    for name, value in state.items():
+        if not isinstance(name, str) or not isinstance(value, torch.Tensor):
+            raise _fail(path, f"state_dict entry {name!r} is not a named tensor "
+                              f"({type(value).__name__})")
+    missing = sorted(set(expected) - set(state))
+    extra = sorted(set(state) - set(expected))
+    if missing or extra:
+        raise _fail(path, f"weights do not fit {found}: missing {missing[:5]}, unexpected "
+                          f"{extra[:5]}")
+    for name, shape in expected.items():
+        value = state[name]
+        if tuple(value.shape) != shape:
+            raise _fail(path, f"weights do not fit {found}: {name!r} has shape "
+                              f"{list(value.shape)}, the header implies {list(shape)}")
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            count = int((~torch.isfinite(value)).sum())
+            raise _fail(path, f"weights are damaged: {name!r} holds {count} NaN/inf values")
+
+
 def load_checkpoint(path: str | os.PathLike, expected_type=None, map_location="cpu") -> Checkpoint:
     """Rebuild the saved model; returns ``Checkpoint(model, metadata)``.
 
     ``expected_type`` (a class or its name; for ensembles "Ensemble" or the member class) makes a
     checkpoint of another type fail with a ValueError instead of loading silently.
+
+    Every damaged or foreign file (empty, truncated, random bytes, a pickle of arbitrary objects,
+    missing or mistyped fields, weights that do not fit) raises ``ValueError`` naming the file
+    and what is wrong. The header is checked first (ensemble size <= ``MAX_MEMBERS``, int
+    kwargs <= ``MAX_SIZE``, names and shapes of the weights equal to what the header implies,
+    worked out on the meta device), so a small file cannot make the loader build a huge model.
     """
+    expected = _expected_name(expected_type)
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    payload = torch.load(path, map_location=map_location, weights_only=True)
-    if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path} is not a torchrl_park checkpoint (format {FORMAT_VERSION})")
-    model_type = payload["model_type"]
-    member_type = payload.get("member_type")
-    expected = _expected_name(expected_type)
-    if expected is not None and expected not in (model_type, member_type):
-        found = f"Ensemble of {member_type}" if member_type else model_type
-        raise ValueError(f"{path} holds a {found}, expected {expected}")
-    kwargs = payload["kwargs"]
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # EOFError, OSError, UnpicklingError, RuntimeError, KeyError, ...
+        raise _fail(path, torch_load_error_reason(err)) from None
+    if not isinstance(payload, dict) or "format_version" not in payload:
+        raise _fail(path, f"no format_version field (expected a dict with format_version "
+                          f"{FORMAT_VERSION}, got {type(payload).__name__})")
+    version = payload["format_version"]
+    if version != FORMAT_VERSION or isinstance(version, bool):
+        raise _fail(path, f"format_version {version!r} is not supported; this code reads "
+                          f"version {FORMAT_VERSION}")
+    model_type = _field(payload, "model_type", str, path)
+    kwargs = _field(payload, "kwargs", dict, path)
+    state = _field(payload, "state_dict", dict, path)
+    metadata = _field(payload, "metadata", dict, path)
+    known = sorted(MODEL_TYPES) + ["Ensemble"]
+    member_type, num_members = None, None
     if model_type == "Ensemble":
+        member_type = _field(payload, "member_type", str, path)
+        num_members = _field(payload, "num_members", int, path)
+        if not 1 <= num_members <= MAX_MEMBERS:
+            raise _fail(path, f"num_members = {num_members} is out of range [1, {MAX_MEMBERS}]")
         cls = MODEL_TYPES.get(member_type)
         if cls is None:
-            raise ValueError(f"{path}: unknown member type {member_type!r}; known: {sorted(MODEL_TYPES)}")
-        model = Ensemble([cls(**kwargs) for _ in range(int(payload["num_members"]))])
+            raise _fail(path, f"unknown member type {member_type[:80]!r}; known: {sorted(MODEL_TYPES)}")
+        found = f"Ensemble of {member_type}"
     else:
         cls = MODEL_TYPES.get(model_type)
         if cls is None:
-            raise ValueError(f"{path}: unknown model type {model_type!r}; known: {sorted(MODEL_TYPES)}")
-        model = cls(**kwargs)
+            raise _fail(path, f"unknown model type {model_type[:80]!r}; known: {known}")
+        found = model_type
+    if expected is not None and expected not in (model_type, member_type):
+        raise ValueError(f"{path} holds a {found}, expected {expected}")
+    _check_kwargs(kwargs, path)
+    _check_state_dict(state, _expected_shapes(cls, kwargs, num_members, path), found, path)
     try:
-        model.load_state_dict(payload["state_dict"], strict=True)
-    except RuntimeError as err:
-        raise ValueError(f"{path}: weights do not fit {model_type}({kwargs}): {err}") from err
-    return Checkpoint(model.to(map_location), payload["metadata"])
+        if num_members is None:
+            model = cls(**kwargs)
+        else:
+            model = Ensemble([cls(**kwargs) for _ in range(num_members)])
+        model.load_state_dict(state, strict=True)
+    except (RuntimeError, TypeError, ValueError) as err:
+        raise _fail(path, f"weights do not fit {found}({kwargs}): {err}") from err
+    return Checkpoint(model.to(map_location), metadata)
 
 
 def load_into(model: nn.Module, path: str | os.PathLike) -> dict[str, Any]:

@@ -113,6 +113,26 @@ def _arrays(data, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
             td.get(NEXT_OBSERVATION).to(device, torch.float32))
 
 
+def _check_finite(split: str, arrays: tuple[torch.Tensor, ...]) -> None:
+    """Refuse NaN/inf inputs: one such row turns every later loss, and the model, into NaN."""
+    n = arrays[0].shape[0]
+    total, rows, first = 0, torch.zeros(n, dtype=torch.bool, device=arrays[0].device), None
+    for key, value in zip((OBSERVATION, ACTION, NEXT_OBSERVATION), arrays, strict=True):
+        bad = ~torch.isfinite(value)
+        if not bool(bad.any()):
+            continue
+        per_row = bad.any(-1)
+        index = int(per_row.nonzero()[0, 0])
+        total += int(bad.sum())
+        rows |= per_row
+        if first is None or index < first[0]:
+            first = (index, key)
+    if first is not None:
+        raise ValueError(f"fit_world_model: the {split} data holds {total} non-finite (NaN/inf) "
+                         f"value(s) in {int(rows.sum())} of {n} transitions; the first is "
+                         f"transition {first[0]}, key {first[1]!r}: drop or repair them")
+
+
 def _predict(model: nn.Module, observation, action, per_member: bool = False):
     if isinstance(model, Ensemble):
         return model(observation, action, per_member=per_member)
@@ -156,6 +176,8 @@ def fit_world_model(model: nn.Module, train_data, val_data, config: TrainConfig 
     n = obs.shape[0]
     if n == 0 or v_obs.shape[0] == 0:
         raise ValueError(f"empty split: {n} training and {v_obs.shape[0]} validation transitions")
+    _check_finite("training", (obs, act, nxt))
+    _check_finite("validation", (v_obs, v_act, v_nxt))
     if config.fit_normalization and hasattr(model, "fit_normalization"):
         model.fit_normalization(obs, act, nxt)
     ensemble = isinstance(model, Ensemble)
@@ -191,12 +213,17 @@ def fit_world_model(model: nn.Module, train_data, val_data, config: TrainConfig 
             loss.backward()
             if config.grad_clip is not None:
                 nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            step_loss = float(loss.detach()) / k
+            if not math.isfinite(step_loss):
+                _diverged(model, best_state, history, "training", step_loss, epoch, config)
             optimizer.step()
-            epoch_loss += float(loss.detach()) / k
+            epoch_loss += step_loss
             steps += 1
         model.eval()
         val_members = _mse_per_member(model, v_obs, v_act, v_nxt)
         val = float(val_members.mean())
+        if not math.isfinite(val):
+            _diverged(model, best_state, history, "validation", val, epoch, config)
         history.train_loss.append(epoch_loss / steps)
         history.val_loss.append(val)
         if ensemble:
@@ -215,6 +242,19 @@ def fit_world_model(model: nn.Module, train_data, val_data, config: TrainConfig 
     model.eval()
     history.seconds = time.perf_counter() - start_time
     return history
+
+
+def _diverged(model: nn.Module, best_state: dict, history: TrainHistory, which: str, value: float,
+              epoch: int, config: TrainConfig) -> None:
+    """Stop a fit whose loss is NaN/inf: restore the last finite best weights and say so."""
+    model.load_state_dict(best_state)
+    model.eval()
+    kept = (f"the weights of epoch {history.best_epoch} (validation MSE "
+            f"{history.best_val_loss:.3g})" if history.best_epoch >= 0 else "its initial weights")
+    raise ValueError(f"fit_world_model: the {which} loss became {value} at epoch {epoch} "
+                     f"(0-based); the model keeps {kept}. The data is finite, so the fit "
+                     f"diverged: lower TrainConfig.lr (now {config.lr}) or set grad_clip "
+                     f"(now {config.grad_clip})")
 
 
 @torch.no_grad()
