@@ -143,21 +143,41 @@ def lag_weight(lag: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig()) -> to
     return _weight_of_q(q, config.substeps)
 
 
-def _q_of_weight(w: torch.Tensor, n: int, upper: bool) -> torch.Tensor:
-    """Invert ``w(q)`` (increasing on [0, 1)) by bisection; returns the bracket's upper or lower
-    end, so interval bounds built from it stay sound."""
+_TABLE_SIZE = 16384
+_TABLES: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+
+def _weight_table(n: int, dtype: torch.dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    key = (n, dtype, str(device))
+    if key not in _TABLES:
+        q = torch.linspace(0.0, 1.0, _TABLE_SIZE + 1, dtype=torch.float64)[:-1]
+        _TABLES[key] = (q.to(dtype=dtype, device=device), _weight_of_q(q, n).to(dtype=dtype, device=device))
+    return _TABLES[key]
+
+
+def _q_of_weight(w: torch.Tensor, n: int, upper: bool | None) -> torch.Tensor:
+    """Invert ``w(q)`` (strictly increasing on [0, 1)) on a fixed grid: ``upper=True``/``False``
+    give the bracketing grid cell's upper/lower end (interval bounds stay sound), ``None`` the
+    linear interpolation inside it (point predictions; exact at w = 0). One ``searchsorted``
+    instead of an iterative solve: this runs on every online update."""
+    q_grid, w_grid = _weight_table(n, w.dtype, w.device)
     w = w.clamp(0.0, MAX_LAG_WEIGHT)
-    lo, hi = torch.zeros_like(w), torch.ones_like(w)
-    for _ in range(52):
-        mid = 0.5 * (lo + hi)
-        below = _weight_of_q(mid, n) < w
-        lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
-    return hi if upper else lo
+    hi_i = torch.searchsorted(w_grid, w.contiguous()).clamp(max=len(q_grid) - 1)
+    lo_i = (hi_i - 1).clamp(min=0)
+    exact = w_grid[hi_i] == w
+    lo_i = torch.where(exact, hi_i, lo_i)
+    if upper is True:
+        return q_grid[hi_i]
+    if upper is False:
+        return q_grid[lo_i]
+    w_lo, w_hi = w_grid[lo_i], w_grid[hi_i]
+    frac = torch.where(w_hi > w_lo, (w - w_lo) / (w_hi - w_lo).clamp(min=1e-300), torch.zeros_like(w))
+    return q_grid[lo_i] + frac * (q_grid[hi_i] - q_grid[lo_i])
 
 
 def lag_from_weight(w: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig()) -> torch.Tensor:
     """The actuator time constant (s) of a filter weight ``w``."""
-    q = _q_of_weight(torch.as_tensor(w, dtype=torch.float64), config.substeps, upper=True)
+    q = _q_of_weight(torch.as_tensor(w, dtype=torch.float64), config.substeps, upper=None)
     h = config.dt / config.substeps
     return torch.where(q > 1e-12, -h / torch.log(q.clamp(min=1e-300)), torch.zeros_like(q))
 
@@ -173,7 +193,8 @@ def _weight_of_theta(theta: torch.Tensor) -> torch.Tensor:
     return t[..., 1] / (t[..., 0] + t[..., 1])
 
 
-def filter_rate(theta: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig(), upper: bool = True) -> torch.Tensor:
+def filter_rate(theta: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig(), upper: bool | None = None
+                ) -> torch.Tensor:
     """Per-sub-step actuator retention ``q [...]`` implied by ``theta [..., 7]`` (``r = q^n``)."""
     return _q_of_weight(_weight_of_theta(theta.to(torch.float64)), config.substeps, upper).to(theta.dtype)
 
@@ -265,7 +286,7 @@ def greybox_step(theta: torch.Tensor, observation: torch.Tensor, action: torch.T
     """One decision of the grey-box car: ``(next_observation [..., 6], next_actuator [..., 2])``.
 
     ``theta [..., 7]`` broadcasts against the batch; ``q`` (the filter rate of ``theta``) may be
-    passed precomputed, as the model set does, since it costs a bisection.
+    passed precomputed, as the model set does (one table look-up saved per call).
     """
     dtype = observation.dtype
     t = clamp_theta(theta.to(torch.float64))
@@ -416,8 +437,12 @@ def _pseudo_linear_fit(ep: dict, config: GreyBoxConfig, prior: GenericCar, lam: 
         est.fit(p.reshape(b, -1, NUM_PARAMS), t.reshape(b, -1), v.reshape(b, -1))
         return est
 
+    q_prev = None
     for _ in range(iterations):
         q = filter_rate(theta, config).expand(e) if not per_episode else filter_rate(theta, config)
+        if q_prev is not None and bool(((q - q_prev).abs() < 1e-7).all()):
+            break  # the lag (hence every actuator state) no longer moves: converged
+        q_prev = q
         act_state = actuator_states(ep["action"], q, config)
         phi, y, valid = transition_features(ep["observation"], ep["action"], ep["next_observation"],
                                             act_state, q[:, None].expand(mask.shape), config)
@@ -439,7 +464,7 @@ def _pseudo_linear_fit(ep: dict, config: GreyBoxConfig, prior: GenericCar, lam: 
 
 def calibrate_step_error(calibration: TensorDictBase, config: GreyBoxConfig = GreyBoxConfig(),
                          prior: GenericCar = GenericCar(), quantile: float = 1.0, inflation: float = 1.5,
-                         iterations: int = 4) -> torch.Tensor:
+                         iterations: int = 20) -> torch.Tensor:
     """One-step error bound ``[6]`` of a car the model has identified, over many cars.
 
     Each episode of ``calibration`` (e.g. cars drawn from the unknown-car ranges) gets its own
@@ -457,14 +482,15 @@ def calibrate_step_error(calibration: TensorDictBase, config: GreyBoxConfig = Gr
 
 def fit_greybox(dataset: TensorDictBase, config: GreyBoxConfig = GreyBoxConfig(),
                 prior: GenericCar = GenericCar(), lam: float = 1.0, bound: float = 5.0,
-                iterations: int = 4, noise_scale: torch.Tensor | None = None,
+                iterations: int = 20, noise_scale: torch.Tensor | None = None,
                 noise_inflation: float = 1.0, noise_floor: tuple[float, float, float] = (0.02, 0.005, 0.005),
                 calibration: TensorDictBase | None = None, error_quantile: float = 1.0,
                 error_inflation: float = 1.5) -> GreyBoxFit:
     """Fit ``theta`` on a dataset of transitions (``torchrl_park.data`` layout).
 
     Pseudo-linear least squares: actuator states from the current lag estimate (the prior's at
-    first), rows, ridge solve towards the prior car, new lag; ``iterations`` rounds. Unless
+    first), rows, ridge solve towards the prior car, new lag; until the lag stops moving, at
+    most ``iterations`` rounds. Unless
     ``noise_scale`` is given, each channel's noise scale is its residual RMS after a first
     unit-scaled solve, times ``noise_inflation`` and at least ``noise_floor``. ``bound`` is S,
     the a-priori bound on ``||theta - prior.theta()||``. Crashed transitions are left out.
