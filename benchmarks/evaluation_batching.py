@@ -25,18 +25,17 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
 
-    from torchrl_park.envs import ParkingConfig
+    from torchrl_park.envs.registry import env_spec
     from torchrl_park.evaluation.episodes import EVAL_SEED_BASE, evaluate_policy
-    from torchrl_park.evaluation.mismatch import NOMINAL, make_env_factory
     from torchrl_park.models.bicycle import KinematicBicycleModel
-    from torchrl_park.planning.planners import CEMConfig, CEMPlanner
+    from torchrl_park.planning.cem import CEMConfig, CEMPlanner
 
-    config = ParkingConfig(scenario=args.scenario, max_episode_steps=args.max_steps)
+    spec = env_spec(args.scenario, max_episode_steps=args.max_steps)
     timings, lots = {}, {}
     for name, batch in (("one at a time", 0), (f"batched B={args.batch}", args.batch)):
         planner = CEMPlanner(KinematicBicycleModel(), CEMConfig.improved(seed=0))
         start = time.perf_counter()
-        metrics, rollouts = evaluate_policy(make_env_factory(config, NOMINAL, batch_size=batch),
+        metrics, rollouts = evaluate_policy(spec.factory(batch_size=batch),
                                             planner, args.episodes, EVAL_SEED_BASE, progress=False)
         timings[name] = time.perf_counter() - start
         lots[name] = [r["obstacles"][0] for r in rollouts]

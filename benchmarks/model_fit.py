@@ -25,8 +25,8 @@ from tensordict import TensorDict
 
 from torchrl_park.data import synthetic_bicycle_dataset
 from torchrl_park.models.ensemble import make_ensemble
-from torchrl_park.models.world_models import ResidualModel, StructuredModel
 from torchrl_park.models.train import TrainConfig, fit_world_model, one_step_mse
+from torchrl_park.models.world_models import ResidualModel, StructuredModel
 
 
 def bicycle_dataset(num_transitions: int, steps: int = 50, action_repeat: int = 2, seed: int = 0) -> TensorDict:

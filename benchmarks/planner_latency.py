@@ -4,14 +4,14 @@ Rows, all at equal settings (population N, horizon H, iterations I, ensemble siz
 
 * floor     -- only the model forwards a planner must make: I rollouts of H chained calls
   (the first on the shared [N, 6] start, then [K, N, 6] states);
-* ours      -- ``RobustCEMPlanner`` (K > 1) / ``CEMPlanner`` (K = 1) on an open road;
+* ours      -- ``CEMPlanner`` with the ``WorstCase`` objective (K > 1) / ``Nominal`` (K = 1) on an open road;
 * ours+obst -- the same with the obstacles of a parking lot (walls + parked cars);
 * torchrl   -- TorchRL's ``CEMPlanner`` on a ``ModelBasedEnvBase`` running the same ensemble
   (per-step min over members as its reward: TorchRL cannot express the whole-trajectory min,
   but the model work is identical);
 * loop      -- a plain-loop, notebook-style CEM (Python loop over members and steps).
 
-Then the "main job" default (``RobustCEMPlanner`` + ``CEMConfig.improved()``, K=5 ResidualModel
+Then the "main job" default (``CEMPlanner(objective=WorstCase())`` + ``CEMConfig.improved()``, K=5 ResidualModel
 ensemble, parking-lot obstacles). ``--quality`` adds success rates of the notebook CEM vs the
 improved CEM on fixed ParkingEnv episodes (oracle bicycle model).
 
@@ -29,8 +29,9 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from torchrl_park.planning.cem import CEMConfig, CEMPlanner
 from torchrl_park.planning.cost import CostConfig, goal_reward
-from torchrl_park.planning.planners import CEMConfig, CEMPlanner, RobustCEMPlanner
+from torchrl_park.planning.objectives import Nominal, WorstCase
 
 
 class StandInMLPEnsemble(nn.Module):
@@ -196,8 +197,7 @@ def latency(args) -> None:
     model = make_model(args.model, k)
     cost = CostConfig()
     config = CEMConfig(horizon=h, population=n, top_k=top_k, iterations=iters)
-    planner_cls = RobustCEMPlanner if k > 1 else CEMPlanner
-    ours = planner_cls(model, config, cost)
+    ours = CEMPlanner(model, config, cost, objective=WorstCase() if k > 1 else Nominal())
     open_road, lot = inputs(False), inputs(True)
     fns = {
         "floor": floor_fn(model, k, n, h, iters),
@@ -207,7 +207,7 @@ def latency(args) -> None:
     }
     if args.model == "residual":
         fns["loop"] = loop_cem_fn([model.member(i) for i in range(k)], n, h, iters, top_k, cost)
-    main_job = RobustCEMPlanner(make_model(args.model, 5), CEMConfig.improved(), cost)
+    main_job = CEMPlanner(make_model(args.model, 5), CEMConfig.improved(), cost, objective=WorstCase())
     fns["main job"] = lambda: main_job(lot.clone())
     rows = timed_rows(fns, args.repeats)
     best = {name: v[0] for name, v in rows.items()}
@@ -222,7 +222,7 @@ def latency(args) -> None:
         print(f"  ratio loop/ours        = {best['loop'] / best['ours']:.2f}")
     collision_cost_rows(k, n, h, args.repeats)
     cfg = main_job.config
-    print(f"main job default: RobustCEMPlanner K=5 N={cfg.population} H={cfg.horizon} I={cfg.iterations} "
+    print(f"main job default: worst-case CEM K=5 N={cfg.population} H={cfg.horizon} I={cfg.iterations} "
           f"with obstacles: {best['main job']:.1f} ms/decision (target <= 100)")
 
 
@@ -232,7 +232,7 @@ def collision_cost_rows(k: int, n: int, h: int, repeats: int) -> None:
     from torchrl_park.envs.dynamics import CarDynamics
     from torchrl_park.models.bicycle import KinematicBicycleModel
     from torchrl_park.planning.cost import cull_obstacles, footprint_reach, trajectory_return
-    from torchrl_park.planning.planners import centre_region, rollout_members
+    from torchrl_park.planning.rollout import centre_region, rollout_members
 
     gen = torch.Generator().manual_seed(0)
     members = [CarDynamics(steering_gain=0.8 + 0.1 * i) for i in range(k)]

@@ -12,14 +12,12 @@ evaluation episodes (env seeds ``EVAL_SEED_BASE + i``) of the perturbed env. Wri
 ``results.csv`` (pooled over training seeds), ``results_per_seed.csv``,
 ``success_vs_mismatch_<env>.png`` and ``trajectories_<env>_<method>.png``.
 
-Methods come from the registry in ``torchrl_park.evaluation.methods``; modules listed in
-``METHOD_MODULES`` (and ``--method-modules``) are imported first so that their
-``register_method`` calls run. Adding a method needs no change here.
+Methods come from the catalogue (``torchrl_park.evaluation.catalogue``, imported here
+explicitly); ``--method-modules`` imports further modules that register methods of their own.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import importlib
 import json
@@ -28,8 +26,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-METHOD_MODULES = ("torchrl_park.evaluation.methods", "torchrl_park.evaluation.catalogue")
-"""Imported before the grid is built; a module that does not exist (yet) is skipped."""
+import torchrl_park.evaluation.catalogue  # noqa: F401  (registers the catalogue methods)
+from torchrl_park.cli import parse_dataclass
+
 QUICK_ENVS = "perpendicular,parking-v0"
 HEADLINE_ENV = "parking-v0"
 FULL_PERTURBATIONS = ",".join(("nominal", "wheelbase_severe", "steering_gain_severe", "actuation_lag_severe",
@@ -64,36 +63,36 @@ class BenchmarkOptions:
     out: str = field(default="runs/benchmark", metadata={"help": "output folder (created)"})
     quick: bool = field(default=False, metadata={
         "help": "a few minutes: 2 envs, 4 mismatch conditions, 1 seed, 4 short episodes"})
-    methods: str = field(default="", metadata={"help": "comma-separated method names (default: FULL_METHODS; quick: all registered)"})
-    envs: str = field(default="", metadata={
+    methods: str | None = field(default=None, metadata={"help": "comma-separated method names (default: FULL_METHODS; quick: all registered)"})
+    envs: str | None = field(default=None, metadata={
         "help": f"comma-separated envs (default: {FULL_ENVS}; quick: {QUICK_ENVS})"})
-    perturbations: str = field(default="", metadata={
+    perturbations: str | None = field(default=None, metadata={
         "help": "comma-separated perturbation names (default: the mode's whole suite)"})
-    seeds: int = field(default=0, metadata={"help": f"training seeds (default: {FULL_SEEDS}; quick: 1)"})
-    suite_seeds: int = field(default=-1, metadata={
+    seeds: int | None = field(default=None, metadata={"help": f"training seeds (default: {FULL_SEEDS}; quick: 1)"})
+    suite_seeds: int | None = field(default=None, metadata={
         "help": f"training seeds run on the non-headline cells, 0 = all (default: {FULL_SUITE_SEEDS}; quick: all)"})
     first_seed: int = field(default=0, metadata={"help": "first training seed"})
-    episodes: int = field(default=0, metadata={
+    episodes: int | None = field(default=None, metadata={
         "help": f"evaluation episodes per job (default: {FULL_EPISODES}; quick: 4)"})
-    headline_episodes: int = field(default=0, metadata={
+    headline_episodes: int | None = field(default=None, metadata={
         "help": f"episodes of the nominal parking-v0 jobs, the headline number (default: "
                 f"{FULL_HEADLINE_EPISODES} per seed; quick: --episodes)"})
-    max_seconds: float = field(default=-1.0, metadata={
+    max_seconds: float | None = field(default=None, metadata={
         "help": f"simulated seconds per episode at most, 0 = the env's own limit (default: "
                 f"{FULL_MAX_SECONDS:g}; quick: {QUICK_MAX_SECONDS:g})"})
-    suite_envs: str = field(default="", metadata={
+    suite_envs: str | None = field(default=None, metadata={
         "help": f"envs that run every perturbation; the others run nominal only (default: all; "
                 f"full mode without --envs: {FULL_SUITE_ENVS})"})
-    episodes_per_batch: int = field(default=0, metadata={
+    episodes_per_batch: int | None = field(default=None, metadata={
         "help": "episodes run side by side in one batched env (planners plan them in one call); "
                 "default: min(episodes, 10)"})
     trajectories: int = field(default=6, metadata={
         "help": "nominal episodes drawn per method and env (first seed)"})
     backend: str = field(default="process", metadata={"help": "process | ray | serial"})
     workers: int = field(default=2, metadata={"help": "parallel workers (processes or Ray CPUs)"})
-    ray_address: str = field(default="", metadata={
+    ray_address: str | None = field(default=None, metadata={
         "help": "Ray cluster address (e.g. auto or ray://host:10001); empty = start a local Ray"})
-    method_modules: str = field(default="", metadata={
+    method_modules: str | None = field(default=None, metadata={
         "help": "extra comma-separated modules to import that register methods"})
     progress: bool = field(default=True, metadata={"help": "tqdm bars"})
 
@@ -105,28 +104,21 @@ class BenchmarkOptions:
             self,
             envs=self.envs or (QUICK_ENVS if quick else FULL_ENVS),
             perturbations=self.perturbations or ("" if quick else FULL_PERTURBATIONS),
+            method_modules=self.method_modules or "",
+            ray_address=self.ray_address or "",
             seeds=self.seeds or (1 if quick else FULL_SEEDS),
             episodes=episodes,
-            suite_seeds=self.suite_seeds if self.suite_seeds >= 0 else (0 if quick else FULL_SUITE_SEEDS),
+            suite_seeds=self.suite_seeds if self.suite_seeds is not None else (0 if quick else FULL_SUITE_SEEDS),
             methods=self.methods or ("" if quick else FULL_METHODS),
             headline_episodes=self.headline_episodes or (episodes if quick else FULL_HEADLINE_EPISODES),
             episodes_per_batch=self.episodes_per_batch or min(episodes, 10),
-            max_seconds=self.max_seconds if self.max_seconds >= 0 else (QUICK_MAX_SECONDS if quick else FULL_MAX_SECONDS),
+            max_seconds=self.max_seconds if self.max_seconds is not None else (QUICK_MAX_SECONDS if quick else FULL_MAX_SECONDS),
             suite_envs=self.suite_envs or (FULL_SUITE_ENVS if not (quick or self.envs) else ""),
         )
 
 
 def parse_options(argv: list[str] | None = None) -> BenchmarkOptions:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in dataclasses.fields(BenchmarkOptions):
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(f.default, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
-                                help=f.metadata["help"])
-        else:
-            parser.add_argument(flag, type=type(f.default), default=f.default,
-                                help=f"{f.metadata['help']} (default: {f.default!r})")
-    return BenchmarkOptions(**vars(parser.parse_args(argv)))
+    return parse_dataclass(BenchmarkOptions, argv, description=__doc__.splitlines()[0])
 
 
 def _names(text: str) -> list[str]:
@@ -134,12 +126,9 @@ def _names(text: str) -> list[str]:
 
 
 def import_method_modules(extra: list[str]) -> None:
-    for name in (*METHOD_MODULES, *extra):
-        try:
-            importlib.import_module(name)
-        except ModuleNotFoundError as error:
-            if error.name != name or name in extra:
-                raise
+    """Import the ``--method-modules`` (their ``register_method`` calls add methods)."""
+    for name in extra:
+        importlib.import_module(name)
 
 
 def display_row(row: dict, extra_keys=()) -> dict:
@@ -240,12 +229,11 @@ def max_steps(env: str, seconds: float) -> int | None:
     """Decisions in ``seconds`` of ``env``'s simulated time (None: the env's own limit)."""
     import math
 
-    from torchrl_park.evaluation.episodes import config_dt
-    from torchrl_park.evaluation.runner import env_config
+    from torchrl_park.envs.registry import env_spec
 
     if not seconds:
         return None
-    return max(1, math.ceil(seconds / config_dt(env_config(env)) - 1e-9))
+    return max(1, math.ceil(seconds / env_spec(env).dt - 1e-9))
 
 
 def build_jobs(options: BenchmarkOptions) -> list:

@@ -1,8 +1,7 @@
-"""Collect N transitions from either env into a dataset file (with a progress bar).
+"""Collect N transitions from any registry env into a dataset file (with a progress bar).
 
-    python recipes/collect.py --env highway --num-transitions 2000 --out data/highway.pt
-    python recipes/collect.py --env parking --scenario perpendicular --num-transitions 2000 \\
-        --out data/perpendicular.pt
+    python recipes/collect.py --env parking-v0 --num-transitions 2000 --out data/highway.pt
+    python recipes/collect.py --env perpendicular --num-transitions 2000 --out data/perpendicular.pt
 
 Random uniform actions held for ``--action-repeat`` steps (as highway-env's model-based
 notebook collects). Reload with ``torchrl_park.data.load_dataset``.
@@ -10,12 +9,11 @@ notebook collects). Reload with ``torchrl_park.data.load_dataset``.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
-from functools import partial
 
-from torchrl_park.cli import parse_dataclass
-
-ENVS = ("highway", "parking")
+from torchrl_park.cli import check_choice, parse_dataclass
+from torchrl_park.envs.registry import ENV_NAMES, HIGHWAY_ENV_NAME
 
 
 @dataclass
@@ -23,48 +21,38 @@ class CollectOptions:
     """What to collect and where to write it (every field is a CLI flag)."""
 
     out: str = field(metadata={"help": "dataset file to write (atomically)"})
-    env: str = field(default="highway", metadata={"help": f"environment: one of {ENVS}"})
-    scenario: str = field(default="perpendicular",
-                          metadata={"help": "ParkingEnv scenario (only with --env parking)"})
+    env: str = field(default=HIGHWAY_ENV_NAME, metadata={"help": f"environment: one of {list(ENV_NAMES)}"})
     num_transitions: int = field(default=1000, metadata={"help": "transitions to collect"})
     seed: int = field(default=0, metadata={"help": "seed of env and random actions"})
     action_repeat: int = field(default=2, metadata={"help": "steps each random action is held"})
-    vehicles_count: int = field(default=0,
-                                metadata={"help": "parked cars (only with --env highway)"})
-    duration: float = field(default=100.0,
-                            metadata={"help": "highway episode length in seconds (--env highway)"})
+    vehicles_count: int | None = field(default=None,
+                                       metadata={"help": "parked cars (parking-v0 only; default 0)"})
+    duration: float | None = field(default=None,
+                                   metadata={"help": "episode length in seconds (parking-v0 only; default 100)"})
     num_envs: int = field(default=1, metadata={"help": "sub-envs (SerialEnv / batched ParkingEnv)"})
 
     def __post_init__(self):
-        if self.env not in ENVS:
-            raise ValueError(f"--env must be one of {ENVS}, got {self.env!r}")
+        check_choice("env", self.env, ENV_NAMES)
         if self.num_envs < 1:
-            raise ValueError(f"--num-envs must be >= 1, got {self.num_envs}")
+            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
+        for name in ("vehicles_count", "duration"):
+            if getattr(self, name) is not None and self.env != HIGHWAY_ENV_NAME:
+                raise ValueError(f"{name} is a {HIGHWAY_ENV_NAME} option; env {self.env!r} does not use it")
 
 
 def parse_options(argv: list[str] | None = None) -> CollectOptions:
     return parse_dataclass(CollectOptions, argv, description=__doc__.splitlines()[0])
 
 
-def _highway_env(options: CollectOptions):
-    from torchrl_park.envs.highway import HighwayParkingEnv
-
-    return HighwayParkingEnv({"vehicles_count": options.vehicles_count,
-                              "duration": options.duration})
-
-
 def make_env_factory(options: CollectOptions):
-    """A zero-argument env factory for the collector."""
-    if options.env == "highway":
-        if options.num_envs == 1:
-            return partial(_highway_env, options)
-        from torchrl.envs import SerialEnv
+    """The registry's env factory, with the highway-env options applied."""
+    from torchrl_park.envs.registry import env_spec
 
-        return partial(SerialEnv, options.num_envs, partial(_highway_env, options))
-    from torchrl_park.envs import ParkingEnv  # lazy: pymunk sim only when asked for
-
-    batch = (options.num_envs,) if options.num_envs > 1 else ()
-    return partial(ParkingEnv, scenario=options.scenario, batch_size=batch)
+    spec = env_spec(options.env)
+    changes = {k: getattr(options, k) for k in ("vehicles_count", "duration") if getattr(options, k) is not None}
+    if changes:
+        spec = dataclasses.replace(spec, config=dataclasses.replace(spec.config, **changes))
+    return spec.factory(seed=options.seed, batch_size=options.num_envs if options.num_envs > 1 else 0)
 
 
 def main(argv: list[str] | None = None) -> None:

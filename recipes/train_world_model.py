@@ -16,21 +16,20 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import random
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_park.models.checkpoint import save_checkpoint
 from torchrl_park.cli import parse_dataclass
+from torchrl_park.evaluation.metrics import write_text_atomic
+from torchrl_park.models.checkpoint import save_checkpoint
 from torchrl_park.models.noise import BoundedGaussianNoise, NoiseAugmentation
-from torchrl_park.models.world_models import ResidualModel, StructuredModel
 from torchrl_park.models.train import TrainConfig, fit_world_model, one_step_mse, open_loop_error
+from torchrl_park.models.world_models import ResidualModel, StructuredModel
+from torchrl_park.seeding import seed_everything
+from torchrl_park.viz.figures import plot_loss_curves
 
 
 @dataclass
@@ -85,12 +84,6 @@ def parse_args(argv: list[str] | None = None) -> Args:
     return parse_dataclass(Args, argv, description=__doc__.splitlines()[0])
 
 
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
 def bicycle_transitions(num_transitions: int, action_repeat: int, seed: int, steps: int = 100) -> TensorDict:
     """Free-space episodes of ``KinematicBicycleModel`` in the dataset layout of ``torchrl_park.data``."""
     from torchrl_park.data import synthetic_bicycle_dataset
@@ -108,37 +101,6 @@ def collect(args: Args) -> TensorDict:
     env = ParkingEnv(scenario=args.scenario, batch_size=(args.num_envs,), seed=args.seed)
     return collect_transitions(env, args.num_transitions, seed=args.seed,
                                action_repeat=args.action_repeat, progress=args.progress)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
-def plot_losses(histories: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    for name, history in histories.items():
-        axes[0].plot(history.train_loss, label=name)
-        axes[1].plot(history.val_loss, label=name)
-    for ax, title in zip(axes, ("train loss (MSE)", "validation loss (MSE)"), strict=True):
-        ax.set_yscale("log")
-        ax.set_xlabel("epoch")
-        ax.set_title(title)
-        ax.grid(True, alpha=0.3)
-    axes[1].legend()
-    fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".png")
-    os.close(fd)
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
 
 
 def error_table(results: dict, horizons: list[int]) -> str:
@@ -197,12 +159,13 @@ def main(args: Args) -> dict:
                                                     "best_val_loss": history.best_val_loss})
         print(f"{name}: one-step MSE {results[name]['one_step_mse']:.3e}, "
               f"{len(history.val_loss)} epochs in {history.seconds:.1f} s")
-    plot_losses(histories, out / "loss_curves.png")
+    plot_loss_curves({name: {"train": h.train_loss, "val": h.val_loss} for name, h in histories.items()},
+                     out / "loss_curves.png")
     table = error_table(results, horizons)
-    atomic_write_text(out / "errors.md", table)
+    write_text_atomic(table, out / "errors.md")
     metrics = {"args": dataclasses.asdict(args), "results": results,
                "histories": {k: h.to_dict() for k, h in histories.items()}}
-    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1, default=float))
+    write_text_atomic(json.dumps(metrics, indent=1, default=float), out / "metrics.json")
     print(table)
     return metrics
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import pickle
 import sys
 
@@ -10,6 +9,7 @@ import pytest
 import torch
 
 from torchrl_park.evaluation import catalogue as bm
+from torchrl_park.evaluation import experiment as ex
 from torchrl_park.evaluation.methods import METHODS
 from torchrl_park.evaluation.runner import Job, prepare_job
 
@@ -20,12 +20,12 @@ LEARNED = [m.name for m in bm.METHOD_SPECS if m.prepare is not None]
 @pytest.fixture(autouse=True)
 def tiny_budget(monkeypatch):
     """Quick mode with even smaller budgets, so every method prepares in well under a second."""
-    monkeypatch.setattr(bm, "QUICK_TRANSITIONS", 160)
-    monkeypatch.setattr(bm, "QUICK_EPOCHS", 2)
-    monkeypatch.setattr(bm, "QUICK_NOTEBOOK_EPOCHS", 2)
+    monkeypatch.setattr(ex, "QUICK_TRANSITIONS", 160)
+    monkeypatch.setattr(ex, "QUICK_EPOCHS", 2)
+    monkeypatch.setattr(ex, "QUICK_NOTEBOOK_EPOCHS", 2)
     monkeypatch.setattr(bm, "QUICK_REPORT_TRANSITIONS", 150)
-    monkeypatch.setattr(bm, "QUICK_CEM", {"population": 12, "iterations": 1, "top_k": 4, "horizon": 8})
-    monkeypatch.setattr(bm, "QUICK_DROP_BUDGET", 4)
+    monkeypatch.setattr(ex, "QUICK_CEM", {"population": 12, "iterations": 1, "top_k": 4, "horizon": 8})
+    monkeypatch.setattr(ex, "QUICK_DROP_BUDGET", 4)
     torch.set_num_threads(1)
 
 
@@ -47,8 +47,8 @@ def test_method_prepares_builds_and_acts_in_parking_env(name):
     j = job(name)
     artifact = prepare_job(j) if METHODS[name].prepare else None
     if artifact is not None:
-        assert pickle.loads(pickle.dumps(artifact))["kind"] == artifact["kind"]
-        assert artifact["transitions"] == bm.QUICK_TRANSITIONS
+        assert pickle.loads(pickle.dumps(artifact))["model"] == artifact["model"]
+        assert artifact["transitions"] == ex.QUICK_TRANSITIONS
     policy = METHODS[name].build(j.context(artifact))
     pickle.dumps(policy.state_dict())
     env = ParkingEnv("perpendicular", batch_size=(2,), seed=3)
@@ -74,8 +74,8 @@ def test_same_seed_same_artifact(name):
 
 def test_learned_methods_share_one_data_budget():
     """Same (env, seed) -> the very same transitions, whichever method collects them."""
-    ctx = job("residual+cem").context()
-    first, second = bm.collect(ctx), bm.collect(job("drop").context())
+    first = ex.collect(job("residual+cem").context().env, 0, quick=True)
+    second = ex.collect(job("drop").context().env, 0, quick=True)
     assert torch.equal(first.get("observation"), second.get("observation"))
     assert torch.equal(first.get("action"), second.get("action"))
 
@@ -85,7 +85,8 @@ def test_ensemble_methods_are_model_sets():
 
     j = job("ensemble+robust")
     artifact = prepare_job(j)
-    model = bm.load_model(j.context(artifact))
+    ctx = j.context(artifact)
+    model = ex.load_model(ctx.experiment, ctx.env, ctx.seed, artifact)
     assert isinstance(model, Ensemble) and model.num_members == bm.ENSEMBLE_SIZE
     assert len(artifact["state_epsilon"]) == 6 and min(artifact["state_epsilon"]) > 0
 
@@ -93,26 +94,28 @@ def test_ensemble_methods_are_model_sets():
 def test_oracle_set_brackets_nominal():
     from torchrl_park.envs.dynamics import CarDynamics
     from torchrl_park.models.bicycle import KinematicBicycleModel
+    from torchrl_park.models.factory import exact_model_set
 
     car = CarDynamics()
-    models = bm.oracle_model_set(car, dt=0.1)
+    models = exact_model_set(car, ex.ORACLE_SET, dt=0.1)
     obs = torch.tensor([[0.0, 0.0, 2.0, 0.0, 1.0, 0.0]])
     act = torch.tensor([[0.5, 0.8]])
     nxt = models(obs, act)
-    assert nxt.shape == (len(bm.ORACLE_SET), 1, 6)
+    assert nxt.shape == (len(ex.ORACLE_SET), 1, 6)
     assert torch.allclose(nxt[0], KinematicBicycleModel(car, dt=0.1)(obs, act), atol=1e-6)
     assert (nxt[1:] - nxt[0]).abs().amax() > 1e-4  # the perturbed members really differ
 
 
 def test_oracle_set_on_highway_scales_the_highway_car():
+    from torchrl_park.models.factory import exact_model_set
     from torchrl_park.models.highway_vehicle import HighwayVehicleModel, HighwayVehicleParams
 
     car = HighwayVehicleParams()
-    models = bm.oracle_model_set(car, dt=car.dt)
+    models = exact_model_set(car, ex.ORACLE_SET, dt=car.dt)
     obs = torch.tensor([[0.0, 0.0, 3.0, 0.0, 1.0, 0.0]])
     act = torch.tensor([[0.5, 0.8]])
     nxt = models(obs, act)
-    assert nxt.shape == (len(bm.ORACLE_SET), 1, 6)
+    assert nxt.shape == (len(ex.ORACLE_SET), 1, 6)
     assert torch.allclose(nxt[0], HighwayVehicleModel(car)(obs, act), atol=1e-6)
     assert (nxt[1:] - nxt[0]).abs().amax() > 1e-4
 
@@ -127,10 +130,6 @@ def test_oracle_methods_use_the_exact_car_on_highway(name):
     td = policy(env.reset())
     assert td["action"].shape == (2,) and torch.isfinite(td["action"]).all()
     env.close()
-    ctx = dataclasses.replace(job(name).context(), nominal_dynamics=None)
-    with pytest.raises(ValueError, match="exact dynamics"):
-        METHODS[name].build(ctx)
-
 
 
 def test_report_gives_multi_step_error_on_the_perturbed_env():
@@ -156,8 +155,9 @@ def test_highway_methods_act_and_the_set_has_highway_prior_structure():
     for name, kind in (("residual+cem", "residual"), ("ensemble+robust", "prior_residual")):
         j = job(name, env="parking-v0")
         artifact = prepare_job(j)
-        assert artifact["kind"] == kind
-        model = bm.load_model(j.context(artifact))
+        assert artifact["model"] == kind
+        ctx = j.context(artifact)
+        model = ex.load_model(ctx.experiment, ctx.env, ctx.seed, artifact)
         if kind == "prior_residual":  # highway-env's structure: 0.2 s in 3 sub-steps, velocity along heading
             member = model.stacked
             assert member.velocity_along_heading and member.substeps == 3 and member.dt == pytest.approx(0.2)
@@ -199,3 +199,33 @@ def test_full_mode_grid_is_the_planned_one():
     quick = recipe.build_jobs(recipe.parse_options(["--quick"]).resolved())
     assert all(j.quick for j in quick) and not any(j.quick for j in jobs)
     assert len({j.num_episodes for j in quick}) == 1
+
+
+def test_the_main_recipe_runs_the_benchmark_job():
+    """The main job's default method is a catalogue method, built by the same builder: its
+    policy is the one the benchmark's job builds (same objective, presets, interval bound)."""
+    from torchrl_park.evaluation.experiment import ExperimentSpec
+    from torchrl_park.planning.objectives import IntervalLowerBound, WorstCase
+
+    assert METHODS["ensemble+robust"].experiment == ExperimentSpec(ensemble_size=5, planner="robust")
+    j = job("interval")
+    artifact = prepare_job(j)
+    policy = METHODS["interval"].build(j.context(artifact))
+    assert isinstance(policy.objective, IntervalLowerBound)
+    assert policy.objective.interval.state_epsilon == tuple(artifact["state_epsilon"])
+    robust = METHODS["oracle+robust"].build(job("oracle+robust").context())
+    assert isinstance(robust.objective, WorstCase) and robust.model.num_members == len(ex.ORACLE_SET)
+
+
+@pytest.mark.parametrize("changes, option", [
+    ({"planner": "drop", "ensemble_size": 2, "horizon": 10}, "horizon"),
+    ({"model": "oracle", "ensemble_size": 5}, "ensemble_size"),
+    ({"planner": "robust", "ensemble_size": 1}, "ensemble_size"),
+    ({"notebook_cem": True, "planner": "robust", "ensemble_size": 2}, "notebook_cem"),
+    ({"obs_noise": (0.1, 0.0)}, "obs_noise"),
+])
+def test_ignored_option_combinations_are_refused(changes, option):
+    from torchrl_park.evaluation.experiment import ExperimentSpec
+
+    with pytest.raises(ValueError, match=option):
+        ExperimentSpec(**changes)

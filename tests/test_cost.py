@@ -244,3 +244,17 @@ def test_culling_far_obstacles_changes_no_score():
     culled = trajectory_return(traj, goal[:, None], kept[:, None], kept_mask[:, None], config)
     assert torch.equal(full, culled)  # ... and no score changed
     assert (full < -10).any()  # the scene does produce crashes
+
+
+def test_numpy_and_torch_box_corners_agree_in_order():
+    """One corner order (counter-clockwise from front-left) in the simulator's NumPy geometry
+    and the planners' torch geometry."""
+    import numpy as np
+
+    from torchrl_park.envs.geometry import box_corners as numpy_corners
+
+    boxes = np.array([[1.0, -2.0, 2.35, 0.95, np.cos(0.7), np.sin(0.7)],
+                      [0.0, 0.0, 1.0, 0.5, 1.0, 0.0]])
+    ours = box_corners(torch.as_tensor(boxes)).numpy()
+    assert np.allclose(ours, numpy_corners(boxes), atol=1e-12)
+    assert np.allclose(ours[1], [[1.0, 0.5], [-1.0, 0.5], [-1.0, -0.5], [1.0, -0.5]])

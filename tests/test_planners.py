@@ -11,19 +11,31 @@ from torch import nn
 
 from torchrl_park.envs.dynamics import CarDynamics
 from torchrl_park.models.bicycle import KinematicBicycleModel, speed_from_observation
+from torchrl_park.planning.cem import CEMConfig, CEMPlanner, powerlaw_noise
 from torchrl_park.planning.cost import CostConfig, collides, trajectory_return
-from torchrl_park.planning.planners import (
-    CEMConfig,
-    CEMPlanner,
-    DROPConfig,
-    DROPPlanner,
+from torchrl_park.planning.drop import DROPConfig, DROPPlanner
+from torchrl_park.planning.objectives import IntervalLowerBound, Nominal, WorstCase
+from torchrl_park.planning.rollout import (
     IntervalConfig,
-    IntervalPlanner,
-    RobustCEMPlanner,
-    powerlaw_noise,
     rollout_interval,
+    rollout_mean,
     rollout_members,
 )
+
+
+def RobustCEMPlanner(model_set, config=None, cost=None, **kwargs):  # noqa: N802  (reads like the class it was)
+    """CEM with the worst-case objective over ``model_set``."""
+    return CEMPlanner(model_set, config, cost, objective=WorstCase(), **kwargs)
+
+
+def IntervalPlanner(model, config=None, interval=None, cost=None, **kwargs):  # noqa: N802
+    """CEM with the interval lower-bound objective."""
+    return CEMPlanner(model, config, cost, objective=IntervalLowerBound(interval), **kwargs)
+
+
+def score(planner, obs, goal, obstacles, mask, actions):
+    """The planner's objective on candidate action sequences ``[B, N, H, 2]``."""
+    return planner.objective.score(planner, obs, goal, obstacles, mask, actions)
 
 # ---------------------------------------------------------------------------------------------
 # test models
@@ -268,7 +280,7 @@ def test_robust_score_is_min_over_whole_member_trajectories():
     planner = RobustCEMPlanner(model_set, CEMConfig(horizon=4, population=3, top_k=2), cost=cost)
     obs, goal = state(), state(x=2.0)
     actions = torch.zeros(1, 3, 4, 2)
-    robust = planner._score(obs, goal, None, None, actions)
+    robust = score(planner, obs, goal, None, None, actions)
     per_member = []
     for speed in (1.0, 0.5):
         traj = rollout_members(ConstantVelocitySet([speed]), obs, actions)[0]
@@ -349,11 +361,11 @@ def test_interval_planner_with_zero_noise_single_member_equals_nominal():
     obs = torch.randn(1, 6)
     goal = torch.randn(1, 6)
     actions = torch.rand(1, 8, 5, 2) * 2 - 1
-    surrogate = planner._score(obs, goal, None, None, actions)
-    nominal = CEMPlanner(model_set, CEMConfig(horizon=5, population=8, top_k=2), cost)._score(obs, goal, None, None, actions)
+    surrogate = score(planner, obs, goal, None, None, actions)
+    nominal = score(RobustCEMPlanner(model_set, CEMConfig(horizon=5, population=8, top_k=2), cost), obs, goal, None, None, actions)
     assert torch.allclose(surrogate, nominal, atol=1e-5)
-    noisy = IntervalPlanner(model_set, CEMConfig(horizon=5, population=8, top_k=2),
-                            IntervalConfig(state_epsilon=0.1), cost)._score(obs, goal, None, None, actions)
+    noisy = score(IntervalPlanner(model_set, CEMConfig(horizon=5, population=8, top_k=2),
+                                  IntervalConfig(state_epsilon=0.1), cost), obs, goal, None, None, actions)
     assert (noisy < surrogate).all()
 
 
@@ -607,7 +619,7 @@ def test_planners_run_on_the_project_ensemble():
     small = CEMConfig.improved(population=16, iterations=2, horizon=4)
     robust = RobustCEMPlanner(ensemble, small)
     actions = torch.rand(2, 16, 4, 2) * 2 - 1
-    scores = robust._score(obs, goal, None, None, actions)
+    scores = score(robust, obs, goal, None, None, actions)
     members = []
     for k in range(3):
         traj = rollout_members(ensemble.member(k), obs, actions)
@@ -629,7 +641,7 @@ def test_nan_candidates_do_not_switch_off_collision_checks():
     cost = CostConfig()
     for model in (NaNModel(), NaNModel(members=2)):
         planner = (RobustCEMPlanner if num_members_of(model) else CEMPlanner)(model, CEMConfig(horizon=6, population=4, top_k=2), cost)
-        scores = planner._score(obs, goal, post, torch.ones(1, 1, dtype=torch.bool), actions)
+        scores = score(planner, obs, goal, post, torch.ones(1, 1, dtype=torch.bool), actions)
         assert scores[0, 0] == -math.inf
         assert (scores[0, 1:] < cost.crash_reward(6) * cost.gamma ** 5).all()  # all scored as crashes
 
@@ -701,7 +713,12 @@ def test_keep_rows_carries_warm_start_and_cost_to_go_of_the_kept_rows():
 
 
 def test_lookahead_presets_scale_with_the_decision_period_and_per_dim_epsilon():
-    from torchrl_park.factory import DROP_EDGE_S, INTERVAL_LOOKAHEAD_S, default_cem, default_drop
+    from torchrl_park.planning.factory import (
+        DROP_EDGE_S,
+        INTERVAL_LOOKAHEAD_S,
+        default_cem,
+        default_drop,
+    )
 
     assert default_cem("interval", dt=0.1).horizon == round(INTERVAL_LOOKAHEAD_S / 0.1)
     assert default_cem("interval", dt=0.2).horizon == round(INTERVAL_LOOKAHEAD_S / 0.2)
@@ -720,3 +737,24 @@ def test_lookahead_presets_scale_with_the_decision_period_and_per_dim_epsilon():
     lo, hi = rollout_interval(KinematicBicycleModel(), state(x=0.0), torch.zeros(1, 1, 1, 2), eps)
     width = (hi - lo)[0, 0, 0]
     assert float(width[2]) >= 0.2 - 1e-6 and float(width[0]) < 1e-6
+
+
+def test_cem_on_a_model_set_is_nominal_unless_the_worst_case_is_asked_for():
+    """An ensemble under the default objective plans on its mean model; only ``WorstCase``
+    takes the minimum over members (the old CEMPlanner silently did the latter)."""
+    model_set = BicycleSet([CarDynamics(steering_gain=g) for g in (0.6, 1.0, 1.4)])
+    cost = CostConfig(collision=False, cost_to_go_weight=0.0)
+    config = CEMConfig(horizon=6, population=16, top_k=2)
+    obs = torch.tensor([[0.0, 0.0, 1.5, 0.0, 1.0, 0.0]])
+    goal = torch.tensor([[6.0, 3.0, 0.0, 0.0, 0.0, 1.0]])
+    actions = torch.rand(1, 16, 6, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    nominal_planner = CEMPlanner(model_set, config, cost)
+    assert isinstance(nominal_planner.objective, Nominal)
+    nominal = score(nominal_planner, obs, goal, None, None, actions)
+    worst = score(RobustCEMPlanner(model_set, config, cost), obs, goal, None, None, actions)
+    mean_states = rollout_mean(model_set, obs, actions)
+    expected = trajectory_return(mean_states, goal[:, None, :], None, None, cost)[0]
+    assert torch.allclose(nominal, expected)
+    assert (worst <= nominal + 1e-6).all() and (worst < nominal - 1e-4).any()
+    with pytest.raises(TypeError, match="model set"):
+        CEMPlanner(KinematicBicycleModel(), config, cost, objective=WorstCase())

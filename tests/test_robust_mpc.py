@@ -42,11 +42,34 @@ def test_unknown_option_values_fail_before_any_work(recipe, tmp_path, capsys, fl
 
 
 def test_impossible_combinations_are_refused(recipe):
+    from torchrl_park.evaluation.methods import METHODS
+
     with pytest.raises(ValueError, match="ensemble_size"):
         recipe.validate(recipe.Options(planner="robust", model="residual", ensemble_size=1))
-    assert recipe.validate(recipe.Options(env="highway", model="oracle")).model == "oracle"
-    assert recipe.validate(recipe.Options(env="highway")).model == "prior_residual"
-    assert recipe.validate(recipe.Options()).model == "prior_residual"
+    assert recipe.validate(recipe.Options(env="parking-v0", model="oracle")).model == "oracle"
+    assert recipe.validate(recipe.Options(env="parking-v0")).model == "prior_residual"
+    # the default run is the catalogue's ensemble+robust, unchanged
+    assert recipe.validate(recipe.Options()) == METHODS["ensemble+robust"].experiment
+    assert recipe.validate(recipe.Options(method="interval")) == METHODS["interval"].experiment
+
+
+@pytest.mark.parametrize("changes, option", [
+    ({"planner": "drop", "horizon": 10}, "horizon"),
+    ({"method": "drop", "population": 50}, "population"),
+    ({"method": "oracle+cem", "ensemble_size": 3}, "ensemble_size"),
+    ({"noise_sigma": 0.1}, "noise_epsilon"),
+    ({"noise_epsilon": 0.1}, "noise_sigma"),
+    ({"method": "oracle+cem", "num_transitions": 500}, "num_transitions"),
+])
+def test_options_a_method_would_ignore_are_refused(recipe, tmp_path, capsys, changes, option):
+    argv = [item for key, value in changes.items() for item in (f"--{key.replace('_', '-')}", str(value))]
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exit_info:
+        recipe.main([*argv, "--out", str(out)])
+    assert exit_info.value.code == 2
+    message = capsys.readouterr().err.strip()
+    assert option in message and len(message.splitlines()) == 1
+    assert not out.exists()
 
 
 def test_an_existing_output_folder_is_not_overwritten(recipe, tmp_path):

@@ -12,31 +12,20 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_park.envs import ParkingConfig
+from torchrl_park.envs.registry import NOMINAL, Perturbation, env_spec, make_env_factory
+from torchrl_park.evaluation.catalogue import build_brake
 from torchrl_park.evaluation.episodes import EVAL_SEED_BASE, TUNING_SEED_BASE, evaluate_policy
-from torchrl_park.evaluation.methods import (
-    METHODS,
-    BrakePolicy,
-    Method,
-    build_brake,
-    get_methods,
-    register_method,
-)
-from torchrl_park.evaluation.mismatch import (
-    NOMINAL,
-    Perturbation,
-    default_suite,
-    make_env_factory,
-    select,
-)
+from torchrl_park.evaluation.methods import METHODS, Method, get_methods, register_method
+from torchrl_park.evaluation.mismatch import default_suite, select
 from torchrl_park.evaluation.runner import (
     Job,
-    env_config,
     fingerprint,
     make_grid,
     pooled_rows,
     robustness_rows,
     run_jobs,
 )
+from torchrl_park.planning.fallback import BrakePolicy
 
 REPO = Path(__file__).resolve().parents[1]
 HAS_RAY = importlib.util.find_spec("ray") is not None
@@ -236,7 +225,7 @@ def test_registry_and_grid_validation():
     with pytest.raises(ValueError, match="already registered"):
         register_method(Method("brake", "another brake", build=build_random_twin))
     with pytest.raises(ValueError, match="allowed"):
-        env_config("moon-base")
+        env_spec("moon-base")
     with pytest.raises(ValueError, match="backend"):
         run_jobs([], backend="threads")
     job = Job(METHODS["brake"], "perpendicular", 0, num_episodes=1)

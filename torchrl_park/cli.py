@@ -71,3 +71,10 @@ def parse_dataclass(cls, argv: list[str] | None = None, description: str | None 
         parser.add_argument(flag, type=convert, help=help_text, **extra,
                             metavar=kind.__name__.upper() if isinstance(kind, type) else "VALUE")
     return cls(**vars(parser.parse_args(argv)))
+
+
+def check_choice(name: str, value, allowed):
+    """``value`` if it is one of ``allowed``, else a ValueError naming the option and the choices."""
+    if value not in allowed:
+        raise ValueError(f"unknown {name} {value!r}; allowed: {list(allowed)}")
+    return value

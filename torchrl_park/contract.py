@@ -14,6 +14,8 @@ RANGE = "range"  # [*B, N] optional range-sensor distances in metres
 IS_SUCCESS = "is_success"  # [*B, 1] bool
 CRASHED = "crashed"  # [*B, 1] bool
 GOAL_SLOT = "goal_slot"  # [*B, 6] target slot as an oriented box (same layout as obstacles)
+IS_SUCCESS_STRICT = "is_success_strict"  # [*B, 1] bool, HighwayParkingEnv: ParkingEnv's strict test
+EPISODE = "episode"  # [N] int64 episode id of each transition in a dataset
 
 STATE_DIM = 6
 ACTION_DIM = 2

@@ -32,7 +32,7 @@ FORMAT = "torchrl_park.dataset"
 """Marker stored in every dataset file."""
 FORMAT_VERSION = 1
 """Bumped whenever the on-disk layout changes."""
-EPISODE = "episode"
+EPISODE = K.EPISODE
 
 REQUIRED_KEYS: dict[tuple[str, ...], tuple[tuple[int, ...], tuple[torch.dtype, ...]]] = {
     (K.OBSERVATION,): ((K.STATE_DIM,), (torch.float32, torch.float64)),

@@ -25,8 +25,8 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_park import contract as K
+from torchrl_park.envs.geometry import box_corners
 from torchrl_park.envs.simulator import SuccessCriterion, check_seed
-from torchrl_park.planning.geometry import box_corners
 
 HIGHWAY_SCALES = np.array([100.0, 100.0, 5.0, 5.0, 1.0, 1.0])
 """highway-env's normalisation of the ego/goal vector (``parking-v0`` default config)."""
@@ -34,7 +34,7 @@ PARKING_SPOTS = 28
 """Spots highway-env's parking lot creates (14 lanes on each side)."""
 MAX_PARKED = PARKING_SPOTS - 2
 """The ego's own spot and the goal spot are never occupied by parked cars."""
-IS_SUCCESS_STRICT = "is_success_strict"
+IS_SUCCESS_STRICT = K.IS_SUCCESS_STRICT
 """Key of ParkingEnv's strict criterion reported on highway-env for honest comparisons."""
 
 
@@ -60,7 +60,7 @@ def strict_parking_success(observation: torch.Tensor, desired_goal: torch.Tensor
         torch.full_like(observation[..., 0:1], car_half_width),
         observation[..., 4:6],
     ], dim=-1)
-    corners = box_corners(car) - goal_slot[..., None, 0:2]  # [..., 4, 2] relative to slot centre
+    corners = torch.as_tensor(box_corners(car.numpy())) - goal_slot[..., None, 0:2]  # [..., 4, 2] from the slot centre
     cos, sin = goal_slot[..., None, 4], goal_slot[..., None, 5]
     along = corners[..., 0] * cos + corners[..., 1] * sin
     across = -corners[..., 0] * sin + corners[..., 1] * cos

@@ -12,7 +12,6 @@ far apart so that nobody tunes on the episodes the results table reports. Use
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import torch
@@ -21,6 +20,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.batched_envs import BatchedEnvBase
 from tqdm.auto import tqdm
 
+from torchrl_park.envs.registry import EnvSpec, spec_of_config
 from torchrl_park.evaluation.metrics import EpisodeMetrics, episode_metrics
 from torchrl_park.evaluation.rollouts import split_rollout
 
@@ -50,34 +50,25 @@ def _config(env: EnvBase):
     return config
 
 
-def config_dt(config) -> float | None:
-    """Seconds per decision of a ParkingConfig (``dt``) or HighwayParkingConfig
-    (``1 / policy_frequency``); None for anything else."""
-    if hasattr(config, "dt"):
-        return float(config.dt)
-    if hasattr(config, "policy_frequency"):
-        return 1.0 / float(config.policy_frequency)
-    return None
+def env_spec_of(env: EnvBase) -> EnvSpec:
+    """The registry spec of a ParkingEnv / HighwayParkingEnv (possibly transformed or batched)."""
+    config = _config(env)
+    try:
+        return spec_of_config(config)
+    except TypeError:
+        raise ValueError(f"cannot tell the decision period and episode limit of "
+                         f"{type(base_env(env)).__name__}: it is not a ParkingEnv or HighwayParkingEnv "
+                         "(pass max_steps, or wrap one of those)") from None
 
 
 def env_dt(env: EnvBase) -> float:
     """Seconds per decision of a ParkingEnv / HighwayParkingEnv (possibly transformed or batched)."""
-    dt = config_dt(_config(env))
-    if dt is None:
-        raise ValueError(f"cannot tell the decision period of {type(base_env(env)).__name__}: it has "
-                         "no config.dt or config.policy_frequency")
-    return dt
+    return env_spec_of(env).dt
 
 
 def episode_step_limit(env: EnvBase) -> int:
-    """The env's own time limit in decisions (+1 for highway-env's float clock), so a rollout
-    bounded by it always ends by the env's own done."""
-    config = _config(env)
-    if config is not None and hasattr(config, "max_episode_steps"):
-        return int(config.max_episode_steps)
-    if config is not None and hasattr(config, "duration"):
-        return int(math.ceil(config.duration * config.policy_frequency)) + 1
-    raise ValueError(f"cannot tell the episode length of {type(base_env(env)).__name__}; pass max_steps")
+    """The env's own time limit in decisions (see ``EnvSpec.episode_limit``)."""
+    return env_spec_of(env).episode_limit
 
 
 def _transforms(env: EnvBase):

@@ -1,30 +1,21 @@
-"""The registry of benchmark methods: how each one turns a (env, training seed) into a policy.
+"""The method registry: how each named method turns an (env, training seed) into a policy.
 
-A ``Method`` has an optional ``prepare(context) -> artifact`` (collect data, fit the world
-models: run once per (method, env, training seed), whatever the number of perturbations) and
-``build(context) -> policy`` (a TensorDict module writing ``action``; ``context.artifact``
-holds what ``prepare`` returned). Both must be module-level functions, so the method pickles
-by reference into worker processes and Ray tasks, and both must derive every random draw from
-``context.seed``, so any backend reproduces the same numbers.
+A ``Method`` is either an :class:`~torchrl_park.evaluation.experiment.ExperimentSpec` (a world
+model, its training and a planner, built by the one experiment builder, which the main recipe
+uses too) or a pair of module-level functions ``prepare(context) -> artifact`` (run once per
+(method, env, training seed), whatever the number of perturbations) and
+``build(context) -> policy`` (a TensorDict module writing ``action``; ``context.artifact`` holds
+what ``prepare`` returned). Functions must be module-level, so the method pickles by reference
+into worker processes and Ray tasks, and must derive every random draw from ``context.seed``, so
+any backend reproduces the same numbers.
 
-Registering a method (e.g. in ``torchrl_park/benchmark_methods.py`` or a recipe module that
-workers can import)::
+The named methods of the benchmark are registered by ``torchrl_park.evaluation.catalogue``,
+which ``recipes/benchmark.py`` imports explicitly. Registering one of your own::
 
-    def prepare_residual(ctx):           # runs once per (env, seed)
-        data = collect_transitions(ctx.env_factory, 2000, seed=ctx.seed)
-        model = ResidualModel(); fit_world_model(model, ...)
-        return model.state_dict()        # picklable: tensors, numbers, dicts
+    def build_mine(ctx):
+        return MyPolicy(seed=ctx.seed)
 
-    def build_residual_cem(ctx):
-        model = ResidualModel(); model.load_state_dict(ctx.artifact)
-        return CEMPlanner(model, CEMConfig(seed=ctx.seed), device=ctx.device)
-
-    register_method(Method("residual+cem", "residual model, nominal CEM",
-                           build=build_residual_cem, prepare=prepare_residual))
-
-The recipe runs every registered method unless ``--methods`` names some, so adding one needs
-no change to ``recipes/benchmark.py``; the module that registers it must be imported there
-(``METHOD_MODULES``) or by the caller.
+    register_method(Method("mine", "my policy", build=build_mine))
 """
 
 from __future__ import annotations
@@ -34,40 +25,49 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import torch
-from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_park import contract as K
+from torchrl_park.envs.registry import ENV_KINDS, EnvFactory, EnvSpec
+from torchrl_park.evaluation.experiment import ExperimentSpec, build_method, prepare_method
 
 
 @dataclass(frozen=True)
 class MethodContext:
     """Everything a method may use to build its policy for one job."""
 
-    env_name: str
-    """Benchmark env name (``parking-v0``, ``perpendicular``, ...)."""
-    env_kind: str
-    """``"parking"`` (ParkingEnv) or ``"highway"`` (highway-env)."""
+    env: EnvSpec
+    """The nominal env (registry spec: name, kind, decision period, car, factory)."""
     seed: int
     """Training seed: data collection, model init, planner sampling all derive from it."""
-    dt: float
-    """Decision period (s)."""
-    env_factory: Callable
-    """Picklable ``() -> EnvBase`` of the *nominal* env (for data collection)."""
-    nominal_dynamics: Any = None
-    """The nominal ``CarDynamics`` where the env has exact dynamics (ParkingEnv), else None;
-    what an oracle model uses."""
+    experiment: ExperimentSpec | None = None
+    """The method's experiment, when it is one."""
     quick: bool = False
     """Quick benchmark mode: methods should shrink their budgets (data, epochs, samples)."""
     device: str = "cpu"
     """Where models and planners run."""
     artifact: Any = None
     """What ``prepare`` returned for this (method, env, seed); None without ``prepare``."""
-    eval_env_factory: Callable | None = None
+    eval_env_factory: EnvFactory | None = None
     """The job's *perturbed* env factory (None in ``prepare``): for ``report`` diagnostics such
-    as the model's multi-step error under the mismatch. Collect from it with tuning seeds
-    (``torchrl_park.evaluation.episodes.TUNING_SEED_BASE``), never the evaluation seeds."""
+    as the model's multi-step error under the mismatch. Collect from it with the report seeds
+    (``torchrl_park.evaluation.seeds``), never the evaluation or training seeds."""
+
+    @property
+    def env_name(self) -> str:
+        return self.env.name
+
+    @property
+    def env_kind(self) -> str:
+        return self.env.kind
+
+    @property
+    def dt(self) -> float:
+        return self.env.dt
+
+    @property
+    def env_factory(self) -> EnvFactory:
+        """Picklable ``() -> EnvBase`` of the *nominal* env, seeded with the training seed."""
+        return self.env.factory(seed=self.seed)
 
 
 @dataclass(frozen=True)
@@ -78,20 +78,32 @@ class Method:
     """Unique name, used on the command line and in the results table."""
     description: str
     """One line for the results table's legend."""
-    build: Callable[[MethodContext], TensorDictModuleBase]
-    """``context -> policy`` (module-level function)."""
+    build: Callable[[MethodContext], TensorDictModuleBase] | None = None
+    """``context -> policy`` (module-level function); None with ``experiment`` (the builder's)."""
     prepare: Callable[[MethodContext], Any] | None = None
-    """Optional ``context -> artifact`` run once per (env, training seed)."""
-    env_kinds: tuple[str, ...] = ("parking", "highway")
-    """Env kinds the method runs on (an oracle needs the exact dynamics: ``("parking",)``)."""
+    """Optional ``context -> artifact`` run once per (env, training seed); with ``experiment``,
+    the builder's fitting step for learned models."""
+    env_kinds: tuple[str, ...] = ENV_KINDS
+    """Env kinds the method runs on."""
     report: Callable[[MethodContext, Any], dict] | None = None
     """Optional ``(context, policy) -> {name: number}`` added to the job's result row (and
     averaged over seeds in the pooled table), e.g. ``model_error_h10`` from
     ``torchrl_park.models.train.open_loop_error`` on transitions of ``context.eval_env_factory``."""
+    experiment: ExperimentSpec | None = None
+    """The experiment this method is (model, training, planner); see the module docstring."""
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name or "," in self.name:
             raise ValueError(f"Method.name must be a non-empty string without commas, got {self.name!r}")
+        if self.experiment is not None:
+            if not isinstance(self.experiment, ExperimentSpec):
+                raise TypeError(f"Method.experiment must be an ExperimentSpec, got {type(self.experiment).__name__}")
+            if self.build is not None or self.prepare is not None:
+                raise ValueError(f"method {self.name!r}: give an experiment or build/prepare functions, not both")
+            object.__setattr__(self, "build", build_method)
+            object.__setattr__(self, "prepare", prepare_method if self.experiment.learned else None)
+        elif self.build is None:
+            raise ValueError(f"method {self.name!r} needs an experiment or a build function")
         for attr in ("build", "prepare", "report"):
             fn = getattr(self, attr)
             if fn is None and attr != "build":
@@ -101,9 +113,9 @@ class Method:
             if getattr(fn, "__name__", "") == "<lambda>" or "<locals>" in getattr(fn, "__qualname__", ""):
                 raise ValueError(f"Method.{attr} of {self.name!r} must be a module-level function "
                                  "(lambdas and nested functions do not pickle into worker processes)")
-        bad = sorted(set(self.env_kinds) - {"parking", "highway"})
+        bad = sorted(set(self.env_kinds) - set(ENV_KINDS))
         if bad:
-            raise ValueError(f"Method.env_kinds has unknown kind(s) {bad}; allowed: ['parking', 'highway']")
+            raise ValueError(f"Method.env_kinds has unknown kind(s) {bad}; allowed: {list(ENV_KINDS)}")
 
     def supports(self, env_kind: str) -> bool:
         return env_kind in self.env_kinds
@@ -133,39 +145,3 @@ def get_methods(names=None) -> list[Method]:
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; registered: {list(METHODS)}")
     return [METHODS[n] for n in names]
-
-
-# ---- baselines for tests and for the floor of the results table -----------------------------
-class BrakePolicy(TensorDictModuleBase):
-    """Steering straight and braking to a standstill: the "do nothing safely" floor."""
-
-    def __init__(self, gain: float = 1.0):
-        super().__init__()
-        self.in_keys = [K.OBSERVATION]
-        self.out_keys = [K.ACTION]
-        self.gain = float(gain)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        from torchrl_park.models.bicycle import speed_from_observation
-
-        obs = tensordict.get(K.OBSERVATION)
-        accel = (-self.gain * speed_from_observation(obs)).clamp(-1.0, 1.0)
-        action = torch.stack([accel, torch.zeros_like(accel)], dim=-1)
-        tensordict.set(K.ACTION, action.to(torch.float32))
-        return tensordict
-
-
-def build_brake(context: MethodContext) -> TensorDictModuleBase:
-    return BrakePolicy()
-
-
-def build_random(context: MethodContext) -> TensorDictModuleBase:
-    """Uniform actions in [-1, 1] (no repeat) from a generator seeded by the training seed."""
-    from torchrl_park.data import RandomActionRepeat
-
-    return RandomActionRepeat(-torch.ones(K.ACTION_DIM), torch.ones(K.ACTION_DIM),
-                              action_repeat=1, seed=context.seed)
-
-
-register_method(Method("brake", "scripted: straight wheels, brake to a stop", build=build_brake))
-register_method(Method("random", "uniform random actions", build=build_random))

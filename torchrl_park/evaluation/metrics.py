@@ -30,14 +30,34 @@ import numpy as np
 from tensordict import TensorDictBase
 
 from torchrl_park import contract as K
-from torchrl_park.io import atomic_open
 from torchrl_park.evaluation.rollouts import EPISODE_MODES, split_rollout, to_numpy
-from torchrl_park.viz.figures import wilson_interval
+from torchrl_park.io import atomic_open
 
-IS_SUCCESS_STRICT = "is_success_strict"
+IS_SUCCESS_STRICT = K.IS_SUCCESS_STRICT
 """Written by HighwayParkingEnv next to highway-env's loose ``is_success``."""
-PLANNING_MS = "planning_ms"
+PLANNING_MS = K.PLANNING_MS
 """Wall time of one planning call (ms), written by the planners."""
+
+_Z_95 = 1.959963984540054  # two-sided 95% normal quantile
+
+
+def wilson_interval(successes: int, trials: int, z: float = _Z_95) -> tuple[float, float]:
+    """Wilson score interval for a success rate; stays inside [0, 1] and is not degenerate at
+    0/n or n/n, unlike the normal approximation, which matters with a few dozen episodes."""
+    if trials <= 0:
+        raise ValueError(f"trials must be > 0, got {trials}")
+    if not 0 <= successes <= trials:
+        raise ValueError(f"successes must be in [0, trials={trials}], got {successes}")
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    # The bounds are exactly 0 at 0/n and 1 at n/n; rounding would otherwise leave 1e-17 residues
+    # (a negative error bar that matplotlib rejects).
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == trials else min(1.0, centre + half)
+    return low, high
+
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_park import contract
+from torchrl_park.envs.geometry import box_corners
 
 EPISODE_MODES = ("all", "first")
 
@@ -110,15 +111,8 @@ def box_polygons(boxes: np.ndarray) -> np.ndarray:
     Rerun's ``Boxes2D`` and matplotlib's ``Rectangle`` both need extra work for rotation; a
     five-point closed polygon draws the same in both.
     """
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, contract.BOX_DIM)
-    centre, half_l, half_w = boxes[:, None, 0:2], boxes[:, 2:3], boxes[:, 3:4]
-    cos_h, sin_h = boxes[:, 4:5], boxes[:, 5:6]
-    signs_l = np.array([1.0, -1.0, -1.0, 1.0, 1.0])
-    signs_w = np.array([1.0, 1.0, -1.0, -1.0, 1.0])
-    local_l, local_w = half_l * signs_l, half_w * signs_w  # [N, 5]
-    dx = local_l * cos_h - local_w * sin_h
-    dy = local_l * sin_h + local_w * cos_h
-    return centre + np.stack([dx, dy], -1)
+    corners = box_corners(np.asarray(boxes, dtype=np.float64).reshape(-1, contract.BOX_DIM))
+    return np.concatenate([corners, corners[:, :1]], axis=1)
 
 
 def pose_boxes(states: np.ndarray, length: float, width: float) -> np.ndarray:

@@ -23,9 +23,7 @@ import dataclasses
 import math
 import multiprocessing
 import os
-import random
 import time
-import zlib
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -35,42 +33,13 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from torchrl_park.evaluation.episodes import EVAL_SEED_BASE, config_dt, evaluate_policy
+from torchrl_park.envs.registry import ENV_NAMES, NOMINAL, EnvFactory, Perturbation, env_spec
+from torchrl_park.evaluation.episodes import EVAL_SEED_BASE, evaluate_policy
 from torchrl_park.evaluation.methods import Method, MethodContext
 from torchrl_park.evaluation.metrics import TIMING_FIELDS, EpisodeMetrics, summarize
-from torchrl_park.evaluation.mismatch import NOMINAL, Perturbation, env_kind, make_env_factory
+from torchrl_park.seeding import seed_everything, stable_seed
 
-HIGHWAY_ENV_NAME = "parking-v0"
-PARKING_SCENARIOS = ("empty", "perpendicular", "parallel", "pillars")
-ENV_NAMES = (HIGHWAY_ENV_NAME, *PARKING_SCENARIOS)
-"""Benchmark env names: highway-env's ``parking-v0`` (its defaults, walls on) and ParkingEnv scenarios."""
 BACKENDS = ("process", "ray", "serial")
-
-
-def env_config(env_name: str, max_episode_steps: int | None = None):
-    """The nominal config of a benchmark env (ParkingConfig or HighwayParkingConfig)."""
-    if env_name == HIGHWAY_ENV_NAME:
-        from torchrl_park.envs.highway import HighwayParkingConfig
-
-        return HighwayParkingConfig()
-    if env_name in PARKING_SCENARIOS:
-        from torchrl_park.envs.simulator import ParkingConfig
-
-        if max_episode_steps is None:
-            return ParkingConfig(scenario=env_name)
-        return ParkingConfig(scenario=env_name, max_episode_steps=int(max_episode_steps))
-    raise ValueError(f"unknown env {env_name!r}; allowed: {list(ENV_NAMES)}")
-
-
-def stable_seed(*parts) -> int:
-    """A 31-bit seed from the parts' text (same on every machine, unlike ``hash``)."""
-    return zlib.crc32(repr(tuple(parts)).encode()) & 0x7FFFFFFF
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
 
 
 @dataclass(frozen=True)
@@ -130,15 +99,17 @@ class Job:
         return (self.method.name, self.env, self.seed)
 
     def context(self, artifact: Any = None, with_eval_env: bool = False) -> MethodContext:
-        config = env_config(self.env, self.max_steps)
-        kind = env_kind(config)
+        spec = env_spec(self.env, self.max_steps)
         return MethodContext(
-            env_name=self.env, env_kind=kind, seed=self.seed,
-            dt=config_dt(config),
-            env_factory=make_env_factory(config, NOMINAL, seed=self.seed),
-            nominal_dynamics=getattr(config, "dynamics", None), quick=self.quick,
+            env=spec, seed=self.seed, experiment=self.method.experiment, quick=self.quick,
             device=self.device, artifact=artifact,
-            eval_env_factory=make_env_factory(config, self.perturbation) if with_eval_env else None)
+            eval_env_factory=spec.factory(self.perturbation) if with_eval_env else None)
+
+    def eval_env_factory(self) -> EnvFactory:
+        """The evaluation env: the perturbed env, ``episodes_per_batch`` lots side by side."""
+        batch = self.episodes_per_batch if self.episodes_per_batch > 1 else 0
+        return env_spec(self.env, self.max_steps).factory(
+            self.perturbation, seed=self.eval_seed, batch_size=min(batch, self.num_episodes))
 
 
 @dataclass
@@ -169,21 +140,24 @@ def prepare_job(job: Job) -> Any:
     return job.method.prepare(job.context())
 
 
-def run_job(job: Job) -> JobResult:
-    """Build the policy (seeded from the job key) and run the job's evaluation episodes."""
-    from torchrl_park.evaluation.rollouts import episode_from_rollout, split_rollout
-
-    started = time.perf_counter()
+def build_job_policy(job: Job):
+    """The job's policy, built from its method with the global generators seeded from the job
+    key (what ``run_job`` evaluates; the main recipe builds its policy through here too)."""
     seed_everything(stable_seed("job", *job.key))
     context = job.context(job.artifact, with_eval_env=True)
     policy = job.method.build(context)
     if isinstance(policy, torch.nn.Module):
         policy.eval()
-    config = env_config(job.env, job.max_steps)
-    batch = job.episodes_per_batch if job.episodes_per_batch > 1 else 0
-    factory = make_env_factory(config, job.perturbation, seed=job.eval_seed, device="cpu",
-                               batch_size=min(batch, job.num_episodes) if batch else 0)
-    metrics, rollouts = evaluate_policy(factory, policy, job.num_episodes, job.eval_seed,
+    return context, policy
+
+
+def run_job(job: Job) -> JobResult:
+    """Build the policy (seeded from the job key) and run the job's evaluation episodes."""
+    from torchrl_park.evaluation.rollouts import episode_from_rollout, split_rollout
+
+    started = time.perf_counter()
+    context, policy = build_job_policy(job)
+    metrics, rollouts = evaluate_policy(job.eval_env_factory(), policy, job.num_episodes, job.eval_seed,
                                         max_steps=job.max_steps, progress=False)
     trajectories = [episode_from_rollout(split_rollout(r, "first")[0])
                     for r in rollouts[: job.keep_trajectories]]
@@ -346,7 +320,7 @@ def make_grid(methods: Sequence[Method], envs: Sequence[str], seeds: Sequence[in
     jobs = []
     for method in methods:
         for env in envs:
-            kind = env_kind(env_config(env))
+            kind = env_spec(env).kind
             if not method.supports(kind):
                 continue
             for seed in seeds:

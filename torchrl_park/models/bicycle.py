@@ -24,6 +24,48 @@ def speed_from_observation(observation: torch.Tensor) -> torch.Tensor:
     return torch.where(forward < 0, -magnitude, magnitude)
 
 
+def bicycle_step(observation: torch.Tensor, action: torch.Tensor, params: dict[str, torch.Tensor],
+                 dt: float, substeps: int, velocity_along_heading: bool = False) -> torch.Tensor:
+    """One decision of the kinematic bicycle, ``substeps`` explicit-Euler sub-steps (speed, then
+    position along the slip direction, then heading): ParkingEnv's free motion exactly, with
+    ``params`` as tensors (buffers of ``KinematicBicycleModel``, or the learned parameters of
+    ``PriorResidualModel``), so one integrator serves the oracle and the physics prior.
+
+    ``velocity_along_heading``: report the velocity as ``speed * (cos h, sin h)`` of the new
+    heading (highway-env's convention) instead of along the slip direction ``h + beta``.
+    """
+    act = action.clamp(-1.0, 1.0)
+    x, y = observation[..., 0], observation[..., 1]
+    heading = torch.atan2(observation[..., 5], observation[..., 4])
+    speed = speed_from_observation(observation)
+    h = dt / substeps
+    max_steer = params["max_steering"]
+    accel = act[..., 0] * params["max_acceleration"]
+    steer = torch.clamp(act[..., 1] * max_steer * params["steering_gain"], -max_steer, max_steer)
+    tan_delta = torch.tan(steer)
+    beta = torch.atan(0.5 * tan_delta)
+    cos_beta = torch.cos(beta)
+    for _ in range(substeps):
+        speed = speed + h * (accel - params["drag"] * speed)
+        speed = torch.sign(speed) * torch.clamp(speed.abs() - h * params["rolling_resistance"], min=0.0)
+        speed = torch.clamp(speed, -params["max_reverse_speed"], params["max_speed"])
+        direction = heading + beta
+        vx = speed * torch.cos(direction)
+        vy = speed * torch.sin(direction)
+        x = x + h * vx
+        y = y + h * vy
+        heading = heading + h * speed * cos_beta * tan_delta / params["wheelbase"]
+    cos_h, sin_h = torch.cos(heading), torch.sin(heading)
+    if velocity_along_heading:
+        vx, vy = speed * cos_h, speed * sin_h
+    return torch.stack([x, y, vx, vy, cos_h, sin_h], dim=-1)
+
+
+PARAMS = ("wheelbase", "max_steering", "steering_gain", "max_acceleration", "max_speed",
+          "max_reverse_speed", "drag", "rolling_resistance")
+"""The ``CarDynamics`` fields the bicycle step reads."""
+
+
 class KinematicBicycleModel(nn.Module):
     """``next_observation = f(observation, action)`` for the 6-d observation of the key contract.
 
@@ -40,36 +82,13 @@ class KinematicBicycleModel(nn.Module):
             raise ValueError(f"dt must be > 0, got {dt}")
         self.dt = float(dt)
         self.substeps = int(substeps)
-        for name in ("wheelbase", "max_steering", "steering_gain", "max_acceleration",
-                     "max_speed", "max_reverse_speed", "drag", "rolling_resistance"):
+        for name in PARAMS:
             self.register_buffer(name, torch.tensor(float(getattr(dynamics, name)), dtype=torch.float64))
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        dtype = observation.dtype
-        obs = observation.to(torch.float64)
-        act = action.to(torch.float64).clamp(-1.0, 1.0)
-        x, y = obs[..., 0], obs[..., 1]
-        heading = torch.atan2(obs[..., 5], obs[..., 4])
-        speed = speed_from_observation(obs)
-        h = self.dt / self.substeps
-        accel = act[..., 0] * self.max_acceleration
-        steer = torch.clamp(act[..., 1] * self.max_steering * self.steering_gain,
-                            -self.max_steering, self.max_steering)
-        tan_delta = torch.tan(steer)
-        beta = torch.atan(0.5 * tan_delta)
-        cos_beta = torch.cos(beta)
-        for _ in range(self.substeps):
-            speed = speed + h * (accel - self.drag * speed)
-            speed = torch.sign(speed) * torch.clamp(speed.abs() - h * self.rolling_resistance, min=0.0)
-            speed = torch.clamp(speed, -self.max_reverse_speed, self.max_speed)
-            direction = heading + beta
-            vx = speed * torch.cos(direction)
-            vy = speed * torch.sin(direction)
-            x = x + h * vx
-            y = y + h * vy
-            heading = heading + h * speed * cos_beta * tan_delta / self.wheelbase
-        out = torch.stack([x, y, vx, vy, torch.cos(heading), torch.sin(heading)], dim=-1)
-        return out.to(dtype)
+        params = {name: getattr(self, name) for name in PARAMS}
+        out = bicycle_step(observation.to(torch.float64), action.to(torch.float64), params, self.dt, self.substeps)
+        return out.to(observation.dtype)
 
     def forward_interval(self, obs_lo: torch.Tensor, obs_hi: torch.Tensor, act_lo: torch.Tensor,
                          act_hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

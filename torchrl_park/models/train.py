@@ -20,12 +20,11 @@ from tensordict import TensorDictBase
 from torch import nn
 from tqdm.auto import trange
 
-from torchrl_park.contract import ACTION, OBSERVATION
+from torchrl_park.contract import ACTION, EPISODE, OBSERVATION
 from torchrl_park.models.ensemble import Ensemble
 from torchrl_park.models.noise import NoiseAugmentation
 
 NEXT_OBSERVATION = ("next", OBSERVATION)
-EPISODE = "episode"
 
 
 @dataclass(frozen=True)

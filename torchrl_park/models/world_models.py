@@ -29,6 +29,7 @@ from torch import nn
 from torchrl_park.contract import ACTION, ACTION_DIM, OBSERVATION, STATE_DIM
 from torchrl_park.envs.dynamics import CarDynamics
 from torchrl_park.models import interval as iv
+from torchrl_park.models.bicycle import bicycle_step
 
 
 def _broadcast(observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -356,42 +357,6 @@ class ResidualModel(WorldModel):
 
 LEARNED_BICYCLE_PARAMS = ("wheelbase", "max_acceleration", "drag", "steering_gain")
 FIXED_BICYCLE_PARAMS = ("max_steering", "max_speed", "max_reverse_speed", "rolling_resistance")
-
-
-def bicycle_step(observation: torch.Tensor, action: torch.Tensor, params: dict[str, torch.Tensor],
-                 dt: float, substeps: int, velocity_along_heading: bool = False) -> torch.Tensor:
-    """The arithmetic of ``modules.bicycle.KinematicBicycleModel`` with differentiable params.
-
-    ``velocity_along_heading``: report the velocity as ``speed * (cos h, sin h)`` of the new
-    heading (highway-env's convention) instead of along the slip direction ``h + beta``.
-    """
-    act = action.clamp(-1.0, 1.0)
-    x, y = observation[..., 0], observation[..., 1]
-    vx, vy, c, s = observation[..., 2], observation[..., 3], observation[..., 4], observation[..., 5]
-    heading = torch.atan2(s, c)
-    magnitude = torch.sqrt(vx * vx + vy * vy)
-    speed = torch.where(vx * c + vy * s < 0, -magnitude, magnitude)
-    h = dt / substeps
-    max_steer = params["max_steering"]
-    accel = act[..., 0] * params["max_acceleration"]
-    steer = torch.clamp(act[..., 1] * max_steer * params["steering_gain"], -max_steer, max_steer)
-    tan_delta = torch.tan(steer)
-    beta = torch.atan(0.5 * tan_delta)
-    cos_beta = torch.cos(beta)
-    for _ in range(substeps):
-        speed = speed + h * (accel - params["drag"] * speed)
-        speed = torch.sign(speed) * torch.clamp(speed.abs() - h * params["rolling_resistance"], min=0.0)
-        speed = torch.clamp(speed, -params["max_reverse_speed"], params["max_speed"])
-        direction = heading + beta
-        vx = speed * torch.cos(direction)
-        vy = speed * torch.sin(direction)
-        x = x + h * vx
-        y = y + h * vy
-        heading = heading + h * speed * cos_beta * tan_delta / params["wheelbase"]
-    cos_h, sin_h = torch.cos(heading), torch.sin(heading)
-    if velocity_along_heading:
-        vx, vy = speed * cos_h, speed * sin_h
-    return torch.stack([x, y, vx, vy, cos_h, sin_h], dim=-1)
 
 
 class PriorResidualModel(WorldModel):

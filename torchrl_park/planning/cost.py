@@ -107,6 +107,16 @@ class CostConfig:
             raise ValueError(f"unknown CostConfig field(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
         return cls(**values)
 
+    @classmethod
+    def for_env(cls, spec, **overrides) -> CostConfig:
+        """The cost of a registry env (``torchrl_park.envs.registry.EnvSpec``): ParkingEnv's own
+        reward weights and car, or highway-env's goal weights in metres and its car's footprint."""
+        if spec.kind == "parking":
+            return cls.from_env_config(spec.config, **overrides)
+        length, width = spec.car_size
+        values = {"reward_weights": HIGHWAY_REWARD_WEIGHTS_METRES, "car_length": length, "car_width": width}
+        return cls(**{**values, **overrides})
+
     def crash_reward(self, horizon: int) -> float:
         """Per-step reward of the absorbing crash state.
 

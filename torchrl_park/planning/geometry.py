@@ -14,12 +14,13 @@ from torchrl_park.envs.dynamics import CarDynamics
 
 
 def box_corners(boxes: torch.Tensor) -> torch.Tensor:
-    """Corners ``[..., 4, 2]`` (front-left, front-right, rear-right, rear-left) of ``[..., 6]`` boxes."""
+    """Corners ``[..., 4, 2]`` of ``[..., 6]`` boxes, counter-clockwise from front-left (front-left,
+    rear-left, rear-right, front-right): the order of ``torchrl_park.envs.geometry.box_corners``."""
     if boxes.shape[-1] != 6:
         raise ValueError(f"boxes must have last dim 6 (cx, cy, hl, hw, cos, sin), got {tuple(boxes.shape)}")
     cx, cy, hl, hw, c, s = boxes.unbind(-1)
-    signs_l = boxes.new_tensor([1.0, 1.0, -1.0, -1.0])
-    signs_w = boxes.new_tensor([1.0, -1.0, -1.0, 1.0])
+    signs_l = boxes.new_tensor([1.0, -1.0, -1.0, 1.0])
+    signs_w = boxes.new_tensor([1.0, 1.0, -1.0, -1.0])
     lx = hl[..., None] * signs_l
     wy = hw[..., None] * signs_w
     x = cx[..., None] + lx * c[..., None] - wy * s[..., None]

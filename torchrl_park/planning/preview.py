@@ -15,9 +15,9 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_park import contract as K
-from torchrl_park.planning.planners import (
+from torchrl_park.planning.objectives import IntervalLowerBound
+from torchrl_park.planning.rollout import (
     IntervalConfig,
-    IntervalPlanner,
     num_members,
     rollout_interval,
     rollout_members,
@@ -31,7 +31,8 @@ class PlanPreview(TensorDictModuleBase):
         super().__init__()
         self.planner = planner
         self.in_keys = list(planner.in_keys)
-        self.hull = isinstance(planner, IntervalPlanner) if hull is None else hull
+        objective = getattr(planner, "objective", None)
+        self.hull = isinstance(objective, IntervalLowerBound) if hull is None else hull
         self.out_keys = list(planner.out_keys) + [K.PLAN_STATES, K.CANDIDATE_STATES] + (
             [K.HULL_LO, K.HULL_HI] if self.hull else [])
 
@@ -54,7 +55,7 @@ class PlanPreview(TensorDictModuleBase):
             members = states.transpose(0, 1)  # [B, K', H, 6]
             tensordict.set(K.CANDIDATE_STATES, members.reshape(*batch, *members.shape[1:]))
             if self.hull:
-                config = getattr(self.planner, "interval", None) or IntervalConfig()
+                config = getattr(getattr(self.planner, "objective", None), "interval", None) or IntervalConfig()
                 lo, hi = rollout_interval(model, obs, actions, config)
                 tensordict.set(K.HULL_LO, lo[:, 0].reshape(*batch, *lo.shape[-2:]))
                 tensordict.set(K.HULL_HI, hi[:, 0].reshape(*batch, *hi.shape[-2:]))

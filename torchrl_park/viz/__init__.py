@@ -12,9 +12,6 @@ _EXPORTS = {
     "plot_loss_curves": "torchrl_park.viz.figures",
     "plot_trajectories": "torchrl_park.viz.figures",
     "plot_success_vs_mismatch": "torchrl_park.viz.figures",
-    "wilson_interval": "torchrl_park.viz.figures",
-    "episodes_from_rollout": "torchrl_park.evaluation.rollouts",
-    "split_rollout": "torchrl_park.evaluation.rollouts",
 }
 
 __all__ = sorted(_EXPORTS)

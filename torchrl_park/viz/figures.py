@@ -17,11 +17,11 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from torchrl_park.io import atomic_open
+from torchrl_park.evaluation.metrics import wilson_interval
 from torchrl_park.evaluation.rollouts import box_polygons, pose_boxes
+from torchrl_park.io import atomic_open
 
 CAR_LENGTH, CAR_WIDTH = 4.7, 1.9  # CarDynamics' default footprint (m)
-_Z_95 = 1.959963984540054
 
 
 def _save_atomically(fig: Figure, path: str | os.PathLike, dpi: int) -> Path:
@@ -205,24 +205,6 @@ def plot_trajectories(episodes, path, *, title: str = "Evaluation episodes (top-
 
 
 # ---- success vs mismatch ---------------------------------------------------------------------
-def wilson_interval(successes: int, trials: int, z: float = _Z_95) -> tuple[float, float]:
-    """Wilson score interval for a success rate; stays inside [0, 1] and is not degenerate at
-    0/n or n/n, unlike the normal approximation, which matters with a few dozen episodes."""
-    if trials <= 0:
-        raise ValueError(f"trials must be > 0, got {trials}")
-    if not 0 <= successes <= trials:
-        raise ValueError(f"successes must be in [0, trials={trials}], got {successes}")
-    p = successes / trials
-    denom = 1 + z * z / trials
-    centre = (p + z * z / (2 * trials)) / denom
-    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    # The bounds are exactly 0 at 0/n and 1 at n/n; rounding would otherwise leave 1e-17 residues
-    # (a negative error bar that matplotlib rejects).
-    low = 0.0 if successes == 0 else max(0.0, centre - half)
-    high = 1.0 if successes == trials else min(1.0, centre + half)
-    return low, high
-
-
 _TABLE_KEYS = ("method", "mismatch", "successes", "episodes")
 
 

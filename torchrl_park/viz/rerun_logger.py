@@ -38,14 +38,10 @@ from torchrl_park.evaluation.rollouts import (
     to_numpy,
 )
 
-# Optional planner outputs the logger draws when a policy writes them into the TensorDict.
-# (Candidates for contract.py; kept here until the lead moves them.)
-PLAN = "plan"  # [H, 6] predicted states (drawn) or [H, 2] planned actions (not drawable, skipped)
-PLAN_STATES = "plan_states"  # [H, 6] predicted states of the chosen plan
-CANDIDATE_STATES = "candidate_states"  # [C, H, 6] candidate or worst-case-member trajectories
-HULL_LO = "hull_lo"  # [H, 6] interval-hull lower bound of the reachable states
-HULL_HI = "hull_hi"  # [H, 6] upper bound
-PLANNING_MS = "planning_ms"  # [] or [1] wall time of the planning call, milliseconds
+# Optional planner outputs the logger draws when a policy writes them (keys of the contract).
+# ``plan`` is drawn when it holds states [H, 6]; planned actions [H, 2] are not drawable.
+PLAN, PLAN_STATES, CANDIDATE_STATES = contract.PLAN, contract.PLAN_STATES, contract.CANDIDATE_STATES
+HULL_LO, HULL_HI, PLANNING_MS = contract.HULL_LO, contract.HULL_HI, contract.PLANNING_MS
 
 STEP_TIMELINE = "step"
 METRICS = ("reward", "speed", "steering", "acceleration", "planning_ms")

@@ -1,0 +1,118 @@
+"""What every planner shares: the contract keys in and out, batch flattening, timing, the
+per-episode cost-to-go tables, the fallback when no candidate is finite, and new-episode
+detection (``is_init`` / ``step_count == 0``).
+
+Every planner reads ``observation, desired_goal, obstacles, obstacles_mask`` (``[*B, ...]``;
+``goal_slot`` when present) and writes ``action [*B, 2]``, ``plan [*B, H, 2]``,
+``planning_ms [*B, 1]`` and ``planner_fallback [*B, 1]``: a drop-in policy for ``env.rollout``
+and TorchRL collectors.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from torchrl_park import contract as K
+from torchrl_park.models.bicycle import speed_from_observation
+from torchrl_park.planning.cost import CostConfig
+from torchrl_park.planning.cost_to_go import CostToGo
+from torchrl_park.planning.fallback import PARKING_ENV_STOP_GAIN, BrakePolicy
+
+
+class PlannerBase(TensorDictModuleBase):
+    """Key handling, batch flattening, timing, the cost-to-go tables and the fallback shared by
+    every planner; a subclass implements ``_plan``."""
+
+    def __init__(self, model: nn.Module, cost: CostConfig | None, device, fallback: BrakePolicy | None):
+        super().__init__()
+        self.in_keys = [K.OBSERVATION, K.DESIRED_GOAL, K.OBSTACLES, K.OBSTACLES_MASK]
+        self.out_keys = [K.ACTION, K.PLAN, K.PLANNING_MS, K.PLANNER_FALLBACK]
+        self.model = model
+        self.cost = cost or CostConfig()
+        self.device = torch.device(device)
+        self.fallback = fallback or BrakePolicy(PARKING_ENV_STOP_GAIN)
+        self.cost_to_go: CostToGo | None = None
+        self._cost_to_go_active = False
+        if self.cost.cost_to_go_weight > 0:
+            self.cost_to_go = CostToGo(self.cost.cost_to_go, car_length=self.cost.car_length,
+                                       car_width=self.cost.car_width, device=self.device)
+
+    def _terminal_cost(self, states: torch.Tensor) -> torch.Tensor | None:
+        """Cost-to-go of ``states [..., B, X, 6]`` (env batch at dim -3) -> ``[..., B, X]``; None when off."""
+        if self.cost_to_go is None or not self._cost_to_go_active:
+            return None
+        moved = states.movedim(-3, 0)
+        value = self.cost_to_go.lookup(moved, speed_from_observation(moved))
+        return value.movedim(0, -2)
+
+    def reset(self) -> None:
+        """Forget any state carried between decisions (warm starts)."""
+
+    def keep_rows(self, index: torch.Tensor) -> None:
+        """Keep the state carried for batch rows ``index`` only, in that order: the caller will
+        pass just those rows from now on (``evaluate_policy`` drops finished episodes)."""
+        if self.cost_to_go is not None:
+            self.cost_to_go.keep_rows(index)
+
+    def _plan(self, obs, goal, obstacles, mask, new_episode) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return ``plan [B, H, 2]`` and ``ok [B]`` (False where no finite candidate was found)."""
+        raise NotImplementedError
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        start = time.perf_counter()
+        obs = tensordict.get(K.OBSERVATION)
+        if obs.shape[-1] != K.STATE_DIM:
+            raise ValueError(f"{K.OBSERVATION!r} must have last dim {K.STATE_DIM}, got {tuple(obs.shape)}")
+        batch = obs.shape[:-1]
+        flat = int(math.prod(batch))
+        obs = obs.reshape(flat, K.STATE_DIM).to(self.device)
+        goal = tensordict.get(K.DESIRED_GOAL, None)
+        if goal is None:
+            raise ValueError(f"planner input is missing {K.DESIRED_GOAL!r}")
+        goal = goal.reshape(flat, K.STATE_DIM).to(self.device, obs.dtype)
+        obstacles = tensordict.get(K.OBSTACLES, None)
+        mask = tensordict.get(K.OBSTACLES_MASK, None)
+        if obstacles is not None:
+            obstacles = obstacles.reshape(flat, -1, K.BOX_DIM).to(self.device, obs.dtype)
+            mask = (torch.ones(obstacles.shape[:2], dtype=torch.bool, device=self.device) if mask is None
+                    else mask.reshape(flat, -1).to(self.device, torch.bool))
+        new_episode = self._episode_starts(tensordict, flat)
+        # Open road (no obstacles key, as highway-env's parking-v0): the plain goal reward; the
+        # lattice's full-lock arcs would only make small lateral corrections look expensive.
+        self._cost_to_go_active = self.cost_to_go is not None and obstacles is not None
+        if self._cost_to_go_active:
+            slot = tensordict.get(K.GOAL_SLOT, None)
+            slot = None if slot is None else slot.reshape(flat, K.BOX_DIM).to(self.device, obs.dtype)
+            with torch.inference_mode():
+                self.cost_to_go.update(goal, obstacles, mask, slot)
+        # inference_mode skips autograd bookkeeping on the many small ops of a decision; the
+        # outputs are cloned out of it so callers may modify them in place.
+        with torch.inference_mode():
+            plan, ok = self._plan(obs, goal, obstacles, mask, new_episode)
+            action = torch.where(ok[:, None], plan[:, 0], self.fallback.action(obs))
+            plan = torch.where(ok[:, None, None], plan, action[:, None, :].expand_as(plan))
+        action, plan, ok = action.clone(), plan.clone(), ok.clone()
+        elapsed = (time.perf_counter() - start) * 1e3
+        out_device = tensordict.device or self.device
+        tensordict.set(K.ACTION, action.reshape(*batch, K.ACTION_DIM).to(out_device, torch.float32))
+        tensordict.set(K.PLAN, plan.reshape(*batch, plan.shape[-2], K.ACTION_DIM).to(out_device, torch.float32))
+        tensordict.set(K.PLANNING_MS, torch.full((*batch, 1), elapsed, device=out_device))
+        tensordict.set(K.PLANNER_FALLBACK, (~ok).reshape(*batch, 1).to(out_device))
+        return tensordict
+
+    @staticmethod
+    def _episode_starts(tensordict: TensorDictBase, flat: int) -> torch.Tensor:
+        starts = torch.zeros(flat, dtype=torch.bool)
+        is_init = tensordict.get("is_init", None)
+        if is_init is not None:
+            starts |= is_init.reshape(flat, -1).any(-1).cpu()
+        step_count = tensordict.get("step_count", None)
+        if step_count is not None:
+            starts |= (step_count.reshape(flat, -1) == 0).any(-1).cpu()
+        return starts

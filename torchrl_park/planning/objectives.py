@@ -1,0 +1,131 @@
+"""What a sampling planner maximises: an objective scores candidate action sequences.
+
+``CEMPlanner`` is one optimiser; its objective is named, never implied by the model:
+
+- ``Nominal`` — the return of one predicted trajectory: the model's, or for a model set the
+  *mean model*'s (every step feeds the members' mean prediction back; ``rollout_mean``). An
+  ensemble under ``Nominal`` is a better single model, not a robust planner.
+- ``WorstCase`` — Leurent et al.'s ``max_pi min_theta v``: every candidate rolled out under
+  every member for the whole horizon, scored by the minimum return over members
+  (whole-trajectory minimum: no per-step minimum, no member switching).
+- ``IntervalLowerBound`` — the interval-hull surrogate ``sum_t gamma^t min_{s in box_t} r(s, a_t)``:
+  boxes from the model's sound ``forward_interval`` (hull over a set's members) plus the bounded
+  noise of :class:`IntervalConfig`; a box that *may* touch an obstacle counts as a crash.
+
+The cost-to-go (when the cost has it and the input carries ``obstacles``) is a terminal cost
+on the last predicted state, per member for ``Nominal``/``WorstCase`` and at the centre of the
+last box for ``IntervalLowerBound`` (a heuristic steer outside the bound's guarantee).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from torchrl_park.planning.cost import (
+    cull_obstacles,
+    footprint_reach,
+    interval_trajectory_return,
+    trajectory_return,
+)
+from torchrl_park.planning.rollout import (
+    IntervalConfig,
+    centre_region,
+    num_members,
+    rollout_interval,
+    rollout_mean,
+    rollout_members,
+)
+
+
+def _unsq(x):
+    return None if x is None else x[:, None]
+
+
+class Objective:
+    """``score(planner, obs [B, 6], goal [B, 6], obstacles, mask, actions [B, N, H, 2]) -> [B, N]``
+    (higher is better); the planner supplies its model, cost and terminal cost."""
+
+    name = "objective"
+
+    def check_model(self, model) -> None:
+        """Raise TypeError if ``model`` cannot serve this objective."""
+
+    def score(self, planner, obs, goal, obstacles, mask, actions) -> torch.Tensor:  # pragma: no cover
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+def _trajectory_scores(planner, states, goal, obstacles, mask) -> torch.Tensor:
+    """Returns ``[K', B, N]`` of predicted states ``[K', B, N, H, 6]`` under the planner's cost."""
+    cost = planner.cost
+    if obstacles is not None and cost.collision:
+        obstacles, mask = cull_obstacles(*centre_region(states[..., :2], (0, 2, 3)),
+                                         footprint_reach(cost), obstacles, mask)
+    terminal = planner._terminal_cost(states[..., -1, :])  # [K', B, N]
+    return trajectory_return(states, goal[:, None, :], _unsq(obstacles), _unsq(mask), cost,
+                             terminal_cost=terminal)
+
+
+class Nominal(Objective):
+    """Return of the model's (or the model set's mean model's) prediction."""
+
+    name = "nominal"
+
+    def score(self, planner, obs, goal, obstacles, mask, actions):
+        states = rollout_mean(planner.model, obs, actions)  # [1, B, N, H, 6]
+        return _trajectory_scores(planner, states, goal, obstacles, mask)[0]
+
+
+class WorstCase(Objective):
+    """Minimum over the members of a model set of each candidate's whole-trajectory return."""
+
+    name = "worst_case"
+
+    def check_model(self, model) -> None:
+        if num_members(model) < 1:
+            raise TypeError(f"the worst-case objective needs a model set (num_members >= 1), "
+                            f"got {type(model).__name__}")
+
+    def score(self, planner, obs, goal, obstacles, mask, actions):
+        states = rollout_members(planner.model, obs, actions)  # [K, B, N, H, 6]
+        return _trajectory_scores(planner, states, goal, obstacles, mask).amin(dim=0)
+
+
+class IntervalLowerBound(Objective):
+    """The interval-hull lower bound of the return (see the module docstring)."""
+
+    name = "interval"
+
+    def __init__(self, interval: IntervalConfig | None = None):
+        self.interval = interval or IntervalConfig()
+
+    def check_model(self, model) -> None:
+        if not hasattr(model, "forward_interval"):
+            raise TypeError(f"the interval objective needs a model with forward_interval(); "
+                            f"{type(model).__name__} has none")
+
+    def score(self, planner, obs, goal, obstacles, mask, actions):
+        cost = planner.cost
+        lo, hi = rollout_interval(planner.model, obs, actions, self.interval)
+        if obstacles is not None and cost.collision:
+            # hull centres lie in [lo, hi]; a hull's half extents are at most R + rx + ry each
+            b = lo.shape[0]
+            half = 0.5 * (hi[..., :2] - lo[..., :2]).reshape(b, -1, 2)
+            reach = math.sqrt(2.0) * (footprint_reach(cost) + half.sum(-1).nan_to_num(nan=math.inf).amax(1))
+            region_lo, _ = centre_region(lo[..., :2], (1, 2))
+            _, region_hi = centre_region(hi[..., :2], (1, 2))
+            obstacles, mask = cull_obstacles(region_lo, region_hi, reach.clamp_max(1e9), obstacles, mask)
+        terminal = planner._terminal_cost(0.5 * (lo[..., -1, :] + hi[..., -1, :]))
+        return interval_trajectory_return(lo, hi, goal[:, None, :], _unsq(obstacles), _unsq(mask), cost,
+                                          terminal_cost=terminal)
+
+    def __repr__(self) -> str:
+        return f"IntervalLowerBound({self.interval!r})"
+
+
+OBJECTIVES = {"nominal": Nominal, "worst_case": WorstCase, "interval": IntervalLowerBound}
+"""Objective names (as the planner factory and the README use them) -> classes."""
