@@ -17,6 +17,15 @@ improved CEM on fixed ParkingEnv episodes (oracle bicycle model).
 
     python benchmarks/planner_latency.py                    # issue settings: K5 N400 H25 I5
     python benchmarks/planner_latency.py --quality --episodes 20
+    python benchmarks/planner_latency.py --adaptive-only --threads 1   # robust-adaptive rows
+
+``--adaptive`` adds the robust-adaptive planner (issue 13) on one ParkingEnv lot at the main
+job's CEM settings (``CEMConfig.improved()``): per model-set size K (``AdaptiveCarSet`` kinds),
+the online update alone (``observe``), building the model set, the model floor (I rollouts of
+H chained grey-box calls on [K, N, 6]) and the whole decision (update + planning with the
+``SafeNominal`` objective): the episode's ``planning_ms`` after 5 warm-up decisions, and the
+same decision timed interleaved with the main job's planner (``ensemble+robust``'s K=5 worst
+case CEM) on the same lot state, whose ratio survives a loaded machine.
 """
 
 from __future__ import annotations
@@ -279,6 +288,65 @@ def quality(args) -> None:
             print(f"  {name:8s} N={population:4d}: success {successes}/{args.episodes}")
 
 
+ADAPTIVE_SETS = (("centre", 1), ("axes", 1), ("axes", 2), ("axes", 3), ("vertices", 7))
+"""(kind, num_axes) of the robust-adaptive rows: K = 1, 3, 5, 7, 15 members."""
+
+
+def adaptive_latency(args) -> None:
+    """Robust-adaptive planner rows (see the module docstring)."""
+    from torchrl_park.envs.dynamics import CarDynamics
+    from torchrl_park.envs.registry import env_spec
+    from torchrl_park.evaluation.adaptive_methods import PRIOR_WEIGHT, greybox_config
+    from torchrl_park.evaluation.episodes import TUNING_SEED_BASE, evaluate_policy
+    from torchrl_park.evaluation.mismatch import unknown_car
+    from torchrl_park.models.greybox import dataset_from_rollouts, fit_greybox, simulate_free_motion
+    from torchrl_park.planning.adaptive import AdaptiveCarSet
+    from torchrl_park.planning.fallback import BrakePolicy
+    from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
+
+    spec = env_spec(args.scenario)
+    gen = torch.Generator().manual_seed(0)
+    actions = (torch.rand(40, 17, 2, generator=gen, dtype=torch.float64) * 2 - 1).repeat_interleave(3, 1)[:, :50]
+    obs = simulate_free_motion(CarDynamics(), torch.zeros(40, 3, dtype=torch.float64), actions)
+    fit = fit_greybox(dataset_from_rollouts(obs, actions), greybox_config(spec))
+    cfg = CEMConfig.improved()
+    n, h, iters = cfg.population, cfg.horizon, cfg.iterations
+    print(f"robust-adaptive (SafeNominal) on one {args.scenario} lot, unknown car, N={n} H={h} I={iters}, "
+          f"threads={torch.get_num_threads()}")
+    fallback = BrakePolicy.to_stop(spec.dynamics.max_acceleration, spec.dt)
+    # The main job's planner (ensemble+robust: K=5 ResidualModel ensemble, WorstCase) as the reference.
+    reference = CEMPlanner(make_model("residual", 5), cfg, CostConfig.for_env(spec), objective=WorstCase(),
+                           fallback=fallback)
+    for kind, axes in ADAPTIVE_SETS:
+        online = AdaptiveCarSet(fit, 1, prior_weight=PRIOR_WEIGHT, kind=kind, num_axes=min(axes, 7))
+        for t in range(20):  # a set that has seen 2 s of data
+            online.observe(obs[:1, t], actions[:1, t], obs[:1, t + 1])
+        model = online.model_set()
+        k = model.num_members
+        rows = timed_rows({
+            "observe": lambda online=online: online.observe(obs[:1, 20], actions[:1, 20], obs[:1, 21], learn=False),
+            "model_set": online.model_set,
+            "floor": floor_fn(model, k, n, h, iters),
+        }, args.repeats)
+        planner = RobustAdaptivePlanner(fit, cfg, CostConfig.for_env(spec), prior_weight=PRIOR_WEIGHT, kind=kind,
+                                        num_axes=min(axes, 7), fallback=fallback)
+        _, rollouts = evaluate_policy(spec.factory(unknown_car(), seed=TUNING_SEED_BASE), planner, 1,
+                                      TUNING_SEED_BASE, max_steps=5 + args.adaptive_decisions, progress=False)
+        ms = rollouts[0]["planning_ms"].reshape(-1)[5:].tolist()
+        decision = (min(ms), statistics.median(ms)) if ms else (float("nan"), float("nan"))
+        # The same decision interleaved with the main job's planner on the same lot state (a
+        # shared machine's load hits both alike): the ratio is the comparable number.
+        state = rollouts[0][-1].exclude("next").clone()
+        planner(state.clone())
+        pair = timed_rows({"adaptive": lambda p=planner, s=state: p(s.clone()),
+                           "main job": lambda s=state: reference(s.clone())}, args.repeats)
+        print(f"  K={k:2d} ({kind}{'' if kind != 'axes' else f' x{axes}'}): observe {rows['observe'][0]:.2f} ms, "
+              f"model_set {rows['model_set'][0]:.2f} ms, floor {rows['floor'][0]:.1f} ms, "
+              f"decision (update + plan) in the episode min {decision[0]:.1f} / median {decision[1]:.1f} ms "
+              f"over {len(ms)} decisions; interleaved: {pair['adaptive'][0]:.1f} ms vs main job "
+              f"{pair['main job'][0]:.1f} ms (ratio {pair['adaptive'][0] / pair['main job'][0]:.2f}; target <= 100 ms)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--members", type=int, default=5)
@@ -295,11 +363,19 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=150)
     parser.add_argument("--populations", type=int, nargs="+", default=[50, 100, 400])
     parser.add_argument("--scenario", default="perpendicular")
+    parser.add_argument("--adaptive", action="store_true", help="also run the robust-adaptive planner rows")
+    parser.add_argument("--adaptive-only", action="store_true", help="only the robust-adaptive planner rows")
+    parser.add_argument("--adaptive-decisions", type=int, default=30, help="decisions timed per set size")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.adaptive_only:
+        adaptive_latency(args)
+        return
     if not args.quality_only:
         latency(args)
+    if args.adaptive:
+        adaptive_latency(args)
     if args.quality or args.quality_only:
         quality(args)
 

@@ -29,3 +29,11 @@ HULL_LO = "hull_lo"  # [*B, H, 6] interval hull of reachable states, lower corne
 HULL_HI = "hull_hi"  # [*B, H, 6] upper corner
 PLANNING_MS = "planning_ms"  # [*B, 1] wall time of the decision
 PLANNER_FALLBACK = "planner_fallback"  # [*B, 1] bool: no finite candidate, safe action used
+
+# Privileged (opt-in, ParkingConfig(expose_car=True)): the episode's true car, for oracles only
+CAR_PARAMS = "car_params"  # [*B, 9] CarDynamics fields in envs.simulator.PARAM_NAMES order
+
+# Robust-adaptive planner outputs (optional; the Rerun logger draws them when present)
+SET_THETA = "set_theta"  # [*B, 7] the grey-box parameter estimate (models.greybox.PARAM_NAMES)
+SET_THETA_LO = "set_theta_lo"  # [*B, 7] lower end of each parameter's interval at the set's delta
+SET_THETA_HI = "set_theta_hi"  # [*B, 7] upper end

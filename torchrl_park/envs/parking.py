@@ -24,7 +24,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_park import contract as K
-from torchrl_park.envs.simulator import ParkingConfig, ParkingSimulator
+from torchrl_park.envs.simulator import PARAM_NAMES, ParkingConfig, ParkingSimulator
 
 
 def _check_seed(seed, name: str = "seed", allow_none: bool = True) -> int | None:
@@ -108,6 +108,9 @@ class ParkingEnv(EnvBase):
             observation[K.RANGE] = Bounded(0.0, self.config.range_sensor_max,
                                            shape=(*b, self.config.range_sensor_rays),
                                            dtype=torch.float32, device=self.device)
+        if self.config.expose_car:
+            observation[K.CAR_PARAMS] = Unbounded(shape=(*b, len(PARAM_NAMES)), dtype=torch.float32,
+                                                  device=self.device)
         self.observation_spec = Composite(observation, shape=b, device=self.device)
         self.action_spec = Bounded(-1.0, 1.0, shape=(*b, K.ACTION_DIM), dtype=torch.float32,
                                    device=self.device)
@@ -198,6 +201,8 @@ class ParkingEnv(EnvBase):
         }
         if self.config.range_sensor_rays:
             out[K.RANGE] = self._tensor(sim.ranges())
+        if self.config.expose_car:
+            out[K.CAR_PARAMS] = self._tensor(np.stack([sim.params[name] for name in PARAM_NAMES], -1))
         if include_reward:
             out["reward"] = floats_t[..., K.STATE_DIM:]
         return TensorDict(out, batch_size=self.batch_size, device=self.device)

@@ -134,6 +134,9 @@ class ParkingConfig:
     """Range-sensor reach (m)."""
     max_obstacles: int | None = None
     """Rows of the padded ``obstacles`` key; None = the scenario's capacity."""
+    expose_car: bool = False
+    """Privileged: write the episode's true car (``car_params``, the ``PARAM_NAMES`` fields) into
+    every observation, for oracle baselines told the true car. Off for every honest method."""
 
     def __post_init__(self):
         spec = get_scenario(self.scenario)
@@ -155,6 +158,8 @@ class ParkingConfig:
                 f"physics_substeps={self.physics_substeps} at {self.policy_frequency} Hz moves the car "
                 f"{step:.2f} m per sub-step at top speed (limit 0.1 m): raise physics_substeps"
             )
+        if not isinstance(self.expose_car, bool):
+            raise TypeError(f"expose_car must be a bool, got {type(self.expose_car).__name__}")
         if not (isinstance(self.max_episode_steps, int) and self.max_episode_steps >= 1):
             raise ValueError(f"max_episode_steps must be an int >= 1, got {self.max_episode_steps!r}")
         if not (isinstance(self.range_sensor_rays, int) and 0 <= self.range_sensor_rays <= 360):

@@ -61,6 +61,7 @@ __all__ = [
     "transition_features", "actuator_states", "one_step_errors", "calibrate_step_error", "episodes_from_dataset", "fit_greybox",
     "greybox_step", "GreyBoxModelSet", "interval_step", "interval_rollout",
     "GreyBoxIntervalPredictor", "lpv_interval_step", "simulate_free_motion", "dataset_from_rollouts",
+    "param_boxes", "step_coefficients", "fit_to_dict", "fit_from_dict", "ExactCarSet",
 ]
 
 
@@ -280,14 +281,74 @@ def transition_features(observation: torch.Tensor, action: torch.Tensor, next_ob
     return phi, y, valid
 
 
+def step_coefficients(theta: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig(),
+                      q: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """What ``greybox_step`` derives from ``theta [..., 7]`` (float64): computed once per
+    decision by the model set instead of once per predicted step."""
+    t = clamp_theta(theta.to(torch.float64))
+    if q is None:
+        q = filter_rate(t, config)
+    q = q.to(torch.float64)
+    n = config.substeps
+    h = config.dt / n
+    k = torch.arange(1, n + 1, dtype=torch.float64, device=t.device)
+    roll = h * t[..., 3]
+    return {"gain": t[..., 0] + t[..., 1], "yaw_cmd": t[..., 4], "yaw_act": t[..., 5], "keep": 1.0 - h * t[..., 2],
+            "roll": roll, "neg_roll": -roll, "slip": t[..., 6], "q_pow": q[..., None] ** k}
+
+
 def greybox_step(theta: torch.Tensor, observation: torch.Tensor, action: torch.Tensor,
                  actuator: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig(),
-                 q: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                 q: torch.Tensor | None = None, coefficients: dict | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One decision of the grey-box car: ``(next_observation [..., 6], next_actuator [..., 2])``.
 
     ``theta [..., 7]`` broadcasts against the batch; ``q`` (the filter rate of ``theta``) may be
-    passed precomputed, as the model set does (one table look-up saved per call).
+    passed precomputed, or all of ``step_coefficients`` (the model set does: fewer kernels per
+    predicted step). The sub-steps are the simulator's (actuators, speed with drag, rolling
+    resistance and limits, then the pose); only the speed recursion runs step by step, the
+    actuators, slip directions and pose sums are computed for all sub-steps at once.
     """
+    dtype = observation.dtype
+    co = coefficients if coefficients is not None else step_coefficients(theta, config, q)
+    obs = observation.to(torch.float64)
+    c = action.to(torch.float64).clamp(-1.0, 1.0)
+    s = actuator.to(torch.float64)
+    n, dt = config.substeps, config.dt
+    h = dt / n
+    v = speed_from_observation(obs)
+    psi = _heading(obs)
+    q_pow = co["q_pow"]  # [..., n]: sub-steps last (reductions over the last dim are the fast ones)
+    steer = c[..., 1:2] + (s[..., 1:2] - c[..., 1:2]) * q_pow  # actuator state of every sub-step
+    accel = (co["gain"] * h)[..., None] * (c[..., 0:1] + (s[..., 0:1] - c[..., 0:1]) * q_pow)
+    yaw_per_speed = co["yaw_cmd"] * _yaw_feature(c[..., 1], config) + co["yaw_act"] * _yaw_feature(s[..., 1], config)
+    keep, roll, neg_roll = co["keep"], co["roll"], co["neg_roll"]
+    speeds = []
+    for i in range(n):
+        v = torch.addcmul(accel[..., i], v, keep)
+        v = v - torch.maximum(torch.minimum(v, roll), neg_roll)  # sign(v) max(|v| - roll, 0)
+        v = v.clamp(-config.max_reverse_speed, config.max_speed)
+        speeds.append(v)
+    speed = torch.stack(speeds, -1)  # [..., n]
+    travelled = torch.cumsum(speed, -1)
+    turn = (h * yaw_per_speed)[..., None]
+    headings = psi[..., None] + turn * (travelled - speed)  # heading at the start of each sub-step
+    direction = headings + torch.atan(co["slip"][..., None] * _slip_feature(steer, config))
+    move = h * speed
+    x = obs[..., 0] + (move * torch.cos(direction)).sum(-1)
+    y = obs[..., 1] + (move * torch.sin(direction)).sum(-1)
+    psi = psi + turn[..., 0] * travelled[..., -1]
+    s_next = c + (s - c) * q_pow[..., -1:]
+    last = direction[..., -1]
+    vx, vy = v * torch.cos(last), v * torch.sin(last)
+    out = torch.stack([x, y, vx, vy, torch.cos(psi), torch.sin(psi)], -1)
+    return out.to(dtype), s_next.to(dtype)
+
+
+def _greybox_step_loop(theta: torch.Tensor, observation: torch.Tensor, action: torch.Tensor,
+                 actuator: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig(),
+                 q: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The sub-step loop ``greybox_step`` vectorises (kept as its reference in the tests)."""
     dtype = observation.dtype
     t = clamp_theta(theta.to(torch.float64))
     obs = observation.to(torch.float64)
@@ -569,6 +630,7 @@ class GreyBoxModelSet(nn.Module):
         if actuator is not None:
             self.set_actuator(actuator)
         self._memory: torch.Tensor | None = None
+        self._coefficients: tuple[int, dict] | None = None
 
     def set_actuator(self, actuator: torch.Tensor) -> None:
         """The actuator state ``[B, 2]`` each env row's rollouts start from."""
@@ -597,12 +659,15 @@ class GreyBoxModelSet(nn.Module):
         n = state.shape[-2]
         if action.shape != (n, 2):
             raise ValueError(f"action must be [{n}, 2], got {tuple(action.shape)}")
-        theta = self._rows(n, self.theta)
-        q = self._rows(n, self.q[..., None])[..., 0]
+        if self._coefficients is None or self._coefficients[0] != n:
+            theta = self._rows(n, self.theta)
+            q = self._rows(n, self.q[..., None])[..., 0]
+            self._coefficients = (n, step_coefficients(theta, self.config, q))
         k = self.num_members
         state = state.expand(k, n, 6)
         actuator = actuator.to(state.dtype).expand(k, n, 2)
-        return greybox_step(theta, state, action.expand(k, n, 2), actuator, self.config, q)
+        return greybox_step(None, state, action.expand(k, n, 2), actuator, self.config,
+                            coefficients=self._coefficients[1])
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         n = state.shape[-2]
@@ -615,7 +680,8 @@ class GreyBoxModelSet(nn.Module):
 # --------------------------------------------------------------------------------------------
 # Interval predictor through the car model
 # --------------------------------------------------------------------------------------------
-def _param_boxes(theta_lo: torch.Tensor, theta_hi: torch.Tensor, config: GreyBoxConfig):
+def param_boxes(theta_lo: torch.Tensor, theta_hi: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig()):
+    """The clamped parameter box ``(lo, hi) [..., 7]`` and the sound box of its filter rates ``(q_lo, q_hi)``."""
     lo, hi = clamp_theta(theta_lo.to(torch.float64)), clamp_theta(theta_hi.to(torch.float64))
     if bool((lo > hi).any()):
         raise ValueError("theta_lo exceeds theta_hi somewhere")
@@ -731,7 +797,7 @@ def interval_rollout(theta_lo: torch.Tensor, theta_hi: torch.Tensor, obs_lo: tor
     hi_actions = actions if actions_hi is None else actions_hi
     if hi_actions.shape != actions.shape:
         raise ValueError(f"actions_hi must be {tuple(actions.shape)}, got {tuple(hi_actions.shape)}")
-    theta_box, q_box = _param_boxes(theta_lo, theta_hi, config)
+    theta_box, q_box = param_boxes(theta_lo, theta_hi, config)
     state = interval_state(obs_lo, obs_hi, actuator_lo, actuator_hi)
     los, his = [], []
     for t in range(actions.shape[-2]):
@@ -789,7 +855,7 @@ class GreyBoxIntervalPredictor(nn.Module):
 
     def forward_interval(self, obs_lo, obs_hi, act_lo, act_hi):
         n = obs_lo.shape[0]
-        theta_box, q_box = _param_boxes(self._rows(n, self.theta_lo), self._rows(n, self.theta_hi), self.config)
+        theta_box, q_box = param_boxes(self._rows(n, self.theta_lo), self._rows(n, self.theta_hi), self.config)
         # Without a carried actuator state every admissible state is possible.
         one = torch.ones(n, 2, dtype=torch.float64, device=obs_lo.device)
         state = interval_state(obs_lo, obs_hi, -one, one)
@@ -898,3 +964,135 @@ def dataset_from_rollouts(observations: torch.Tensor, actions: torch.Tensor, fir
         "next": {"observation": observations[:, 1:].reshape(-1, 6)},
         "episode": episode.to(torch.int64),
     }, batch_size=[e * steps])
+
+
+# --------------------------------------------------------------------------------------------
+# Plain-data form of a fit (method artifacts cross process boundaries as tensors and dicts)
+# --------------------------------------------------------------------------------------------
+_ESTIMATOR_TENSORS = ("gram", "gram_inv", "moment", "logdet", "count", "prior_mean")
+_ESTIMATOR_NUMBERS = ("dim", "batch_size", "lam", "sigma", "bound")
+
+
+def fit_to_dict(fit: GreyBoxFit) -> dict:
+    """``fit`` as tensors, numbers and dicts only (``fit_from_dict`` rebuilds it exactly)."""
+    if not isinstance(fit, GreyBoxFit):
+        raise TypeError(f"fit must be a GreyBoxFit, got {type(fit).__name__}")
+    est = fit.estimator
+    return {
+        "estimator": {**{k: getattr(est, k).detach().cpu().clone() for k in _ESTIMATOR_TENSORS},
+                      **{k: getattr(est, k) for k in _ESTIMATOR_NUMBERS}},
+        "noise_scale": fit.noise_scale.detach().cpu().clone(),
+        "config": dict(vars(fit.config)),
+        "prior": dict(vars(fit.prior)),
+        "residual_rms": None if fit.residual_rms is None else fit.residual_rms.detach().cpu().clone(),
+        "step_error": None if fit.step_error is None else fit.step_error.detach().cpu().clone(),
+    }
+
+
+def fit_from_dict(data: dict) -> GreyBoxFit:
+    """The ``GreyBoxFit`` of ``fit_to_dict``'s output."""
+    if not isinstance(data, dict) or "estimator" not in data:
+        raise TypeError(f"data must be fit_to_dict's dict, got {type(data).__name__}")
+    e = data["estimator"]
+    est = ConfidenceEllipsoid(int(e["dim"]), int(e["batch_size"]), lam=float(e["lam"]), sigma=float(e["sigma"]),
+                              bound=float(e["bound"]))
+    for k in _ESTIMATOR_TENSORS:
+        setattr(est, k, e[k].clone())
+    return GreyBoxFit(estimator=est, noise_scale=data["noise_scale"].clone(), config=GreyBoxConfig(**data["config"]),
+                      prior=GenericCar(**data["prior"]), residual_rms=data["residual_rms"],
+                      step_error=data["step_error"])
+
+
+# --------------------------------------------------------------------------------------------
+# The exact car with its actuator lag (the oracle told the true car)
+# --------------------------------------------------------------------------------------------
+EXACT_CAR_FIELDS = ("wheelbase", "max_steering", "steering_gain", "max_acceleration", "max_speed",
+                    "max_reverse_speed", "drag", "rolling_resistance", "actuation_lag")
+"""``CarDynamics`` fields ``ExactCarSet`` reads (the order of ``envs.simulator.PARAM_NAMES``)."""
+
+
+class ExactCarSet(nn.Module):
+    """ParkingEnv's free motion per env row *with* its actuation lag, as a one-member model set.
+
+    ``KinematicBicycleModel`` assumes the actuators sit at the command; a lagged car's
+    actuators (acceleration in m/s^2, steering angle in rad, the simulator's own state) are
+    carried here exactly as ``envs.dynamics.plan_substeps`` filters them, so a planner told the
+    true car (``params``: ``{field: [B]}`` of ``EXACT_CAR_FIELDS``) predicts its free motion
+    exactly. Ensemble convention (``num_members = 1``, candidate rows of env row
+    ``r // (N / B)``): a shared state ``[N, 6]`` starts a rollout from the stored actuator state
+    (``actuator [B, 2]``, advanced with ``advance``), a state ``[1, N, 6]`` continues it.
+    """
+
+    num_members = 1
+
+    def __init__(self, params: dict[str, torch.Tensor], dt: float = 0.1, substeps: int = 5,
+                 actuator: torch.Tensor | None = None):
+        super().__init__()
+        missing = [k for k in EXACT_CAR_FIELDS if k not in params]
+        if missing:
+            raise ValueError(f"params lacks {missing}")
+        values = {k: torch.as_tensor(params[k], dtype=torch.float64).reshape(-1) for k in EXACT_CAR_FIELDS}
+        b = values["wheelbase"].numel()
+        if any(v.numel() != b for v in values.values()):
+            raise ValueError("params must all have the same number of rows")
+        if not (dt > 0) or isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+            raise ValueError(f"dt must be > 0 and substeps an int >= 1, got {dt!r}, {substeps!r}")
+        self.dt, self.substeps, self.batch_size = float(dt), substeps, b
+        self.params = values
+        self.actuator = torch.zeros(b, 2, dtype=torch.float64) if actuator is None else actuator.to(torch.float64)
+        if self.actuator.shape != (b, 2):
+            raise ValueError(f"actuator must be [{b}, 2], got {tuple(self.actuator.shape)}")
+        self._memory: torch.Tensor | None = None
+
+    def _rows(self, n: int, what: torch.Tensor) -> torch.Tensor:
+        if n % self.batch_size:
+            raise ValueError(f"state has {n} rows, not a multiple of the batch {self.batch_size}")
+        return what.repeat_interleave(n // self.batch_size, dim=0)
+
+    def step(self, state: torch.Tensor, action: torch.Tensor, actuator: torch.Tensor, params: dict
+             ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One decision: ``state [N, 6]``, ``action [N, 2]``, ``actuator [N, 2]``, ``params {k: [N]}``."""
+        obs = state.to(torch.float64)
+        act = action.to(torch.float64).clamp(-1.0, 1.0)
+        p = params
+        h = self.dt / self.substeps
+        accel_cmd = act[..., 0] * p["max_acceleration"]
+        steer_cmd = torch.clamp(act[..., 1] * p["max_steering"] * p["steering_gain"], -p["max_steering"],
+                                p["max_steering"])
+        lag = p["actuation_lag"]
+        lagged = lag > 0
+        alpha = 1.0 - torch.exp(-h / torch.where(lagged, lag, torch.ones_like(lag)))
+        accel, steer = actuator[..., 0], actuator[..., 1]
+        x, y = obs[..., 0], obs[..., 1]
+        heading = torch.atan2(obs[..., 5], obs[..., 4])
+        speed = speed_from_observation(obs)
+        for _ in range(self.substeps):
+            accel = torch.where(lagged, accel + alpha * (accel_cmd - accel), accel_cmd)
+            steer = torch.where(lagged, steer + alpha * (steer_cmd - steer), steer_cmd)
+            speed = speed + h * (accel - p["drag"] * speed)
+            speed = torch.sign(speed) * torch.clamp(speed.abs() - h * p["rolling_resistance"], min=0.0)
+            speed = torch.clamp(speed, -p["max_reverse_speed"], p["max_speed"])
+            tan_d = torch.tan(steer)
+            beta = torch.atan(0.5 * tan_d)
+            direction = heading + beta
+            x = x + h * speed * torch.cos(direction)
+            y = y + h * speed * torch.sin(direction)
+            heading = heading + h * speed * torch.cos(beta) * tan_d / p["wheelbase"]
+        out = torch.stack([x, y, speed * torch.cos(direction), speed * torch.sin(direction), torch.cos(heading),
+                           torch.sin(heading)], -1)
+        return out.to(state.dtype), torch.stack([accel, steer], -1)
+
+    def advance(self, action: torch.Tensor) -> None:
+        """Move the stored actuator state ``[B, 2]`` on by one decision of ``action [B, 2]``."""
+        zero = torch.zeros(self.batch_size, 6, dtype=torch.float64)
+        zero[:, 4] = 1.0
+        _, self.actuator = self.step(zero, action, self.actuator, self.params)
+        self._memory = None
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        n = state.shape[-2]
+        fresh = state.dim() == 2 or self._memory is None or self._memory.shape[0] != n
+        memory = self._rows(n, self.actuator) if fresh else self._memory
+        params = {k: self._rows(n, v) for k, v in self.params.items()}
+        out, self._memory = self.step(state.reshape(n, 6), action, memory, params)
+        return out[None]

@@ -25,14 +25,14 @@ from torchrl_park.models.greybox import (
     GreyBoxFit,
     GreyBoxIntervalPredictor,
     GreyBoxModelSet,
-    _param_boxes,
     episodes_from_dataset,
     filter_rate,
     interval_rollout,
+    param_boxes,
     transition_features,
 )
 
-SET_KINDS = ("vertices", "polytope", "samples", "centre")
+SET_KINDS = ("vertices", "axes", "polytope", "samples", "centre")
 
 __all__ = ["AdaptiveCarSet", "SET_KINDS", "coverage"]
 
@@ -43,19 +43,26 @@ def _check_delta(delta) -> float:
     return float(delta)
 
 
-def discounted_prior(fit: GreyBoxFit, prior_weight: float) -> ConfidenceEllipsoid:
+def discounted_prior(fit: GreyBoxFit, prior_weight: float, recentre: bool = False) -> ConfidenceEllipsoid:
     """The offline estimator with its data counted ``prior_weight`` times (1 = same car).
 
     ``G = lambda I + w Phi^T Phi``, moment ``w Phi^T (y - Phi theta_0)``: the same estimate
     for w > 0, a wider set, so that data from this car moves it within a few decisions.
+    ``recentre=True`` makes the offline estimate the ridge's prior mean instead (moment 0,
+    same G): at w = 0 the set is then the a-priori ball around the offline car rather than
+    around ``GenericCar`` (the offline data places the centre, this car's data does the rest).
     """
     if not (isinstance(prior_weight, (int, float)) and 0.0 <= prior_weight <= 1.0):
         raise ValueError(f"prior_weight must be in [0, 1], got {prior_weight!r}")
     est = fit.estimator.clone()
     eye = torch.eye(est.dim, dtype=est.dtype, device=est.device)
+    theta = est.theta.clone()
     est.gram = est.lam * eye + prior_weight * (est.gram - est.lam * eye)
     est.moment = prior_weight * est.moment
     est.count = (est.count.double() * prior_weight).round().long()
+    if recentre:
+        est.prior_mean = theta
+        est.moment = torch.zeros_like(est.moment)
     est.refresh()
     return est
 
@@ -68,7 +75,8 @@ class AdaptiveCarSet:
     """
 
     def __init__(self, prior: GreyBoxFit, batch_size: int, delta: float = 0.05, prior_weight: float = 1.0,
-                 kind: str = "vertices", num_samples: int = 16, seed: int = 0):
+                 kind: str = "vertices", num_samples: int = 16, seed: int = 0, num_axes: int = 2,
+                 recentre: bool = False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (fit_greybox), got {type(prior).__name__}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
@@ -77,11 +85,14 @@ class AdaptiveCarSet:
             raise ValueError(f"kind must be one of {SET_KINDS}, got {kind!r}")
         if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
             raise ValueError(f"num_samples must be an int >= 1, got {num_samples!r}")
+        if isinstance(num_axes, bool) or not isinstance(num_axes, int) or not 1 <= num_axes <= prior.estimator.dim:
+            raise ValueError(f"num_axes must be an int in [1, {prior.estimator.dim}], got {num_axes!r}")
+        self.num_axes = num_axes
         self.delta = _check_delta(delta)
         self.fit = prior
         self.config = prior.config
         self.noise_scale = prior.noise_scale.to(torch.float64)
-        self.prior = discounted_prior(prior, prior_weight)
+        self.prior = discounted_prior(prior, prior_weight, recentre)
         self.batch_size = batch_size
         self.kind, self.num_samples = kind, num_samples
         self.generator = torch.Generator().manual_seed(int(seed))
@@ -139,7 +150,7 @@ class AdaptiveCarSet:
         if valid is not None:
             ok = ok & torch.as_tensor(valid).reshape(self.batch_size, 1).bool()
         # The actuator box follows the current parameter box's lags (before this update).
-        _, (q_lo, q_hi) = _param_boxes(*self.estimator.box(self.delta), self.config)
+        _, (q_lo, q_hi) = param_boxes(*self.estimator.box(self.delta), self.config)
         n = self.config.substeps
         r_box = (q_lo[:, None] ** n, q_hi[:, None] ** n)
         lo, hi = iv.add((act, act), iv.mul(iv.sub((self.actuator_lo, self.actuator_hi), (act, act)), r_box))
@@ -158,11 +169,19 @@ class AdaptiveCarSet:
         return self.estimator.box(self.delta if delta is None else _check_delta(delta))
 
     def member_parameters(self, delta: float | None = None) -> torch.Tensor:
-        """The finite model set ``[K, B, 7]`` of kind ``self.kind`` (estimate first)."""
+        """The finite model set ``[K, B, 7]`` of kind ``self.kind`` (estimate first): ``vertices``
+        the 2p axis ends, ``axes`` the ends of the ``num_axes`` longest axes (2 num_axes + 1
+        members: the directions the data has not pinned down yet), ``polytope`` the 2^p
+        corners, ``samples`` ``num_samples`` surface points, ``centre`` the estimate alone."""
         delta = self.delta if delta is None else _check_delta(delta)
         est = self.estimator
         if self.kind == "vertices":
             points = est.vertices(delta)
+        elif self.kind == "axes":  # the num_axes longest semi-axes (both ends): the least-known directions
+            axes = est.axes(delta)  # [B, p, p], rows by ascending eigenvalue of G: longest first
+            longest = axes[:, : self.num_axes]
+            theta = est.theta[:, None]
+            points = torch.cat([theta, theta + longest, theta - longest], 1)
         elif self.kind == "polytope":
             points = torch.cat([est.theta[:, None], est.polytope(delta)], 1)
         elif self.kind == "samples":
@@ -197,7 +216,8 @@ def _inside(lo: torch.Tensor, hi: torch.Tensor, truth: torch.Tensor, tolerance: 
 
 def coverage(prior: GreyBoxFit, data: TensorDictBase | dict, horizon: int, delta: float = 0.05,
              mode: str = "interval", online: bool = True, prior_weight: float = 1.0,
-             tolerance: float = 1e-6, kind: str = "vertices", step_error: bool = True) -> dict[str, float]:
+             tolerance: float = 1e-6, kind: str = "vertices", step_error: bool = True,
+             recentre: bool = False) -> dict[str, float]:
     """Fraction of true next states and true ``horizon``-step trajectories inside the predicted set.
 
     Every held-out episode runs through its own ``AdaptiveCarSet`` row (``online=True``: the
@@ -220,7 +240,7 @@ def coverage(prior: GreyBoxFit, data: TensorDictBase | dict, horizon: int, delta
     obs, act, nxt = ep["observation"], ep["action"], ep["next_observation"]
     ok = ep["valid"] & ~ep.get("crashed", torch.zeros_like(ep["valid"]))
     e, steps = ok.shape
-    online_set = AdaptiveCarSet(prior, e, delta=delta, prior_weight=prior_weight, kind=kind)
+    online_set = AdaptiveCarSet(prior, e, delta=delta, prior_weight=prior_weight, kind=kind, recentre=recentre)
     # A window is usable when all its transitions are valid (padding and contact excluded).
     contiguous = torch.zeros(e, steps, dtype=torch.long)  # length of the valid run starting at t
     acc = torch.zeros(e, dtype=torch.long)

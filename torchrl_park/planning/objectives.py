@@ -24,8 +24,11 @@ import math
 import torch
 
 from torchrl_park.planning.cost import (
+    collides,
     cull_obstacles,
+    discounted_return,
     footprint_reach,
+    goal_reward,
     interval_trajectory_return,
     trajectory_return,
 )
@@ -129,3 +132,47 @@ class IntervalLowerBound(Objective):
 
 OBJECTIVES = {"nominal": Nominal, "worst_case": WorstCase, "interval": IntervalLowerBound}
 """Objective names (as the planner factory and the README use them) -> classes."""
+
+
+class SafeNominal(Objective):
+    """Safety over the whole set, progress on the nominal member (issue 13, item 5).
+
+    Every candidate is rolled out under every member of the model set for the whole horizon
+    (``rollout_members``); a step counts as a crash when *any* member's footprint touches an
+    obstacle there (the absorbing crash of ``discounted_return`` from the first such step on),
+    while the goal reward and the terminal cost-to-go are those of member 0, the set's nominal
+    member (the estimate, first in every ``AdaptiveCarSet`` kind). Caution then buys safety
+    (no member may touch anything) without the stalling of ``WorstCase``, whose worst member
+    also scores the progress.
+    """
+
+    name = "safe_nominal"
+
+    def check_model(self, model) -> None:
+        if num_members(model) < 1:
+            raise TypeError(f"the safe-nominal objective needs a model set (num_members >= 1, member 0 "
+                            f"nominal), got {type(model).__name__}")
+
+    def score(self, planner, obs, goal, obstacles, mask, actions):
+        states = rollout_members(planner.model, obs, actions)  # [K, B, N, H, 6]
+        return safe_nominal_scores(planner, states, goal, obstacles, mask)
+
+
+def safe_nominal_scores(planner, states, goal, obstacles, mask) -> torch.Tensor:
+    """``[B, N]`` scores of member trajectories ``states [K, B, N, H, 6]``: goal reward and
+    cost-to-go of member 0, a crash wherever any member collides (see ``SafeNominal``)."""
+    cost = planner.cost
+    nominal = states[0]  # [B, N, H, 6]
+    rewards = goal_reward(nominal, goal[:, None, None, :], cost)  # [B, N, H]
+    crashed = None
+    if obstacles is not None and cost.collision:
+        obstacles, mask = cull_obstacles(*centre_region(states[..., :2], (0, 2, 3)),
+                                         footprint_reach(cost), obstacles, mask)
+        if obstacles is not None:
+            hit = collides(states, obstacles[:, None, None], None if mask is None else mask[:, None, None], cost)
+            crashed = hit.any(0)  # [B, N, H]: any member touching is a crash
+    terminal = planner._terminal_cost(nominal[..., -1, :])  # [B, N]
+    return discounted_return(rewards, crashed, cost, terminal_cost=terminal)
+
+
+OBJECTIVES["safe_nominal"] = SafeNominal

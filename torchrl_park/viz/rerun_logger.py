@@ -335,6 +335,7 @@ class RolloutLogger:
             "hull_lo": lo,
             "hull_hi": hi,
             "planning_ms": None if planning_ms is None else planning_ms.reshape(expected + (-1,))[..., 0],
+            "set": _set_arrays(get),
         }
 
     def _log_transition(self, ep: _Episode, step: dict) -> None:
@@ -370,12 +371,33 @@ class RolloutLogger:
         if candidates is not None and self.max_candidates:
             candidates = candidates.reshape(-1, candidates.shape[-2], contract.STATE_DIM)[: self.max_candidates]
             rec.log(f"{p}/plan/candidates", rr.LineStrips2D(candidates[..., :2], colors=_COLOURS["candidates"]))
+        if step.get("set") is not None:  # the robust-adaptive planner's parameter set
+            theta, lo_p, hi_p = step["set"].reshape(-1, 3, len(SET_PARAM_NAMES))[-1]
+            for name, value, low, high in zip(SET_PARAM_NAMES, theta, lo_p, hi_p, strict=True):
+                ep.add(f"set/{name}/estimate", t, float(value))
+                ep.add(f"set/{name}/lo", t, float(low))
+                ep.add(f"set/{name}/hi", t, float(high))
         if step["hull_lo"] is not None:
             lo = step["hull_lo"].reshape(-1, contract.STATE_DIM)[:, :2]
             hi = step["hull_hi"].reshape(-1, contract.STATE_DIM)[:, :2]
             if lo.shape != hi.shape or (hi < lo).any():
                 raise ValueError(f"{HULL_HI!r} must match {HULL_LO!r} in shape and be >= it on x, y")
             rec.log(f"{p}/plan/hull", rr.Boxes2D(mins=lo, sizes=hi - lo, colors=_COLOURS["hull"]))
+
+
+SET_PARAM_NAMES = ("accel_cmd", "accel_act", "drag", "rolling", "yaw_cmd", "yaw_act", "slip_gain")
+"""The grey-box parameters of ``set_theta`` (``models.greybox.PARAM_NAMES``; tested equal)."""
+
+
+def _set_arrays(get):
+    """The ``set_theta*`` keys stacked ``[..., 3, 7]`` (estimate, lo, hi); None when absent."""
+    keys = (contract.SET_THETA, contract.SET_THETA_LO, contract.SET_THETA_HI)
+    values = [get(key, (len(SET_PARAM_NAMES),)) for key in keys]
+    if all(v is None for v in values):
+        return None
+    if any(v is None for v in values):
+        raise ValueError(f"{keys} must be given together")
+    return np.stack(values, -2)  # [..., 3, 7]: estimate, lo, hi
 
 
 class RolloutCallback:

@@ -1,0 +1,274 @@
+"""The robust-adaptive planner (issue 13): online set in the loop, any-member safety, the
+privileged true-car key, the exact lag-aware car, the methods' prepare/build/pickle."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pickle
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_park import contract as K
+from torchrl_park.envs.dynamics import CarDynamics, DynamicsRandomization
+from torchrl_park.envs.parking import ParkingEnv
+from torchrl_park.envs.registry import env_spec
+from torchrl_park.envs.simulator import PARAM_NAMES, ParkingConfig
+from torchrl_park.evaluation.episodes import TUNING_SEED_BASE, evaluate_policy
+from torchrl_park.evaluation.mismatch import unknown_car
+from torchrl_park.models.greybox import (
+    PARAM_NAMES as GREYBOX_PARAMS,
+)
+from torchrl_park.models.greybox import (
+    ExactCarSet,
+    GenericCar,
+    _greybox_step_loop,
+    dataset_from_rollouts,
+    fit_from_dict,
+    fit_greybox,
+    fit_to_dict,
+    greybox_step,
+    simulate_free_motion,
+)
+from torchrl_park.planning.cem import CEMConfig
+from torchrl_park.planning.cost import CostConfig, discounted_return, goal_reward, trajectory_return
+from torchrl_park.planning.objectives import SafeNominal
+from torchrl_park.planning.robust_adaptive import OraclePlanner, RobustAdaptivePlanner
+
+SMALL_CEM = CEMConfig.improved(population=16, top_k=4, iterations=1, horizon=8)
+LAGGED = CarDynamics(actuation_lag=0.2, steering_gain=0.8, wheelbase=3.1, max_acceleration=2.2, drag=0.4,
+                     rolling_resistance=0.05)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def _drive(cars, e, t, seed):
+    g = torch.Generator().manual_seed(seed)
+    actions = (torch.rand(e, -(-t // 3), 2, generator=g, dtype=torch.float64) * 2 - 1).repeat_interleave(3, 1)[:, :t]
+    return simulate_free_motion(cars, torch.zeros(e, 3, dtype=torch.float64), actions), actions
+
+
+@pytest.fixture(scope="module")
+def prior(_one_thread):
+    obs, actions = _drive(CarDynamics(), 12, 40, seed=0)
+    return fit_greybox(dataset_from_rollouts(obs, actions))
+
+
+def _planner(prior, **kw):
+    spec = env_spec("perpendicular")
+    return RobustAdaptivePlanner(prior, SMALL_CEM, CostConfig.for_env(spec, cost_to_go_weight=0.0), **kw)
+
+
+def test_planner_runs_batched_episodes_and_the_set_shrinks(prior):
+    planner = _planner(prior)
+    spec = env_spec("perpendicular")
+    factory = spec.factory(unknown_car(), seed=TUNING_SEED_BASE, batch_size=2)
+    metrics, rollouts = evaluate_policy(factory, planner, 3, TUNING_SEED_BASE + 7, max_steps=14, progress=False)
+    assert len(metrics) == 3 and all(m.steps >= 1 for m in metrics)
+    for rollout in rollouts:
+        for key in (K.SET_THETA, K.SET_THETA_LO, K.SET_THETA_HI, K.HULL_LO, K.HULL_HI, K.PLAN_STATES):
+            assert key in rollout.keys(), key
+        width = (rollout[K.SET_THETA_HI] - rollout[K.SET_THETA_LO]).sum(-1)
+        assert torch.all(width >= 0)
+        if rollout.batch_size[0] >= 10:
+            # each episode restarts from the wide prior and its own data shrinks the set
+            assert float(width[-1]) < 0.8 * float(width[0])
+            assert torch.allclose(width[0], rollouts[0][K.SET_THETA_HI][0].sub(rollouts[0][K.SET_THETA_LO][0]).sum())
+        assert torch.all(rollout[K.HULL_HI] >= rollout[K.HULL_LO])
+        assert rollout[K.PLANNING_MS].gt(0).all()
+
+
+def test_keep_rows_follows_the_remaining_rows(prior):
+    planner = _planner(prior)
+    env = ParkingEnv("perpendicular", batch_size=(3,), seed=3,
+                     config=ParkingConfig(scenario="perpendicular",
+                                          randomization=DynamicsRandomization(dict(unknown_car().randomization))))
+    td = env.reset()
+    for _ in range(6):
+        td = env.step(planner(td))["next"].clone()
+    counts = planner.adaptive.estimator.count.clone()
+    theta = planner.adaptive.theta.clone()
+    last = planner._last_obs.clone()
+    assert counts.gt(0).all()
+    planner.keep_rows(torch.tensor([0, 2]))
+    assert torch.equal(planner.adaptive.theta, theta[[0, 2]])
+    assert torch.equal(planner._last_obs, last[[0, 2]])
+    assert planner.adaptive.batch_size == 2
+    out = planner(td[torch.tensor([0, 2])])
+    assert out[K.ACTION].shape == (2, 2)
+    assert torch.all(planner.adaptive.estimator.count >= counts[[0, 2]])  # went on learning, not restarted
+    planner.reset()
+    planner(td[torch.tensor([0])])
+    assert int(planner.adaptive.estimator.count[0]) == 0  # a fresh set (prior_weight 0 counts no data)
+
+
+def test_new_goal_restarts_only_that_row(prior):
+    planner = _planner(prior)
+    env = ParkingEnv("perpendicular", batch_size=(2,), seed=5)
+    td = env.reset()
+    for _ in range(5):
+        td = env.step(planner(td))["next"].clone()
+    before = planner.adaptive.estimator.count.clone()
+    td[K.DESIRED_GOAL][1] += 1.0  # row 1 starts another episode
+    planner(td)
+    count = planner.adaptive.estimator.count
+    assert int(count[1]) == 0 and int(count[0]) >= int(before[0])
+    assert torch.equal(planner.adaptive.actuator[1], torch.zeros(2, dtype=planner.adaptive.actuator.dtype))
+
+
+class _FakePlanner:
+    def __init__(self, cost):
+        self.cost = cost
+
+    def _terminal_cost(self, states):
+        return None
+
+
+def test_safe_nominal_counts_a_crash_of_any_member():
+    cost = CostConfig(cost_to_go_weight=0.0)
+    planner = _FakePlanner(cost)
+    h = 4
+    xs = torch.linspace(0.0, 1.0, h)
+    path = torch.stack([xs, torch.zeros(h), torch.ones(h), torch.zeros(h), torch.ones(h), torch.zeros(h)], -1)
+    states = path.expand(3, 1, 2, h, 6).clone()  # K=3 members, B=1, N=2 candidates
+    states[2, 0, 1, 2:, 1] = 10.0  # candidate 1: member 2 (not the nominal) drives into the obstacle
+    states[1, 0, 0, :, 0] = 9.0  # candidate 0: member 1 far away (no obstacle there): progress ignores it
+    goal = torch.tensor([[5.0, 0.0, 0.0, 0.0, 1.0, 0.0]])
+    obstacles = torch.tensor([[[0.0, 10.0, 1.0, 1.0, 1.0, 0.0]]])
+    mask = torch.ones(1, 1, dtype=torch.bool)
+    from torchrl_park.planning.objectives import safe_nominal_scores
+
+    scores = safe_nominal_scores(planner, states, goal, obstacles, mask)
+    nominal_only = trajectory_return(path, goal[0], obstacles[0], mask[0], cost)
+    assert scores.shape == (1, 2)
+    assert math.isclose(float(scores[0, 0]), float(nominal_only), rel_tol=1e-6)  # no crash: nominal's return
+    assert float(scores[0, 1]) < float(scores[0, 0]) - 1.0  # the member crash counts
+    rewards = goal_reward(path, goal[0], cost)
+    crash_from_2 = torch.arange(h) >= 2
+    expected = discounted_return(rewards, crash_from_2, cost)  # the nominal's rewards, absorbed from step 2
+    assert math.isclose(float(scores[0, 1]), float(expected), rel_tol=1e-6)
+    with pytest.raises(TypeError, match="model set"):
+        SafeNominal().check_model(torch.nn.Linear(2, 2))
+
+
+def test_privileged_key_is_the_true_car_and_specs_hold():
+    ranges = dict(unknown_car().randomization)
+    config = ParkingConfig(scenario="perpendicular", randomization=DynamicsRandomization(ranges), expose_car=True)
+    env = ParkingEnv(batch_size=(3,), seed=11, config=config)
+    check_env_specs(env, seed=0)
+    td = env.reset()
+    truth = env.dynamics_parameters
+    car = td[K.CAR_PARAMS]
+    assert car.shape == (3, len(PARAM_NAMES))
+    for i, name in enumerate(PARAM_NAMES):
+        assert torch.allclose(car[:, i].double(), truth[name].double(), rtol=1e-6), name
+    assert len({float(v) for v in car[:, PARAM_NAMES.index("wheelbase")]}) == 3  # three different cars
+    td = env.step(td.set(K.ACTION, torch.zeros(3, 2)))
+    assert torch.equal(td["next", K.CAR_PARAMS], car)
+    plain = ParkingEnv(batch_size=(3,), seed=11, config=dataclasses.replace(config, expose_car=False))
+    assert K.CAR_PARAMS not in plain.reset().keys()
+    with pytest.raises(TypeError, match="expose_car"):
+        ParkingConfig(expose_car=1)
+
+
+def test_exact_car_set_is_the_simulators_lagged_car():
+    obs, actions = _drive(LAGGED, 2, 25, seed=4)
+    params = {k: torch.full((2,), float(getattr(LAGGED, k))) for k in PARAM_NAMES}
+    model = ExactCarSet(params)
+    state = obs[:, 0]
+    preds = []
+    for t in range(25):
+        state = model(state if t == 0 else state[None], actions[:, t])[0]
+        preds.append(state)
+    assert torch.allclose(torch.stack(preds, 1), obs[:, 1:], atol=1e-9)
+    with pytest.raises(ValueError, match="params lacks"):
+        ExactCarSet({"wheelbase": torch.ones(1)})
+
+
+def test_told_oracle_needs_the_key():
+    planner = OraclePlanner(SMALL_CEM, CostConfig.for_env(env_spec("perpendicular")))
+    env = ParkingEnv("perpendicular", seed=0)
+    with pytest.raises(ValueError, match=K.CAR_PARAMS):
+        planner(env.reset())
+
+
+def test_vectorised_greybox_step_equals_the_sub_step_loop():
+    g = torch.Generator().manual_seed(0)
+    theta = GenericCar().theta()[None].repeat(32, 1) * (1 + 0.5 * torch.rand(32, 7, generator=g, dtype=torch.float64))
+    theta[:4, 3] = 0.0
+    obs = torch.randn(32, 6, generator=g, dtype=torch.float64)
+    obs[:, 4:] /= obs[:, 4:].norm(dim=-1, keepdim=True)
+    act = torch.rand(32, 2, generator=g, dtype=torch.float64) * 2 - 1
+    s = torch.rand(32, 2, generator=g, dtype=torch.float64) * 2 - 1
+    fast, fast_s = greybox_step(theta, obs, act, s)
+    slow, slow_s = _greybox_step_loop(theta, obs, act, s)
+    assert torch.allclose(fast, slow, atol=1e-12) and torch.allclose(fast_s, slow_s, atol=1e-12)
+
+
+def test_fit_round_trips_through_plain_data(prior):
+    data = pickle.loads(pickle.dumps(fit_to_dict(prior)))
+    back = fit_from_dict(data)
+    assert torch.equal(back.theta, prior.theta)
+    assert torch.equal(back.estimator.gram_inv, prior.estimator.gram_inv)
+    assert back.config == prior.config and back.prior == prior.prior
+    with pytest.raises(TypeError, match="data"):
+        fit_from_dict([1])
+
+
+def test_methods_prepare_build_and_pickle():
+    import torchrl_park.evaluation.adaptive_methods as am
+    from torchrl_park.evaluation.methods import METHODS, MethodContext
+
+    assert {m.name for m in am.ADAPTIVE_METHODS} <= set(METHODS)
+    spec = env_spec("perpendicular")
+    ctx = MethodContext(env=spec, seed=0, quick=True)
+    artifact = am.prepare_adaptive(ctx)
+    again = pickle.loads(pickle.dumps(artifact))
+    assert artifact["transitions"] > 0 and artifact["calibration_transitions"] > 0
+    assert all(np.isfinite(v) for v in artifact["physical"].values())
+    planner = am.build_adaptive(dataclasses.replace(ctx, artifact=again))
+    assert isinstance(planner, RobustAdaptivePlanner) and planner.adaptive.num_axes == am.NUM_AXES
+    assert isinstance(am.build_told(ctx), OraclePlanner)
+    pickle.dumps(am.ADAPTIVE_METHODS)
+    with pytest.raises(ValueError, match="artifact"):
+        am.build_adaptive(ctx)
+    # told env: same lots as the plain env, plus the key
+    told = am.told_env_spec("perpendicular").make(seed=3).reset()
+    plain = spec.make(seed=3).reset()
+    assert torch.equal(told[K.OBSERVATION], plain[K.OBSERVATION]) and K.CAR_PARAMS in told.keys()
+
+
+def test_arguments_are_checked(prior):
+    with pytest.raises(TypeError, match="prior"):
+        RobustAdaptivePlanner("not a fit")
+    with pytest.raises(ValueError, match="kind"):
+        _planner(prior, kind="cube")
+    with pytest.raises(ValueError, match="num_axes"):
+        _planner(prior, num_axes=0)
+    with pytest.raises(ValueError, match="prior_weight"):
+        _planner(prior, prior_weight=2.0)
+
+
+def test_rerun_logger_draws_the_set(tmp_path, prior):
+    from torchrl_park.viz.rerun_logger import SET_PARAM_NAMES, RolloutLogger
+
+    assert SET_PARAM_NAMES == GREYBOX_PARAMS
+    planner = _planner(prior)
+    factory = env_spec("perpendicular").factory(seed=1)
+    path = tmp_path / "set.rrd"
+    with RolloutLogger(path) as logger:
+        evaluate_policy(factory, planner, 1, 1, max_steps=4, progress=False, logger=logger)
+    assert path.exists() and path.stat().st_size > 0
+    td = TensorDict({K.OBSERVATION: torch.zeros(6), K.SET_THETA: torch.zeros(7)}, [])
+    with RolloutLogger(tmp_path / "bad.rrd") as logger, pytest.raises(ValueError, match="together"):
+        logger._step_arrays(td)

@@ -1,0 +1,172 @@
+"""Robust-adaptive methods (issue 13): the online-set planner and the oracle told the true car.
+
+==============  ==========================================================  ========================
+method          model                                                       planner (objective)
+==============  ==========================================================  ========================
+adaptive+robust grey-box car, offline prior + online confidence set at      CEM, ``SafeNominal``
+                delta=0.05 (RLS per episode), 2 longest axes + estimate     (crash: any member;
+                                                                            progress: estimate)
+oracle+told     the episode's true car, actuation lag included              CEM (its one member)
+                (``ExactCarSet``; privileged ``car_params`` key)
+==============  ==========================================================  ========================
+
+``prepare`` (seeded by the training seed alone) fits the grey-box prior on the (env, seed)
+random transitions of ``experiment.collect`` -- the data every learned method sees -- and
+calibrates its one-step error on random transitions of *random cars* (the unknown-car ranges of
+``mismatch.unknown_car``) collected with env seeds ``CALIBRATION_SEED_BASE + seed``, a range
+disjoint from the evaluation (``EVAL_SEED_BASE`` = 1,000,000 upward, < 1,000,000 episodes) and
+tuning seeds. The artifact is plain data (``greybox.fit_to_dict``).
+
+Why ``prior_weight = PRIOR_WEIGHT`` (0, the set recentred on the offline estimate): the offline data comes from the nominal car; counted
+as this car's data it makes a confidently wrong set for an unknown car (one-step coverage on
+held-out unknown cars: 0.31 at weight 1, 0.70 already at 0.02, 1.0 at 0). At 0 the offline fit
+places the centre (``recentre``: the ridge's prior mean) and sets the noise scales and the
+calibrated step error; the set starts as the a-priori ball and the car's own transitions shrink
+it within seconds.
+
+``oracle+told`` reads ``car_params``, which ParkingEnv writes only when built with
+``ParkingConfig(expose_car=True)``; the benchmark runner builds its envs from the registry's
+nominal configs, so evaluate it with ``run_told_job`` (the same episodes, seeds and batching as
+``runner.run_job``) until the runner learns privileged envs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+from torchrl_park.envs.registry import EnvSpec
+from torchrl_park.evaluation.methods import Method, MethodContext, register_method
+
+CALIBRATION_SEED_BASE = 2_000_000
+"""First env seed of the random-car calibration data (disjoint from tuning and evaluation seeds)."""
+CALIBRATION_TRANSITIONS = 2000
+"""Random-car transitions for the step-error calibration (``QUICK_CALIBRATION`` in quick mode)."""
+QUICK_CALIBRATION = 400
+PRIOR_WEIGHT = 0.0
+"""How much the nominal-car offline data counts for an unknown car (see the module docstring;
+held-out unknown cars: one-step coverage 1.0 at 0, 0.70 at 0.02)."""
+DELTA = 0.05
+"""Confidence level of the online set."""
+SET_KIND, NUM_AXES = "axes", 2
+"""Members: the estimate and both ends of the 2 longest semi-axes (5 members; see the report
+for the latency that sets this)."""
+
+__all__ = ["ADAPTIVE_METHODS", "CALIBRATION_SEED_BASE", "PRIOR_WEIGHT", "prepare_adaptive", "build_adaptive",
+           "build_told", "greybox_config", "run_told_job", "told_env_spec"]
+
+
+def greybox_config(env: EnvSpec):
+    """What the controller knows of the env's car without data: timing, steering scale, speed limits."""
+    from torchrl_park.models.greybox import GreyBoxConfig
+
+    if env.kind != "parking":
+        raise ValueError(f"the grey-box car models ParkingEnv; env {env.name!r} is {env.kind!r}")
+    car = env.config.dynamics
+    return GreyBoxConfig(dt=env.dt, substeps=int(env.config.physics_substeps), max_steering=float(car.max_steering),
+                         max_speed=float(car.max_speed), max_reverse_speed=float(car.max_reverse_speed))
+
+
+def calibration_data(env: EnvSpec, seed: int, quick: bool = False):
+    """Random transitions of random cars (``unknown_car`` ranges), env seeds from ``CALIBRATION_SEED_BASE + seed``."""
+    from torchrl_park.data import collect_transitions
+    from torchrl_park.evaluation.experiment import ACTION_REPEAT, COLLECTION_BATCH
+    from torchrl_park.evaluation.mismatch import unknown_car
+
+    n = QUICK_CALIBRATION if quick else CALIBRATION_TRANSITIONS
+    start = CALIBRATION_SEED_BASE + int(seed)
+    factory = env.factory(unknown_car(env.config.dynamics), seed=start, batch_size=COLLECTION_BATCH)
+    return collect_transitions(factory, n, seed=start, action_repeat=ACTION_REPEAT, progress=False)
+
+
+def prepare_adaptive(ctx: MethodContext) -> dict:
+    """The grey-box prior of (env, training seed): fitted on ``experiment.collect``'s transitions,
+    its step error calibrated on random cars; plain data."""
+    from torchrl_park.evaluation.experiment import collect
+    from torchrl_park.models.greybox import fit_greybox, fit_to_dict
+
+    started = time.perf_counter()
+    config = greybox_config(ctx.env)
+    data = collect(ctx.env, ctx.seed, ctx.quick)
+    calibration = calibration_data(ctx.env, ctx.seed, ctx.quick)
+    fit = fit_greybox(data, config, calibration=calibration)
+    return {"fit": fit_to_dict(fit), "transitions": int(data.shape[0]),
+            "calibration_transitions": int(calibration.shape[0]), "physical": fit.physical(),
+            "prepare_seconds": time.perf_counter() - started}
+
+
+def _cem(ctx: MethodContext):
+    from torchrl_park.evaluation.experiment import QUICK_CEM
+    from torchrl_park.planning.factory import default_cem
+
+    return default_cem("cem", seed=ctx.seed, dt=ctx.dt, **(QUICK_CEM if ctx.quick else {}))
+
+
+def _fallback(ctx: MethodContext):
+    from torchrl_park.planning.fallback import BrakePolicy
+
+    return BrakePolicy.to_stop(ctx.env.dynamics.max_acceleration, ctx.dt)
+
+
+def build_adaptive(ctx: MethodContext):
+    """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 members)."""
+    from torchrl_park.models.greybox import fit_from_dict
+    from torchrl_park.planning.cost import CostConfig
+    from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
+
+    if not isinstance(ctx.artifact, dict) or "fit" not in ctx.artifact:
+        raise ValueError(f"adaptive+robust needs the artifact of its prepare step, got {type(ctx.artifact).__name__}")
+    return RobustAdaptivePlanner(fit_from_dict(ctx.artifact["fit"]), _cem(ctx), CostConfig.for_env(ctx.env),
+                                 delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND, num_axes=NUM_AXES,
+                                 device=ctx.device, fallback=_fallback(ctx), seed=ctx.seed)
+
+
+def build_told(ctx: MethodContext):
+    """``OraclePlanner``: the improved CEM on the episode's true car (needs ``expose_car``)."""
+    from torchrl_park.planning.cost import CostConfig
+    from torchrl_park.planning.robust_adaptive import OraclePlanner
+
+    if ctx.env.kind != "parking":
+        raise ValueError(f"oracle+told needs ParkingEnv, got env {ctx.env.name!r}")
+    return OraclePlanner(_cem(ctx), CostConfig.for_env(ctx.env), dt=ctx.dt,
+                         substeps=int(ctx.env.config.physics_substeps), device=ctx.device, fallback=_fallback(ctx))
+
+
+def told_env_spec(name: str, max_episode_steps: int | None = None) -> EnvSpec:
+    """The registry env ``name`` with ``expose_car=True`` (same lots, cars and seeds)."""
+    from torchrl_park.envs.registry import env_spec
+
+    spec = env_spec(name, max_episode_steps)
+    if spec.kind != "parking":
+        raise ValueError(f"expose_car is a ParkingEnv option; env {name!r} is {spec.kind!r}")
+    return EnvSpec(spec.name, dataclasses.replace(spec.config, expose_car=True))
+
+
+def run_told_job(job):
+    """``runner.run_job`` for ``oracle+told``: the job's episodes on the privileged env.
+
+    Same policy seeding (job key), episode seeds, batching and step limit as ``run_job``;
+    only the env's config differs (``expose_car=True``, which changes no draw).
+    """
+    from torchrl_park.evaluation.episodes import evaluate_policy
+    from torchrl_park.evaluation.runner import JobResult, build_job_policy
+
+    started = time.perf_counter()
+    _, policy = build_job_policy(job)
+    batch = job.episodes_per_batch if job.episodes_per_batch > 1 else 0
+    factory = told_env_spec(job.env, job.max_steps).factory(job.perturbation, seed=job.eval_seed,
+                                                            batch_size=min(batch, job.num_episodes))
+    metrics, _ = evaluate_policy(factory, policy, job.num_episodes, job.eval_seed, max_steps=job.max_steps,
+                                 progress=False)
+    return JobResult(job=job, episodes=metrics, seconds=time.perf_counter() - started)
+
+
+ADAPTIVE_METHODS = (
+    Method("adaptive+robust", "grey-box car, online confidence set (delta 0.05, RLS per episode from a wide "
+           "offline prior) + CEM: crash if any of 5 members touches, progress on the estimate",
+           build=build_adaptive, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("oracle+told", "the episode's true car (lag included; privileged car_params key) + improved CEM",
+           build=build_told, env_kinds=("parking",)),
+)
+for _method in ADAPTIVE_METHODS:
+    register_method(_method)

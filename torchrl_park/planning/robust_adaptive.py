@@ -1,0 +1,216 @@
+"""The robust-adaptive planner: CEM over the current confidence set of the grey-box car.
+
+At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
+
+1. the row's last transition (previous observation, the action actually sent, this
+   observation) updates its online estimator (``AdaptiveCarSet.observe``: RLS, O(p^2)); a row
+   that starts a new episode (``is_init`` / ``step_count == 0``, a new ``desired_goal``, the
+   first call after ``reset()``) restarts from the offline prior instead;
+2. the planner's model becomes the current model set (``AdaptiveCarSet.model_set()``: the
+   estimate first, then the set's points, each carrying the row's actuator state);
+3. CEM plans against it with ``SafeNominal`` by default: a candidate crashes when *any*
+   member's footprint touches an obstacle, while its progress (goal reward and terminal
+   cost-to-go) is scored on the nominal member (the estimate).
+
+It follows ``keep_rows(index)`` (finished episodes dropped by ``evaluate_policy``) in its
+estimators and remembered transitions, and writes the set into the TensorDict for the Rerun
+logger (``set_theta`` / ``set_theta_lo`` / ``set_theta_hi``; ``hull_lo`` / ``hull_hi`` /
+``plan_states``: the members' per-dimension hull and the nominal prediction along the chosen
+plan). ``planning_ms`` covers the online update and the planning together.
+
+``OraclePlanner`` is the privileged baseline ``oracle+told``: the same CEM, told each row's true
+car by the env (``car_params``, ``ParkingConfig(expose_car=True)``), predicting with the exact
+lag-aware car (``models.greybox.ExactCarSet``).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_park import contract as K
+from torchrl_park.envs.simulator import PARAM_NAMES as ENV_CAR_FIELDS
+from torchrl_park.models.greybox import EXACT_CAR_FIELDS, ExactCarSet, GreyBoxFit
+from torchrl_park.planning.adaptive import AdaptiveCarSet
+from torchrl_park.planning.cem import CEMConfig, CEMPlanner
+from torchrl_park.planning.cost import CostConfig
+from torchrl_park.planning.fallback import BrakePolicy
+from torchrl_park.planning.objectives import Objective, SafeNominal, WorstCase
+from torchrl_park.planning.rollout import rollout_members
+
+__all__ = ["RobustAdaptivePlanner", "OraclePlanner"]
+
+
+class _TransitionMemory(CEMPlanner):
+    """What both planners share: the previous observation / goal / action of every row."""
+
+    def _init_memory(self) -> None:
+        self._last_obs: torch.Tensor | None = None
+        self._last_goal: torch.Tensor | None = None
+        self._last_action: torch.Tensor | None = None
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self._init_memory()
+
+    def keep_rows(self, index: torch.Tensor) -> None:
+        super().keep_rows(index)
+        index = torch.as_tensor(index, dtype=torch.long)
+        for name in ("_last_obs", "_last_goal", "_last_action"):
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, value[index.to(value.device)])
+
+    def _starts(self, obs: torch.Tensor, goal: torch.Tensor, new_episode: torch.Tensor) -> torch.Tensor | None:
+        """Rows starting an episode ``[B]``, or None when every row does (no usable memory)."""
+        b = obs.shape[0]
+        if self._last_obs is None or self._last_obs.shape[0] != b or self._last_action is None:
+            return None
+        moved_goal = (self._last_goal - goal).abs().amax(-1) > 1e-6
+        return new_episode.to(obs.device) | moved_goal
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = super().forward(tensordict)
+        action = out.get(K.ACTION)
+        self._last_action = action.reshape(-1, K.ACTION_DIM).to(self.device, torch.float64).clamp(-1.0, 1.0)
+        return out
+
+
+class RobustAdaptivePlanner(_TransitionMemory):
+    """CEM on the online confidence set of the grey-box car (see the module docstring).
+
+    Args:
+        prior: the offline ``GreyBoxFit`` (``models.greybox.fit_greybox``), every episode's start.
+        config: CEM settings (default ``CEMConfig.improved()``).
+        cost: the planning cost (default ``CostConfig()``).
+        delta: confidence level of the set (coverage ``>= 1 - delta``).
+        prior_weight: how much the offline data counts for this car (1 = the same car; ~0
+            for an unknown car: the offline fit then only sets the noise scales and the
+            calibrated one-step error, the set starts wide).
+        kind, num_axes, num_samples: which points of the set are the members
+            (``AdaptiveCarSet``; default ``axes``: the estimate and both ends of the
+            ``num_axes`` longest semi-axes, ``2 num_axes + 1`` members).
+        objective: default ``SafeNominal()`` (any member crashing is a crash, progress on the
+            estimate); ``WorstCase()`` scores the worst member's whole return.
+        write_set: write ``set_theta*`` and the members' hull along the plan into the output.
+        recentre: centre each episode's set on the offline estimate (``discounted_prior``), not
+            on ``GenericCar`` (matters at ``prior_weight`` ~0).
+    """
+
+    def __init__(self, prior: GreyBoxFit, config: CEMConfig | None = None, cost: CostConfig | None = None,
+                 delta: float = 0.05, prior_weight: float = 0.0, kind: str = "axes", num_axes: int = 2,
+                 num_samples: int = 4, objective: Objective | None = None, device="cpu",
+                 fallback: BrakePolicy | None = None, write_set: bool = True, seed: int = 0,
+                 recentre: bool = True):
+        if not isinstance(prior, GreyBoxFit):
+            raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
+        self._set_options = dict(delta=delta, prior_weight=prior_weight, kind=kind, num_axes=num_axes,
+                                 num_samples=num_samples, seed=seed, recentre=recentre)
+        adaptive = AdaptiveCarSet(prior, 1, **self._set_options)  # validates the options
+        super().__init__(adaptive.model_set(), config, cost, objective=objective or SafeNominal(),
+                         device=device, fallback=fallback)
+        if str(self.device) != "cpu":
+            raise ValueError(f"device must be 'cpu' (the online estimator runs there), got {device!r}")
+        self.prior = prior
+        self.adaptive = adaptive
+        self.write_set = bool(write_set)
+        if self.write_set:
+            self.out_keys = [*self.out_keys, K.SET_THETA, K.SET_THETA_LO, K.SET_THETA_HI, K.HULL_LO, K.HULL_HI,
+                             K.PLAN_STATES]
+        self._init_memory()
+        self._written: dict[str, torch.Tensor] = {}
+
+    def keep_rows(self, index: torch.Tensor) -> None:
+        super().keep_rows(index)
+        index = torch.as_tensor(index, dtype=torch.long)
+        if self.adaptive.batch_size != len(index) or not torch.equal(index, torch.arange(len(index))):
+            self.adaptive.keep_rows(index)
+
+    def _update_set(self, obs: torch.Tensor, goal: torch.Tensor, new_episode: torch.Tensor) -> None:
+        starts = self._starts(obs, goal, new_episode)
+        b = obs.shape[0]
+        if starts is None or self.adaptive.batch_size != b:
+            self.adaptive = AdaptiveCarSet(self.prior, b, **self._set_options)
+            return
+        # Rows starting an episode: their "transition" spans two episodes -- not learned from,
+        # and restarted (estimator and actuators) after the actuator update.
+        self.adaptive.observe(self._last_obs, self._last_action, obs.to(torch.float64), valid=~starts)
+        if bool(starts.any()):
+            self.adaptive.reset(starts.cpu())
+
+    def _plan(self, obs, goal, obstacles, mask, new_episode):
+        self._update_set(obs, goal, new_episode)
+        self._last_obs = obs.to(torch.float64).clone()
+        self._last_goal = goal.clone()
+        self.model = self.adaptive.model_set()
+        plan, ok = super()._plan(obs, goal, obstacles, mask, new_episode)
+        if self.write_set:
+            lo, hi = self.adaptive.parameter_box()
+            states = rollout_members(self.model, obs, plan[:, None])[:, :, 0]  # [K, B, H, 6]
+            self._written = {K.SET_THETA: self.adaptive.theta, K.SET_THETA_LO: lo, K.SET_THETA_HI: hi,
+                             K.HULL_LO: states.amin(0), K.HULL_HI: states.amax(0), K.PLAN_STATES: states[0]}
+        return plan, ok
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = super().forward(tensordict)
+        if self.write_set and self._written:
+            batch = tensordict.get(K.OBSERVATION).shape[:-1]
+            device = tensordict.device or self.device
+            for key, value in self._written.items():
+                out.set(key, value.detach().clone().reshape(*batch, *value.shape[1:]).to(device, torch.float32))
+        return out
+
+
+class OraclePlanner(_TransitionMemory):
+    """CEM told each row's true car (``car_params``): the exact lag-aware car, one member.
+
+    Needs an env built with ``ParkingConfig(expose_car=True)``; raises ValueError naming the
+    key otherwise. The actuator state of each row is carried from the actions it sent (exact
+    without action noise; with action noise the real actuators drift from it, as they do for
+    every planner). Scored with ``WorstCase`` over its single member (= the nominal return
+    along the carried actuator state; ``Nominal``'s mean rollout would restart it each step).
+    """
+
+    def __init__(self, config: CEMConfig | None = None, cost: CostConfig | None = None, dt: float = 0.1,
+                 substeps: int = 5, device="cpu", fallback: BrakePolicy | None = None):
+        if tuple(ENV_CAR_FIELDS) != tuple(EXACT_CAR_FIELDS):
+            raise RuntimeError("envs.simulator.PARAM_NAMES and models.greybox.EXACT_CAR_FIELDS disagree")
+        nominal = {k: torch.zeros(1, dtype=torch.float64) for k in EXACT_CAR_FIELDS}
+        super().__init__(ExactCarSet(nominal, dt, substeps), config, cost, objective=WorstCase(), device=device,
+                         fallback=fallback)
+        self.dt, self.substeps = float(dt), int(substeps)
+        self._init_memory()
+        self._actuator: torch.Tensor | None = None
+        self._car: torch.Tensor | None = None
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self._actuator = None
+
+    def keep_rows(self, index: torch.Tensor) -> None:
+        super().keep_rows(index)
+        if self._actuator is not None:
+            self._actuator = self._actuator[torch.as_tensor(index, dtype=torch.long)]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        car = tensordict.get(K.CAR_PARAMS, None)
+        if car is None:
+            raise ValueError(f"the told oracle needs the privileged key {K.CAR_PARAMS!r}: build the env with "
+                             "ParkingConfig(expose_car=True)")
+        self._car = car.reshape(-1, len(EXACT_CAR_FIELDS)).to(torch.float64)
+        return super().forward(tensordict)
+
+    def _plan(self, obs, goal, obstacles, mask, new_episode):
+        b = obs.shape[0]
+        params = {k: self._car[:, i] for i, k in enumerate(EXACT_CAR_FIELDS)}
+        starts = self._starts(obs, goal, new_episode)
+        if starts is None or self._actuator is None or self._actuator.shape[0] != b:
+            actuator = torch.zeros(b, 2, dtype=torch.float64)
+        else:  # advance each row's actuators by the action it sent, restart new episodes
+            step = ExactCarSet(params, self.dt, self.substeps, self._actuator)
+            step.advance(self._last_action)
+            actuator = torch.where(starts[:, None], torch.zeros_like(step.actuator), step.actuator)
+        self._actuator = actuator
+        self._last_obs, self._last_goal = obs.clone(), goal.clone()
+        self.model = ExactCarSet(params, self.dt, self.substeps, actuator)
+        return super()._plan(obs, goal, obstacles, mask, new_episode)
