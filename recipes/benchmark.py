@@ -14,6 +14,11 @@ evaluation episodes (env seeds ``EVAL_SEED_BASE + i``) of the perturbed env. Wri
 
 Methods come from the catalogue (``torchrl_park.evaluation.catalogue``, imported here
 explicitly); ``--method-modules`` imports further modules that register methods of their own.
+
+Every option is checked before torch/TorchRL are imported (method names given with
+``--method-modules`` right after those modules are imported, before any work): a bad value
+answers one line ``error: ...`` with exit code 2. ``--out`` is created only then, and removed
+again, with what it holds, if this run created it and fails.
 """
 
 from __future__ import annotations
@@ -26,8 +31,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import torchrl_park.evaluation.catalogue  # noqa: F401  (registers the catalogue methods)
-from torchrl_park.cli import parse_dataclass
+from torchrl_park import validation as V
+from torchrl_park.envs.registry import ENV_NAMES  # NumPy + pymunk: no torch
 
 QUICK_ENVS = "perpendicular,parking-v0"
 HEADLINE_ENV = "parking-v0"
@@ -117,8 +122,65 @@ class BenchmarkOptions:
         )
 
 
+BACKENDS = ("process", "ray", "serial")
+"""= ``torchrl_park.evaluation.runner.BACKENDS``."""
+
+
+def check_options(options: BenchmarkOptions) -> None:
+    """Every option as given (before ``resolved``), cheaply: ``validation.OptionError`` naming it.
+    Method names are :func:`check_methods`' (after the catalogue and ``--method-modules`` are
+    imported, before any work)."""
+    from torchrl_park.evaluation.mismatch import default_suite  # NumPy + pymunk: no torch
+
+    V.output_folder("out", options.out)
+    modules = V.names("method_modules", options.method_modules)
+    V.names("methods", options.methods)  # the names: check_methods, once the catalogue is imported
+    envs = V.names("envs", options.envs, ENV_NAMES)
+    if options.envs is not None and not envs:
+        raise V.OptionError("--envs names no env")
+    V.names("perturbations", options.perturbations, [p.name for p in default_suite(quick=False)])
+    suite_envs = V.names("suite_envs", options.suite_envs, ENV_NAMES)
+    for name in ("seeds", "episodes", "headline_episodes", "episodes_per_batch"):
+        V.positive_int(name, getattr(options, name), none=True)
+    V.integer("suite_seeds", options.suite_seeds, 0, none=True)
+    V.seed("first_seed", options.first_seed)
+    V.real("max_seconds", options.max_seconds, 0.0, none=True)
+    V.integer("trajectories", options.trajectories, 0)
+    V.choice("backend", options.backend, BACKENDS)
+    V.positive_int("workers", options.workers)
+    if options.ray_address and options.backend != "ray":
+        raise V.OptionError(f"--ray-address is a Ray option; --backend {options.backend!r} does not use it")
+    if options.backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise V.OptionError("--backend ray needs the optional ray package (pip install ray); "
+                            "or use --backend process")
+    resolved = options.resolved()
+    unknown = sorted(set(suite_envs) - set(_names(resolved.envs)))
+    if unknown:
+        raise V.OptionError(f"--suite-envs {unknown} are not among --envs {_names(resolved.envs)}")
+    for module in modules:
+        try:
+            found = importlib.util.find_spec(module)
+        except (ImportError, ValueError):
+            found = None
+        if found is None:
+            raise V.OptionError(f"--method-modules: no module named {module!r}")
+
+
+def check_methods(options: BenchmarkOptions) -> None:
+    """The method names against the registry (after ``--method-modules`` are imported)."""
+    from torchrl_park.evaluation.methods import METHODS
+
+    V.names("methods", options.methods, list(METHODS))
+
+
 def parse_options(argv: list[str] | None = None) -> BenchmarkOptions:
-    return parse_dataclass(BenchmarkOptions, argv, description=__doc__.splitlines()[0])
+    """The options of ``argv``, checked (ValueError, ``OptionError``, naming a bad one); then
+    the catalogue is imported (torch), so that its methods are registered for ``build_jobs``."""
+    options = V.parse_cli(BenchmarkOptions, argv, description=__doc__.splitlines()[0])
+    check_options(options)
+    import torchrl_park.evaluation.catalogue  # noqa: F401  (registers the catalogue methods)
+
+    return options
 
 
 def _names(text: str) -> list[str]:
@@ -274,19 +336,30 @@ def build_jobs(options: BenchmarkOptions) -> list:
 
 
 def main(argv: list[str] | None = None) -> list[Path]:
-    options = parse_options(argv).resolved()
-    import_method_modules(_names(options.method_modules))
+    try:
+        options = parse_options(argv).resolved()
+        import_method_modules(_names(options.method_modules))
+        check_methods(options)
+        jobs = build_jobs(options)
+    except ValueError as error:  # a bad option: one line, exit 2, nothing created
+        V.fail(error)
 
-    from torchrl_park.evaluation.runner import BACKENDS, run_jobs
-
-    if options.backend not in BACKENDS:
-        raise ValueError(f"--backend must be one of {list(BACKENDS)}, got {options.backend!r}")
-    jobs = build_jobs(options)
     methods = {j.method.name for j in jobs}
     suite = {j.perturbation.name for j in jobs}
     seeds = sorted({j.seed for j in jobs})
     out = Path(options.out)
+    created = V.missing_folders(out)
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        return _run(options, jobs, out, methods, suite, seeds)
+    except BaseException:
+        V.remove_created(created, whole=True)  # only a folder this run created
+        raise
+
+
+def _run(options: BenchmarkOptions, jobs: list, out: Path, methods: set, suite: set, seeds: list) -> list[Path]:
+    from torchrl_park.evaluation.runner import run_jobs
+
     print(f"{len(jobs)} jobs: {len(methods)} methods x {options.envs} x {len(seeds)} seeds x "
           f"{len(suite)} conditions, backend {options.backend}", flush=True)
     start = time.perf_counter()

@@ -5,6 +5,10 @@
 
 Random uniform actions held for ``--action-repeat`` steps (as highway-env's model-based
 notebook collects). Reload with ``torchrl_park.data.load_dataset``.
+
+Every option is checked before torch/TorchRL are imported: a bad value answers one line
+``error: ...`` with exit code 2, and no folder is created; a run that fails removes the
+folders it created for ``--out``.
 """
 
 from __future__ import annotations
@@ -12,8 +16,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from torchrl_park.cli import check_choice, parse_dataclass
-from torchrl_park.envs.registry import ENV_NAMES, HIGHWAY_ENV_NAME
+from torchrl_park import validation as V
+from torchrl_park.envs.registry import ENV_NAMES, HIGHWAY_ENV_NAME  # NumPy + pymunk: no torch
 
 
 @dataclass
@@ -32,16 +36,27 @@ class CollectOptions:
     num_envs: int = field(default=1, metadata={"help": "sub-envs (SerialEnv / batched ParkingEnv)"})
 
     def __post_init__(self):
-        check_choice("env", self.env, ENV_NAMES)
-        if self.num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
-        for name in ("vehicles_count", "duration"):
-            if getattr(self, name) is not None and self.env != HIGHWAY_ENV_NAME:
-                raise ValueError(f"{name} is a {HIGHWAY_ENV_NAME} option; env {self.env!r} does not use it")
+        check_options(self)
+
+
+def check_options(options: CollectOptions) -> None:
+    """Every option, cheaply (no torch): ``validation.OptionError`` naming the option."""
+    V.choice("env", options.env, ENV_NAMES)
+    V.positive_int("num_transitions", options.num_transitions)
+    V.seed("seed", options.seed)
+    V.positive_int("action_repeat", options.action_repeat)
+    V.integer("vehicles_count", options.vehicles_count, 0, none=True)
+    V.real("duration", options.duration, 0.0, low_open=True, none=True)
+    V.positive_int("num_envs", options.num_envs)
+    for name in ("vehicles_count", "duration"):
+        if getattr(options, name) is not None and options.env != HIGHWAY_ENV_NAME:
+            raise V.OptionError(f"{V.flag(name)} is a {HIGHWAY_ENV_NAME} option; env {options.env!r} does not use it")
+    V.output_file("out", options.out)
 
 
 def parse_options(argv: list[str] | None = None) -> CollectOptions:
-    return parse_dataclass(CollectOptions, argv, description=__doc__.splitlines()[0])
+    """The options of ``argv``; ValueError (``OptionError``) naming a bad one."""
+    return V.parse_cli(CollectOptions, argv, description=__doc__.splitlines()[0])
 
 
 def make_env_factory(options: CollectOptions):
@@ -56,12 +71,20 @@ def make_env_factory(options: CollectOptions):
 
 
 def main(argv: list[str] | None = None) -> None:
-    options = parse_options(argv)
+    try:
+        options = parse_options(argv)
+    except ValueError as error:
+        V.fail(error)
     from torchrl_park.data import collect_transitions, save_dataset
 
-    data = collect_transitions(make_env_factory(options), options.num_transitions, options.seed,
-                               action_repeat=options.action_repeat, progress=True)
-    path = save_dataset(data, options.out)
+    created = V.missing_folders(V.output_file("out", options.out).absolute().parent)
+    try:
+        data = collect_transitions(make_env_factory(options), options.num_transitions, options.seed,
+                                   action_repeat=options.action_repeat, progress=True)
+        path = save_dataset(data, options.out)
+    except BaseException:
+        V.remove_created(created)  # only the folders made for --out, and only if still empty
+        raise
     episodes = int(data["episode"].unique().numel())
     print(f"wrote {len(data)} transitions from {episodes} episodes to {path}")
 

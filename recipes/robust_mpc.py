@@ -13,26 +13,43 @@ method, and a combination in which one of them would be ignored is refused.
 Writes to the output folder: rollouts.rrd (open with ``rerun <folder>/rollouts.rrd``),
 loss_curves.png, trajectories.png, results.md, results.csv (one row per evaluation episode),
 model_errors.md, config.json and the fitted model (model.pt).
+
+Nothing finished is lost: each episode's row is appended to results.csv (and its path to
+trajectories.jsonl) as it ends. Ctrl-C, SIGTERM or a write error (a full disk) stops the run
+with one line saying what was kept and where; results.md then summarises the finished
+episodes, and rollouts.rrd gets its final name only if it holds all of them (else it stays
+rollouts.rrd.partial). ``--resume --out <folder>`` continues such a run with the same options:
+it reuses model.pt and the finished batches of episodes (the planner's random state is saved
+at every batch boundary, in resume.json), so its rows equal an uninterrupted run's; the
+resumed episodes are logged to rollouts-from-<k>.rrd.
+
+Every option is checked before anything heavy is imported or any work is done: a bad value
+answers one line ``error: ...`` and exit code 2, and no output folder is created.
 """
 
 from __future__ import annotations
 
+import base64
+import contextlib
+import csv
 import dataclasses
+import errno
 import json
+import os
+import random
+import signal
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
+from torchrl_park import validation as V
+from torchrl_park.envs.registry import ENV_NAMES  # NumPy + pymunk: no torch
 
-import torchrl_park.evaluation.catalogue  # noqa: F401  (registers the catalogue methods)
-from torchrl_park.cli import check_choice, parse_dataclass
-from torchrl_park.envs.registry import ENV_NAMES
-from torchrl_park.evaluation.experiment import ExperimentSpec
-from torchrl_park.evaluation.methods import METHODS, Method
-from torchrl_park.models.factory import MODEL_KINDS
-from torchrl_park.planning.factory import PLANNER_KINDS
+if TYPE_CHECKING:  # pragma: no cover
+    from torchrl_park.evaluation.experiment import ExperimentSpec
+    from torchrl_park.evaluation.methods import Method
 
 DEFAULT_METHOD = "ensemble+robust"
 
@@ -79,7 +96,10 @@ class Options:
     """Output folder; if it exists and is not empty a new sibling (``<out>-2``, ...) is used
     unless --overwrite."""
     overwrite: bool = False
-    """Write into --out even if it already holds results."""
+    """Write into --out even if it already holds results (its earlier outputs are removed)."""
+    resume: bool = False
+    """Continue the interrupted run in --out (same options; --out, --progress and --rerun may
+    differ): reuse its model.pt and its finished episodes."""
     device: str = "cpu"
     """Torch device for the models and planners (the simulators run on the CPU)."""
     threads: int = 2
@@ -90,47 +110,104 @@ class Options:
     """Progress bars for collection, fitting and episodes."""
 
 
+OUTPUTS = ("config.json", "model.pt", "model_errors.md", "loss_curves.png", "results.csv", "results.md",
+           "trajectories.jsonl", "trajectories.png", "resume.json", "rollouts.rrd", "rollouts.rrd.partial")
+"""What a run writes (``rollouts-from-<k>.rrd`` too); --overwrite removes these first."""
+RESUME_FREE = ("out", "overwrite", "resume", "progress", "rerun")
+"""Options a resumed run may change; every other one must equal the interrupted run's."""
+CHANGES = ("model", "planner", "ensemble_size", "num_transitions", "horizon", "population", "iterations")
+"""Options that change fields of the method's experiment."""
+
+
 def experiment_of(options: Options) -> ExperimentSpec:
-    """The method's experiment with the options' changes; ValueError naming an ignored option."""
+    """The method's experiment with the options' changes; ValueError naming an ignored option.
+    (Imports the catalogue, i.e. torch: run :func:`check_options` first.)"""
+    import torchrl_park.evaluation.catalogue  # noqa: F401  (registers the catalogue methods)
+    from torchrl_park.evaluation.methods import METHODS
+
+    V.choice("method", options.method, [name for name, m in METHODS.items() if m.experiment is not None])
     base = METHODS[options.method].experiment
-    changes = {k: getattr(options, k) for k in ("model", "planner", "ensemble_size", "num_transitions",
-                                                 "horizon", "population", "iterations")
-               if getattr(options, k) is not None}
+    changes = {k: getattr(options, k) for k in CHANGES if getattr(options, k) is not None}
     if options.model == "oracle" and options.ensemble_size is None:
         changes["ensemble_size"] = 1
-    if (options.noise_sigma > 0) != (options.noise_epsilon > 0):
-        raise ValueError(f"noise_sigma ({options.noise_sigma}) and noise_epsilon ({options.noise_epsilon}) "
-                         "work together: set both > 0, or neither (the one set alone would be ignored)")
+    check_noise(options)
     if options.noise_sigma > 0:
         changes["obs_noise"] = changes["action_noise"] = (options.noise_sigma, options.noise_epsilon)
     return base.replace(**changes)
 
 
+def check_noise(options: Options) -> None:
+    if (options.noise_sigma > 0) != (options.noise_epsilon > 0):
+        raise V.OptionError(f"noise_sigma ({options.noise_sigma}) and noise_epsilon ({options.noise_epsilon}) "
+                            "work together: set both > 0, or neither (the one set alone would be ignored)")
+
+
+def stored_config(folder: Path) -> dict:
+    """The options an earlier run in ``folder`` recorded (config.json); OptionError if none."""
+    path = folder / "config.json"
+    try:
+        config = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise V.OptionError(f"--resume: {str(folder)!r} holds no run to resume (no config.json)") from None
+    except (OSError, ValueError) as error:
+        raise V.OptionError(f"--resume: cannot read {str(path)!r}: {error}") from None
+    if not isinstance(config, dict):
+        raise V.OptionError(f"--resume: {str(path)!r} is not a run's config")
+    return config
+
+
+def config_differences(options: Options, config: dict) -> list[str]:
+    """``key (was, now)`` for every option (but ``RESUME_FREE``) that differs from ``config``."""
+    now = dataclasses.asdict(options)
+    keys = [k for k in dict.fromkeys([*now, *config]) if k not in RESUME_FREE]
+    return [f"{k} (was {config.get(k, '<unset>')!r}, now {now.get(k, '<unset>')!r})"
+            for k in keys if config.get(k, "<unset>") != now.get(k, "<unset>")]
+
+
+def check_options(options: Options) -> None:
+    """Every option, cheaply (no torch): OptionError naming the option. The device is checked
+    last (its check may load the CUDA driver). The method's name and the rules between the
+    experiment's fields are :func:`experiment_of`'s (the catalogue imports torch)."""
+    V.choice("env", options.env, ENV_NAMES)
+    if not isinstance(options.method, str) or not options.method.strip():
+        raise V.OptionError(f"--method must name a catalogue method, got {options.method!r}")
+    V.choice("planner", options.planner, V.PLANNER_KINDS, none=True)
+    V.choice("model", options.model, V.MODEL_KINDS, none=True)
+    V.positive_int("ensemble_size", options.ensemble_size, none=True)
+    for name in ("noise_sigma", "noise_epsilon"):
+        V.real(name, getattr(options, name), 0.0)
+    check_noise(options)
+    V.integer("num_transitions", options.num_transitions, 100, none=True)
+    V.integer("episodes", options.episodes, 1, 1_000_000)  # EVAL_SEED_BASE seeds apart from tuning's
+    for name in ("max_steps", "horizon", "iterations"):
+        V.positive_int(name, getattr(options, name), none=True)
+    V.population("population", options.population)
+    V.positive_int("batch_episodes", options.batch_episodes)
+    V.seed("seed", options.seed)
+    V.positive_int("threads", options.threads)
+    V.output_folder("out", options.out)
+    if options.resume:
+        if options.overwrite:
+            raise V.OptionError("--resume continues the run in --out, --overwrite replaces it: pick one")
+        if not Path(options.out).is_dir():
+            raise V.OptionError(f"--resume: {options.out!r} does not exist (nothing to resume)")
+        differ = config_differences(options, stored_config(Path(options.out)))
+        if differ:
+            raise V.OptionError(f"--resume: the options differ from the run in {options.out!r}: "
+                                f"{'; '.join(differ)} (resume with the same options, or start a new run)")
+    V.device("device", options.device)
+
+
 def validate(options: Options) -> ExperimentSpec:
     """Fail before any work, naming the option and its allowed values; the run's experiment."""
-    check_choice("env", options.env, ENV_NAMES)
-    experiments = [name for name, m in METHODS.items() if m.experiment is not None]
-    check_choice("method", options.method, experiments)
-    if options.planner is not None:
-        check_choice("planner", options.planner, PLANNER_KINDS)
-    if options.model is not None:
-        check_choice("model", options.model, MODEL_KINDS)
-    positive = {"episodes": 1, "batch_episodes": 1, "threads": 1}
-    for name, low in positive.items():
-        if getattr(options, name) < low:
-            raise ValueError(f"{name} must be >= {low}, got {getattr(options, name)}")
-    for name in ("noise_sigma", "noise_epsilon"):
-        value = getattr(options, name)
-        if not (value >= 0 and value != float("inf")):
-            raise ValueError(f"{name} must be finite and >= 0, got {value}")
-    if options.max_steps is not None and options.max_steps < 1:
-        raise ValueError(f"max_steps must be None or >= 1, got {options.max_steps}")
-    torch.device(options.device)  # raises on an unknown device string
+    check_options(options)
     return experiment_of(options)
 
 
 def method_of(options: Options, experiment: ExperimentSpec) -> Method:
     """The catalogue's method, or a renamed copy when an option changed its experiment."""
+    from torchrl_park.evaluation.methods import METHODS, Method
+
     method = METHODS[options.method]
     if experiment == method.experiment:
         return method
@@ -139,121 +216,555 @@ def method_of(options: Options, experiment: ExperimentSpec) -> Method:
     return Method(f"{method.name} ({'; '.join(changed)})", method.description, experiment=experiment)
 
 
-def output_folder(out: str, overwrite: bool) -> Path:
-    """``out`` if free (or --overwrite), else the first free ``out-2``, ``out-3``, ..."""
+def choose_folder(out: str, overwrite: bool, resume: bool = False) -> Path:
+    """``out`` if free (or --overwrite / --resume), else the first free ``out-2``, ``out-3``, ..."""
     path = Path(out)
-    if overwrite or not path.exists() or not any(path.iterdir()):
-        path.mkdir(parents=True, exist_ok=True)
+    if overwrite or resume or not path.exists() or not any(path.iterdir()):
         return path
     for k in range(2, 10_000):
         candidate = path.with_name(f"{path.name}-{k}")
         if not candidate.exists():
-            candidate.mkdir(parents=True)
             return candidate
     raise RuntimeError(f"no free output folder next to {out!r}")  # pragma: no cover
 
 
+def output_folder(out: str, overwrite: bool) -> Path:
+    """:func:`choose_folder`, created."""
+    path = choose_folder(out, overwrite)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
 def main(argv: list[str] | None = None) -> Path:
-    options = parse_dataclass(Options, argv, description=__doc__.splitlines()[0])
+    options = V.parse_cli(Options, argv, description=__doc__.splitlines()[0])
     try:
-        experiment = validate(options)
+        check_options(options)  # cheap: no torch yet
+        experiment = experiment_of(options)  # the catalogue: method name, ExperimentSpec's rules
     except ValueError as error:  # a bad option: one clear line, no traceback, no work done
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(2)
+        V.fail(error)
     return run(options, experiment)
 
 
+# ---- what survives an interruption ---------------------------------------------------------------
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM arrived (``signal_name`` says which)."""
+
+    def __init__(self, signal_name: str):
+        super().__init__(signal_name)
+        self.signal_name = signal_name
+
+
+class ResumeError(Exception):
+    """The run in --out cannot be resumed (damaged results.csv, resume.json or model.pt)."""
+
+
+class RecordingError(Exception):
+    """The Rerun logger could not write (its file-writer thread died, the disk is full, ...)."""
+
+
+@contextlib.contextmanager
+def signals_interrupt():
+    """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread while the block runs."""
+    def handler(signum, frame):
+        raise Interrupted(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def signals_ignored():
+    """Finish writing what was kept without a second Ctrl-C cutting it short."""
+    previous = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def _b64(tensor) -> str:
+    return base64.b64encode(tensor.cpu().numpy().tobytes()).decode("ascii")
+
+
+def _unb64(text: str):
+    import torch
+
+    return torch.frombuffer(bytearray(base64.b64decode(text)), dtype=torch.uint8).clone()
+
+
+def policy_generators(policy) -> list:
+    """Every ``torch.Generator`` the policy carries (the planners' sampling), in a fixed order."""
+    import torch
+
+    found, seen = [], set()
+
+    def visit(obj, depth):
+        if id(obj) in seen or depth > 8 or isinstance(obj, (torch.Tensor, str, bytes, int, float)):
+            return
+        seen.add(id(obj))
+        if isinstance(obj, torch.Generator):
+            found.append(obj)
+        elif isinstance(obj, (list, tuple)):
+            for value in obj:
+                visit(value, depth + 1)
+        elif isinstance(obj, dict):
+            for value in obj.values():
+                visit(value, depth + 1)
+        elif isinstance(obj, torch.nn.Module) or type(obj).__module__.startswith("torchrl_park"):
+            for value in vars(obj).values():
+                visit(value, depth + 1)
+
+    visit(policy, 0)
+    return found
+
+
+def random_state(policy) -> dict:
+    """The policy's generators and the global ones (torch, CUDA, NumPy, random), JSON-ready."""
+    import numpy as np
+    import torch
+
+    name, keys, pos, has_gauss, gauss = np.random.get_state()
+    state = {"generators": [_b64(g.get_state()) for g in policy_generators(policy)],
+             "torch": _b64(torch.get_rng_state()),
+             "numpy": [name, keys.tolist(), int(pos), int(has_gauss), float(gauss)],
+             "random": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]]}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = [_b64(s) for s in torch.cuda.get_rng_state_all()]
+    return state
+
+
+def restore_random_state(policy, state: dict) -> None:
+    import numpy as np
+    import torch
+
+    generators = policy_generators(policy)
+    if len(generators) != len(state["generators"]):
+        raise ValueError(f"resume.json holds {len(state['generators'])} planner generators, the "
+                         f"policy has {len(generators)}: it is not this run's")
+    for generator, saved in zip(generators, state["generators"], strict=True):
+        generator.set_state(_unb64(saved))
+    torch.set_rng_state(_unb64(state["torch"]))
+    name, keys, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))
+    version, internal, gauss_next = state["random"]
+    random.setstate((version, tuple(internal), gauss_next))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([_unb64(s) for s in state["cuda"]])
+
+
+def metric_fields():
+    from torchrl_park.evaluation.metrics import EpisodeMetrics
+
+    return dataclasses.fields(EpisodeMetrics)
+
+
+def read_rows(path: Path, count: int) -> list:
+    """The EpisodeMetrics of results.csv's first ``count`` rows (episodes 0, 1, ...; a line cut
+    short by an interruption after them is never read)."""
+    from torchrl_park.evaluation.metrics import EpisodeMetrics
+
+    if not path.is_file():
+        return []
+    convert = {"bool": lambda s: {"True": True, "False": False}[s], "int": int, "float": float}
+    metrics = []
+    with open(path, newline="", encoding="utf-8") as handle:
+        for i, row in enumerate(csv.DictReader(handle)):
+            if i == count:
+                break
+            if int(row["episode"]) != i:
+                raise ValueError(f"{path}: row {i} is episode {row['episode']}: not this recipe's file")
+            metrics.append(EpisodeMetrics(**{f.name: convert[str(f.type)](row[f.name]) for f in metric_fields()}))
+    return metrics
+
+
+def read_trajectories(path: Path, count: int) -> list[dict]:
+    import numpy as np
+
+    if not path.is_file():
+        return []
+    out = []
+    with open(path, encoding="utf-8") as handle:
+        for line in handle:
+            if len(out) == count:
+                break
+            item = json.loads(line)
+            out.append({"xy": np.asarray(item["xy"], dtype=np.float64),
+                        "obstacles": np.asarray(item["obstacles"], dtype=np.float64).reshape(-1, 6),
+                        "goal_slot": None if item["goal_slot"] is None else np.asarray(item["goal_slot"]),
+                        "success": bool(item["success"]), "crashed": bool(item["crashed"])})
+    return out
+
+
+def append_line(path: Path, text: str) -> None:
+    """Append ``text`` to ``path`` and make it durable (flush + fsync) before returning."""
+    with open(path, "a", encoding="utf-8", newline="") as handle:
+        handle.write(text)
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+class EpisodeLog:
+    """The evaluation's ``logger``: for each finished episode appends its metrics row to
+    results.csv and its path to trajectories.jsonl (both flushed to disk), forwards the rollout
+    to the Rerun logger, and at each batch boundary saves the random state to resume.json."""
+
+    def __init__(self, out: Path, dt: float, rerun, *, first: int, batch: int, total: int, policy,
+                 kept: list | None = None, trajectories: list[dict] | None = None):
+        from torchrl_park.evaluation.metrics import METRIC_FIELDS
+
+        self.out, self.dt, self.rerun = out, dt, rerun
+        self.first, self.batch, self.total, self.policy = first, batch, total, policy
+        self.metrics = list(kept or [])
+        self.trajectories = list(trajectories or [])
+        self.logged: set[int] = set()  # episodes this invocation sent to the Rerun file
+        self.columns = ["episode", *METRIC_FIELDS]
+        self.rows_path, self.paths_path = out / "results.csv", out / "trajectories.jsonl"
+        self._rewrite()
+
+    @property
+    def done(self) -> int:
+        return len(self.metrics)
+
+    def _row_text(self, index: int, metrics) -> str:
+        import io
+
+        buffer = io.StringIO()
+        csv.DictWriter(buffer, self.columns, lineterminator="\n").writerow(
+            {"episode": index, **dataclasses.asdict(metrics)})
+        return buffer.getvalue()
+
+    def _rewrite(self) -> None:
+        """results.csv and trajectories.jsonl with the kept episodes only (atomically)."""
+        from torchrl_park.io import atomic_open
+
+        with atomic_open(self.rows_path, "w", encoding="utf-8", newline="") as handle:
+            handle.write(",".join(self.columns) + "\n")
+            handle.writelines(self._row_text(i, m) for i, m in enumerate(self.metrics))
+        with atomic_open(self.paths_path, "w", encoding="utf-8") as handle:
+            handle.writelines(self._path_text(i, t) for i, t in enumerate(self.trajectories))
+
+    @staticmethod
+    def _path_text(index: int, episode: dict) -> str:
+        import numpy as np
+
+        def plain(value):
+            return None if value is None else np.asarray(value).tolist()
+
+        return json.dumps({"episode": index, "xy": plain(episode["xy"]), "obstacles": plain(episode["obstacles"]),
+                           "goal_slot": plain(episode["goal_slot"]), "success": bool(episode["success"]),
+                           "crashed": bool(episode["crashed"])}) + "\n"
+
+    def write_row(self, index: int, metrics) -> None:
+        append_line(self.rows_path, self._row_text(index, metrics))
+
+    def write_path(self, index: int, episode: dict) -> None:
+        append_line(self.paths_path, self._path_text(index, episode))
+
+    def log_rollout(self, rollout, episode_index: int) -> None:
+        from torchrl_park.evaluation.metrics import episode_metrics
+        from torchrl_park.evaluation.rollouts import episodes_from_rollout
+
+        index = self.first + int(episode_index)
+        if index != self.done:
+            raise RuntimeError(f"episode {index} finished out of order (expected {self.done})")
+        metrics = episode_metrics(rollout, self.dt)[0]
+        episode = episodes_from_rollout(rollout, "first")[0]
+        self.write_row(index, metrics)
+        self.metrics.append(metrics)
+        self.write_path(index, episode)
+        self.trajectories.append(episode)
+        if self.rerun is not None:
+            try:
+                self.rerun.log_rollout(rollout, episode_index=index)
+            except (OSError, RuntimeError) as error:
+                raise RecordingError(f"{error}") from error
+            self.logged.add(index)
+        if self.done % self.batch == 0 or self.done == self.total:
+            from torchrl_park.io import atomic_open
+
+            with atomic_open(self.out / "resume.json", "w", encoding="utf-8") as handle:
+                json.dump({"episodes": self.done, **random_state(self.policy)}, handle)
+
+
+def load_resume_point(out: Path, batch: int) -> tuple[int, dict | None]:
+    """(finished episodes to keep, random state at that batch boundary) of the run in ``out``."""
+    path = out / "resume.json"
+    if not path.is_file():
+        return 0, None
+    try:
+        state = json.loads(path.read_text(encoding="utf-8"))
+        done = int(state["episodes"])
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise ResumeError(f"{path} is damaged ({error}); rerun without --resume") from None
+    return done, state
+
+
+def prepare_or_reuse(options: Options, experiment, env, job, out: Path, resumed: bool):
+    """The job with its fitted model: reused from model.pt on --resume, else prepared and saved."""
+    from torchrl_park.evaluation.experiment import load_model, prepare
+    from torchrl_park.models.checkpoint import load_checkpoint, save_checkpoint
+    from torchrl_park.seeding import seed_everything, stable_seed
+
+    path = out / "model.pt"
+    if resumed and path.is_file():
+        try:
+            checkpoint = load_checkpoint(path)
+        except ValueError as error:
+            raise ResumeError(str(error)) from None
+        saved = checkpoint.metadata.get("artifact")
+        differ = config_differences(options, checkpoint.metadata.get("options", {}))
+        if differ:
+            raise ResumeError(f"{path} was fitted with other options: {'; '.join(differ)}")
+        if isinstance(saved, dict):
+            artifact = {**saved, "state_dict": checkpoint.model.state_dict()}
+            print(f"Resuming: reusing the model in {path}", flush=True)
+            return dataclasses.replace(job, artifact=artifact), artifact
+        print(f"{path} has no training record (an older run): fitting again", flush=True)
+    seed_everything(stable_seed("prepare", *job.prepare_key))
+    artifact = prepare(experiment, env, options.seed, device=options.device, progress=options.progress)
+    record = {k: v for k, v in artifact.items() if k != "state_dict"}
+    save_checkpoint(load_model(experiment, env, options.seed, artifact), path,
+                    metadata={"options": dataclasses.asdict(options), "artifact": record})
+    return dataclasses.replace(job, artifact=artifact), artifact
+
+
 def run(options: Options, experiment: ExperimentSpec) -> Path:
+    """Create the output folder (after validation) and run; see :func:`_run` for the job and
+    :func:`finish` for what an interrupted or failed run keeps."""
+    out = choose_folder(options.out, options.overwrite, options.resume)
+    created = V.missing_folders(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if options.overwrite:
+        for name in OUTPUTS:
+            with contextlib.suppress(FileNotFoundError):
+                (out / name).unlink()
+        for old in out.glob("rollouts-from-*.rrd*"):
+            old.unlink()
+    state = {"out": out, "created": created, "log": None, "rerun": None, "rerun_path": None,
+             "model": False, "table": None, "started": time.perf_counter()}
+    try:
+        with signals_interrupt():
+            _run(options, experiment, state)
+    except (Interrupted, KeyboardInterrupt) as stop:
+        name = getattr(stop, "signal_name", "SIGINT")
+        with signals_ignored():
+            finish(options, state, f"interrupted ({name})", 130 if name == "SIGINT" else 143)
+    except ResumeError as error:
+        with signals_ignored():
+            finish(options, state, f"cannot resume ({error})", 2)
+    except RecordingError as error:
+        with signals_ignored():
+            finish(options, state, f"the Rerun file could not be written ({error})", 1, rerun_failed=True)
+    except OSError as error:
+        with signals_ignored():
+            finish(options, state, f"a write failed ({describe_os_error(error)})", 1)
+    except BaseException:
+        with signals_ignored():
+            finish(options, state, None, None)
+        raise
+    return out
+
+
+def describe_os_error(error: OSError) -> str:
+    where = f": {error.filename}" if getattr(error, "filename", None) else ""
+    if error.errno == errno.ENOSPC:
+        return f"no space left on device{where}"
+    return f"{error.strerror or error}{where}"
+
+
+def _run(options: Options, experiment: ExperimentSpec, state: dict) -> None:
+    import torch
+
     from torchrl_park.envs.registry import NOMINAL, env_spec
     from torchrl_park.evaluation.episodes import EVAL_SEED_BASE, evaluate_policy
-    from torchrl_park.evaluation.experiment import load_model, prepare
-    from torchrl_park.evaluation.metrics import (
-        summarize,
-        summary_cells,
-        to_markdown,
-        write_csv,
-        write_text_atomic,
-    )
-    from torchrl_park.evaluation.rollouts import episodes_from_rollout
+    from torchrl_park.evaluation.metrics import to_markdown, write_text_atomic
     from torchrl_park.evaluation.runner import Job, build_job_policy
-    from torchrl_park.models.checkpoint import save_checkpoint
     from torchrl_park.planning.preview import PlanPreview
-    from torchrl_park.seeding import seed_everything, stable_seed
-    from torchrl_park.viz.figures import plot_loss_curves, plot_trajectories
+    from torchrl_park.viz.figures import plot_loss_curves
 
-    started = time.perf_counter()
-    out = output_folder(options.out, options.overwrite)
+    out = state["out"]
     torch.set_num_threads(options.threads)
     write_text_atomic(json.dumps(dataclasses.asdict(options), indent=2) + "\n", out / "config.json")
     method = method_of(options, experiment)
     env = env_spec(options.env, options.max_steps)
+    state.update(method=method, env=env)
     job = Job(method, options.env, options.seed, NOMINAL, num_episodes=options.episodes,
               eval_seed=EVAL_SEED_BASE, max_steps=options.max_steps,
               episodes_per_batch=options.batch_episodes, device=options.device)
+    batch = min(options.batch_episodes, options.episodes)
+    try:
+        first, saved = load_resume_point(out, batch) if options.resume else (0, None)
+        kept = read_rows(out / "results.csv", first) if first else []
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise ResumeError(str(error)) from None
+    first = len(kept)  # rows lost after the state was saved are run again
+    if first == 0:
+        saved = None
 
-    # 1-2. Data and world model(s): the benchmark's prepare step, seeded the same way.
+    # 1-2. Data and world model(s): the benchmark's prepare step, seeded the same way (or model.pt).
     errors = []
     if experiment.learned:
-        seed_everything(stable_seed("prepare", *job.prepare_key))
-        artifact = prepare(experiment, env, options.seed, device=options.device, progress=options.progress)
-        job = dataclasses.replace(job, artifact=artifact)
+        job, artifact = prepare_or_reuse(options, experiment, env, job, out, options.resume)
+        state["model"] = True
         kind = f"{experiment.model} x{experiment.ensemble_size}"
         plot_loss_curves({kind: {"train": artifact["train_loss"], "val": artifact["val_loss"]}},
                          out / "loss_curves.png", title=f"{kind} world model: MSE per epoch")
-        save_checkpoint(load_model(experiment, env, options.seed, artifact), out / "model.pt",
-                        metadata={"options": dataclasses.asdict(options)})
         errors.append({"model": kind, "one-step MSE": artifact["val_mse"],
                        **{f"MSE@{h}": e["mse"] for h, e in artifact["val_open_loop"].items()},
                        **{f"pos err@{h} (m)": e["position_error"] for h, e in artifact["val_open_loop"].items()}})
         write_text_atomic("# World-model error on held-out episodes\n\n" + to_markdown(errors),
                           out / "model_errors.md")
+    state["errors"] = errors
 
     # 3. The planner, as the env.rollout policy (PlanPreview adds its predicted plan for the logs).
     _, policy = build_job_policy(job)
     planner = PlanPreview(policy)
+    if saved is not None:
+        restore_random_state(planner, saved)
 
-    # 4. Evaluation episodes (the benchmark job's), logged headlessly to Rerun.
-    logger = None
-    car_length, car_width = env.car_size
-    if options.rerun:
+    # 4. Evaluation episodes (the benchmark job's), each kept as it ends, logged headlessly to Rerun.
+    log = EpisodeLog(out, env.dt, None, first=first, batch=batch, total=options.episodes, policy=planner,
+                     kept=kept, trajectories=read_trajectories(out / "trajectories.jsonl", first) if first else [])
+    if first and len(log.trajectories) != first:
+        log.trajectories = []  # the figure then shows this invocation's episodes only
+    state["log"] = log
+    remaining = options.episodes - first
+    if remaining and options.rerun:
         from torchrl_park.viz.rerun_logger import RolloutLogger
 
-        logger = RolloutLogger(out / "rollouts.rrd", car_length=car_length, car_width=car_width)
-    try:
-        metrics, rollouts = evaluate_policy(job.eval_env_factory(), planner, options.episodes, seed=job.eval_seed,
-                                            max_steps=options.max_steps, progress=options.progress,
-                                            logger=logger)
-    finally:
-        if logger is not None:
-            logger.close()
+        name = "rollouts.rrd" if first == 0 else f"rollouts-from-{first}.rrd"
+        car_length, car_width = env.car_size
+        try:
+            log.rerun = RolloutLogger(out / name, car_length=car_length, car_width=car_width)
+        except (OSError, RuntimeError) as error:
+            raise RecordingError(str(error)) from error
+        state["rerun"], state["rerun_path"] = log.rerun, out / name
+    if first:
+        print(f"Resuming: {first} of {options.episodes} episodes kept from {out / 'results.csv'}", flush=True)
+    elif options.resume:
+        print("Resuming: no finished batch of episodes to keep; running every episode", flush=True)
+    if remaining:
+        evaluate_policy(job.eval_env_factory(), planner, remaining, seed=job.eval_seed + first,
+                        max_steps=options.max_steps, progress=options.progress, logger=log)
+    state["complete"] = True
+    finish(options, state, None, 0)
 
-    # 5. Report.
-    summary = summarize(metrics)
+
+def write_summary(options: Options, state: dict) -> list[str]:
+    """results.md (+ trajectories.png) of the kept episodes; the names written."""
+    from torchrl_park.evaluation.episodes import EVAL_SEED_BASE
+    from torchrl_park.evaluation.metrics import (
+        summarize,
+        summary_cells,
+        to_markdown,
+        write_text_atomic,
+    )
+    from torchrl_park.viz.figures import plot_trajectories
+
+    out, log, env = state["out"], state["log"], state["env"]
+    method = state["method"]
+    summary = summarize(log.metrics)
     table = to_markdown([{"method": method.name, "env": options.env, "episodes": summary["episodes"],
                           **summary_cells(summary)}])
-    write_csv([{"episode": i, **dataclasses.asdict(m)} for i, m in enumerate(metrics)], out / "results.csv")
-    episodes = [ep for rollout in rollouts for ep in episodes_from_rollout(rollout, "first")]
-    plot_trajectories({method.name: episodes}, out / "trajectories.png",
-                      title=f"{options.env}: {method.name}", car_length=car_length, car_width=car_width)
-    wall = time.perf_counter() - started
+    state["table"] = table
+    wall = time.perf_counter() - state["started"]
+    done = f"{summary['episodes']} evaluation episodes" if state.get("complete") else (
+        f"{summary['episodes']} of {options.episodes} evaluation episodes (the run stopped early; "
+        f"--resume continues it)")
     report = [f"# robust_mpc: {method.name} on {options.env}", "",
-              f"{summary['episodes']} evaluation episodes (seeds {EVAL_SEED_BASE}..), wall time {wall:.0f} s. "
+              f"{done} (seeds {EVAL_SEED_BASE}..), wall time {wall:.0f} s. "
               "Rates: % [95% Wilson interval]; times and errors: median [IQR]; smoothness in "
               "normalised action units; planning ms is one planner call, which plans the "
               f"{min(options.batch_episodes, options.episodes)} episodes that run side by side.", "", table]
-    if errors:
-        report += ["## World model on held-out episodes", "", to_markdown(errors)]
+    if state.get("errors"):
+        report += ["## World model on held-out episodes", "", to_markdown(state["errors"])]
     report += ["## Options", "", "```json", json.dumps(dataclasses.asdict(options), indent=2), "```", ""]
     write_text_atomic("\n".join(report), out / "results.md")
+    written = ["results.md"]
+    if log.trajectories:
+        car_length, car_width = env.car_size
+        plot_trajectories({method.name: log.trajectories}, out / "trajectories.png",
+                          title=f"{options.env}: {method.name}", car_length=car_length, car_width=car_width)
+        written.append("trajectories.png")
+    return written
 
-    print()
-    print(table)
-    print(f"Results in {out}/ (results.md, results.csv, trajectories.png"
-          f"{', loss_curves.png' if errors else ''}, config.json).")
-    if options.rerun:
-        print(f"Rollouts: rerun {out / 'rollouts.rrd'}")
-    print(f"Finished in {wall:.0f} s.")
-    return out
+
+def close_rerun(state: dict, publish: bool) -> str | None:
+    """Close the Rerun file: under its final name when ``publish``, else left as ``.partial``
+    (RolloutLogger.close always publishes, so the file is moved back). What it is now, or None."""
+    rerun, path = state["rerun"], state["rerun_path"]
+    if rerun is None:
+        return None
+    partial = path.with_name(path.name + ".partial")
+    try:
+        rerun.close()
+    except Exception:  # the file-writer died (disk full, ...): what was written stays .partial
+        return partial.name if partial.exists() else None
+    if not publish:
+        with contextlib.suppress(OSError):
+            os.replace(path, partial)
+        return partial.name
+    return path.name
+
+
+def finish(options: Options, state: dict, reason: str | None, code: int | None, rerun_failed: bool = False):
+    """Summarise what finished, settle the Rerun file, say in one line what was kept; exit
+    with ``code`` when the run stopped (``reason``), return when it completed (``code`` 0).
+    ``code`` None: an unexpected error, re-raised by the caller after the summary."""
+    out, log = state["out"], state["log"]
+    kept = log.done if log is not None else 0
+    this_run = set(range(log.first, log.done)) if log is not None else set()
+    written, problems = [], []
+    if kept and "env" in state:
+        try:
+            written = write_summary(options, state)
+        except OSError as error:
+            problems.append(f"the summary could not be written ({describe_os_error(error)})")
+    holds = (not rerun_failed and log is not None and bool(this_run) and this_run <= log.logged)
+    rrd = close_rerun(state, publish=holds and (code == 0 or kept > 0))
+    if reason is None and code == 0:  # completed
+        print()
+        print(state["table"])
+        print(f"Results in {out}/ ({', '.join(written)}, results.csv"
+              f"{', loss_curves.png' if state.get('errors') else ''}, config.json).")
+        if rrd is not None and not rrd.endswith(".partial"):
+            print(f"Rollouts: rerun {out / rrd}")
+        elif rrd is not None:
+            problems.append(f"the Rerun file could not be completed: {out / rrd} is partial")
+        print(f"Finished in {time.perf_counter() - state['started']:.0f} s.")
+        if problems:
+            print(f"error: all {kept} episodes are in {out / 'results.csv'}, but {'; '.join(problems)}",
+                  file=sys.stderr, flush=True)
+            sys.exit(1)
+        return
+    nothing = kept == 0 and not state["model"]
+    if nothing and state["created"] and not options.resume and not options.overwrite:
+        V.remove_created(state["created"], whole=True)
+        where = f"nothing was kept (removed {out})"
+    elif kept == 0:
+        where = f"no episode finished; {out} keeps {'model.pt' if state['model'] else 'config.json'}"
+    else:
+        files = ["results.csv", *written]
+        if rrd is not None:
+            files.append(rrd + (" (incomplete: not every kept episode is in it)" if rrd.endswith(".partial") else ""))
+        where = f"kept {kept} of {options.episodes} episodes in {out}/ ({', '.join(files)})"
+    if (kept or state["model"]) and kept < options.episodes and out.exists():
+        where += f"; continue with --resume --out {out}"
+    elif rrd is not None and rrd.endswith(".partial") and kept == 0:
+        where += f"; {rrd} left"
+    message = "; ".join([f"{reason}: {where}" if reason else f"the run failed: {where}", *problems])
+    if code is None:
+        print(f"error: {message}", file=sys.stderr, flush=True)
+        return
+    if state.get("table") and kept:
+        print(f"\n{state['table']}", flush=True)
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,10 @@ Writes, under ``--output-dir``:
 * ``<model>.pt`` — checkpoints (``torchrl_park.models.checkpoint.load_checkpoint``).
 
     python recipes/train_world_model.py --num-transitions 4000 --output-dir runs/world_model
+
+Every option is checked before torch/TorchRL are imported: a bad value answers one line
+``error: ...`` with exit code 2, and no folder is created; a run that fails removes the
+output folder if it created it.
 """
 
 from __future__ import annotations
@@ -18,18 +22,16 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
-from tensordict import TensorDict
+from torchrl_park import validation as V
+from torchrl_park.envs.scenarios import SCENARIOS  # NumPy + pymunk: no torch
 
-from torchrl_park.cli import parse_dataclass
-from torchrl_park.evaluation.metrics import write_text_atomic
-from torchrl_park.models.checkpoint import save_checkpoint
-from torchrl_park.models.noise import BoundedGaussianNoise, NoiseAugmentation
-from torchrl_park.models.train import TrainConfig, fit_world_model, one_step_mse, open_loop_error
-from torchrl_park.models.world_models import ResidualModel, StructuredModel
-from torchrl_park.seeding import seed_everything
-from torchrl_park.viz.figures import plot_loss_curves
+if TYPE_CHECKING:  # pragma: no cover
+    from tensordict import TensorDict
+
+NOISE_NORMS = ("l2", "linf")
+"""= ``torchrl_park.envs.noise.NORMS``."""
 
 
 @dataclass
@@ -80,8 +82,32 @@ class Args:
     """torch CPU threads (0 = torch's default; 1 is often faster for these small models)."""
 
 
+def check_args(args: Args) -> list[int]:
+    """Every option, cheaply (no torch): ``validation.OptionError`` naming the option; the horizons."""
+    V.seed("seed", args.seed)
+    V.choice("scenario", args.scenario, SCENARIOS)
+    V.positive_int("num_envs", args.num_envs)
+    V.integer("num_transitions", args.num_transitions, 2)
+    V.positive_int("action_repeat", args.action_repeat)
+    V.real("val_fraction", args.val_fraction, 0.0, 1.0, low_open=True, high_open=True)
+    for name in ("epochs", "batch_size", "patience", "hidden_size"):
+        V.positive_int(name, getattr(args, name))
+    V.integer("num_blocks", args.num_blocks, 0)
+    V.real("lr", args.lr, 0.0, low_open=True)
+    for name in ("state_noise_sigma", "state_noise_epsilon", "action_noise_sigma", "action_noise_epsilon"):
+        V.real(name, getattr(args, name), 0.0)
+    V.choice("noise_norm", args.noise_norm, NOISE_NORMS)
+    horizons = V.int_list("horizons", args.horizons, 1)
+    V.integer("threads", args.threads, 0)
+    V.output_folder("output_dir", args.output_dir)
+    return horizons
+
+
 def parse_args(argv: list[str] | None = None) -> Args:
-    return parse_dataclass(Args, argv, description=__doc__.splitlines()[0])
+    """The options of ``argv``, checked; ValueError (``OptionError``) naming a bad one."""
+    args = V.parse_cli(Args, argv, description=__doc__.splitlines()[0])
+    check_args(args)
+    return args
 
 
 def bicycle_transitions(num_transitions: int, action_repeat: int, seed: int, steps: int = 100) -> TensorDict:
@@ -93,6 +119,7 @@ def bicycle_transitions(num_transitions: int, action_repeat: int, seed: int, ste
 
 
 def collect(args: Args) -> TensorDict:
+    """The transitions: the env's free-space bicycle (``--synthetic``) or the simulator."""
     if args.synthetic:
         return bicycle_transitions(args.num_transitions, args.action_repeat, args.seed)
     from torchrl_park.data import collect_transitions
@@ -116,14 +143,39 @@ def error_table(results: dict, horizons: list[int]) -> str:
 
 
 def main(args: Args) -> dict:
+    """Check ``args`` (ValueError naming a bad option), then fit and report into ``output_dir``
+    (created now; removed again, with what it holds, when this run created it and fails)."""
+    horizons = check_args(args)
+    out = Path(args.output_dir)
+    created = V.missing_folders(out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        return run(args, out, horizons)
+    except BaseException:
+        V.remove_created(created, whole=True)
+        raise
+
+
+def run(args: Args, out: Path, horizons: list[int]) -> dict:
+    import torch
+
     from torchrl_park.data import split_by_episode
+    from torchrl_park.evaluation.metrics import write_text_atomic
+    from torchrl_park.models.checkpoint import save_checkpoint
+    from torchrl_park.models.noise import BoundedGaussianNoise, NoiseAugmentation
+    from torchrl_park.models.train import (
+        TrainConfig,
+        fit_world_model,
+        one_step_mse,
+        open_loop_error,
+    )
+    from torchrl_park.models.world_models import ResidualModel, StructuredModel
+    from torchrl_park.seeding import seed_everything
+    from torchrl_park.viz.figures import plot_loss_curves
 
     seed_everything(args.seed)
     if args.threads:
         torch.set_num_threads(args.threads)
-    horizons = [int(h) for h in args.horizons.split(",") if h.strip()]
-    out = Path(args.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
     data = collect(args)
     train, val = split_by_episode(data, args.val_fraction, seed=args.seed)
     print(f"{len(train)} training / {len(val)} validation transitions "
@@ -170,5 +222,13 @@ def main(args: Args) -> dict:
     return metrics
 
 
+def cli(argv: list[str] | None = None) -> dict:
+    try:
+        args = parse_args(argv)
+    except ValueError as error:
+        V.fail(error)
+    return main(args)
+
+
 if __name__ == "__main__":
-    main(parse_args())
+    cli()

@@ -97,3 +97,159 @@ def test_tiny_end_to_end_run_writes_every_output(recipe, tmp_path):
         check = subprocess.run([rerun, "rrd", "verify", str(out / "rollouts.rrd")],
                                capture_output=True, env={**os.environ, "CI": "1"}, timeout=120)
         assert check.returncode == 0, check.stderr
+
+
+# ---- results survive: interruptions, full disks, resume --------------------------------------
+TINY = ["--env", "empty", "--model", "oracle", "--planner", "cem", "--max-steps", "8", "--population", "20",
+        "--iterations", "1", "--horizon", "10", "--no-progress", "--threads", "1"]
+
+
+def rows_of(folder: Path) -> list[dict]:
+    """results.csv's rows without the machine-speed columns."""
+    import csv
+
+    from torchrl_park.evaluation.metrics import TIMING_FIELDS
+
+    with open(folder / "results.csv", newline="") as handle:
+        return [{k: v for k, v in row.items() if k not in TIMING_FIELDS} for row in csv.DictReader(handle)]
+
+
+def test_sigint_keeps_the_finished_episodes_and_says_where(tmp_path):
+    """Ctrl-C after the first episode row: exit 130, one line naming what was kept, the rows on
+    disk, a summary of them, and the Rerun file final only if it holds them."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    argv = [sys.executable, str(RECIPE), *TINY, "--max-steps", "20", "--episodes", "40", "--batch-episodes", "1",
+            "--out", str(out)]
+    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and process.poll() is None:
+        if (out / "results.csv").is_file() and len((out / "results.csv").read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.05)
+    assert process.poll() is None, process.communicate()
+    process.send_signal(signal.SIGINT)
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr
+    rows = rows_of(out)
+    kept = len(rows)
+    assert 1 <= kept < 40 and [int(r["episode"]) for r in rows] == list(range(kept))
+    assert lines[0].startswith("error: interrupted (SIGINT)") and f"kept {kept} of 40 episodes" in lines[0]
+    assert str(out) in lines[0] and "--resume" in lines[0]
+    assert f"{kept} of 40 evaluation episodes" in (out / "results.md").read_text()
+    if (out / "rollouts.rrd").exists():  # every kept episode reached the file
+        assert "rollouts.rrd" in lines[0] and not (out / "rollouts.rrd.partial").exists()
+    else:
+        assert (out / "rollouts.rrd.partial").exists() and "rollouts.rrd.partial" in lines[0]
+
+
+def test_a_full_disk_stops_cleanly_with_the_rows_written_so_far(recipe, tmp_path, capsys, monkeypatch):
+    """ENOSPC while appending episode 2's row: one line saying so, rows 0-1 kept, their summary,
+    and rollouts.rrd (which holds both) under its final name."""
+    import errno
+
+    real = recipe.EpisodeLog.write_row
+
+    def write_row(self, index, metrics):
+        if index == 2:
+            raise OSError(errno.ENOSPC, "No space left on device", str(self.rows_path))
+        real(self, index, metrics)
+
+    monkeypatch.setattr(recipe.EpisodeLog, "write_row", write_row)
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as stop:
+        recipe.main([*TINY, "--episodes", "4", "--batch-episodes", "1", "--out", str(out)])
+    assert stop.value.code == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no space left on device" in err[0] and "kept 2 of 4 episodes" in err[0]
+    assert [r["episode"] for r in rows_of(out)] == ["0", "1"]
+    assert "2 of 4 evaluation episodes" in (out / "results.md").read_text()
+    assert (out / "rollouts.rrd").is_file() and not (out / "rollouts.rrd.partial").exists()
+
+
+def test_a_dead_rerun_writer_keeps_the_rows_and_leaves_the_partial_file(recipe, tmp_path, capsys, monkeypatch):
+    from torchrl_park.viz.rerun_logger import RolloutLogger
+
+    real = RolloutLogger.log_rollout
+
+    def log_rollout(self, rollout, episode_index=None, episodes="all"):
+        if episode_index == 1:
+            raise RuntimeError("File-writer thread shut down prematurely")
+        return real(self, rollout, episode_index, episodes)
+
+    monkeypatch.setattr(RolloutLogger, "log_rollout", log_rollout)
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as stop:
+        recipe.main([*TINY, "--episodes", "3", "--batch-episodes", "1", "--out", str(out)])
+    assert stop.value.code == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "File-writer thread" in err[0] and "rollouts.rrd.partial" in err[0]
+    assert len(rows_of(out)) == 2  # episode 1's row was written before its recording failed
+    assert (out / "rollouts.rrd.partial").is_file() and not (out / "rollouts.rrd").exists()
+
+
+def test_an_interrupt_before_any_result_leaves_no_folder(recipe, tmp_path, capsys, monkeypatch):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("torchrl_park.evaluation.runner.build_job_policy", interrupted)
+    out = tmp_path / "new" / "run"
+    with pytest.raises(SystemExit) as stop:
+        recipe.main([*TINY, "--episodes", "2", "--out", str(out)])
+    assert stop.value.code == 130
+    assert "nothing was kept" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()  # next run gets --out itself, not <out>-2
+
+
+def test_resume_gives_the_rows_of_an_uninterrupted_run(recipe, tmp_path, capsys, monkeypatch):
+    """A learned model, 5 episodes in batches of 2, stopped while the second batch is being
+    written: --resume reuses model.pt (no new fit) and the first batch; its rows equal an
+    uninterrupted run's."""
+    argv = ["--env", "empty", "--method", "residual+cem", "--num-transitions", "200", "--max-steps", "8",
+            "--population", "20", "--iterations", "1", "--horizon", "10", "--no-progress", "--threads", "1",
+            "--episodes", "5", "--batch-episodes", "2"]
+    whole = recipe.main([*argv, "--out", str(tmp_path / "whole")])
+
+    real = recipe.EpisodeLog.log_rollout
+
+    def stop_at_three(self, rollout, episode_index):
+        if self.first + episode_index == 3:
+            raise recipe.Interrupted("SIGTERM")
+        return real(self, rollout, episode_index)
+
+    monkeypatch.setattr(recipe.EpisodeLog, "log_rollout", stop_at_three)
+    part = tmp_path / "part"
+    with pytest.raises(SystemExit) as stop:
+        recipe.main([*argv, "--out", str(part)])
+    assert stop.value.code == 143 and "kept 3 of 5 episodes" in capsys.readouterr().err
+    monkeypatch.setattr(recipe.EpisodeLog, "log_rollout", real)
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("--resume fitted the model again")
+
+    monkeypatch.setattr("torchrl_park.evaluation.experiment.prepare", no_fit)
+    recipe.main([*argv, "--out", str(part), "--resume"])
+    assert rows_of(part) == rows_of(whole)
+    assert "Resuming: 2 of 5 episodes kept" in capsys.readouterr().out  # the last full batch
+    assert (part / "rollouts-from-2.rrd").is_file() and (part / "rollouts.rrd").is_file()
+    assert "5 evaluation episodes" in (part / "results.md").read_text()
+    # nothing left to do: the summary is rewritten, the rows stay
+    recipe.main([*argv, "--out", str(part), "--resume"])
+    assert rows_of(part) == rows_of(whole)
+
+
+def test_resume_refuses_other_options_naming_them(recipe, tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps(
+        {**__import__("dataclasses").asdict(recipe.Options(out=str(out))), "episodes": 4, "seed": 3}))
+    with pytest.raises(SystemExit) as stop:
+        recipe.main(["--out", str(out), "--resume", "--episodes", "4", "--seed", "1", "--no-progress"])
+    assert stop.value.code == 2
+    message = capsys.readouterr().err.strip()
+    assert len(message.splitlines()) == 1
+    assert "seed (was 3, now 1)" in message and "episodes" not in message.replace("--episodes", "")
