@@ -221,7 +221,9 @@ def test_the_main_recipe_runs_the_benchmark_job():
     ({"planner": "drop", "ensemble_size": 2, "horizon": 10}, "horizon"),
     ({"model": "oracle", "ensemble_size": 5}, "ensemble_size"),
     ({"planner": "robust", "ensemble_size": 1}, "ensemble_size"),
-    ({"notebook_cem": True, "planner": "robust", "ensemble_size": 2}, "notebook_cem"),
+    ({"cem": "notebook", "planner": "robust", "ensemble_size": 2}, "cem"),
+    ({"cost": "goal", "cost_to_go_weight": 0.0}, "cost_to_go_weight"),
+    ({"training": "weekly"}, "training"),
     ({"obs_noise": (0.1, 0.0)}, "obs_noise"),
 ])
 def test_ignored_option_combinations_are_refused(changes, option):

@@ -165,8 +165,8 @@ def test_top_k_one_is_rejected():
 
 
 def test_notebook_preset_matches_highway_env_notebook():
-    cfg = CEMConfig.notebook()
-    assert (cfg.horizon, cfg.population, cfg.top_k, cfg.iterations) == (5, 100, 10, 5)
+    cfg = CEMConfig.notebook()  # 5 knots, each held 5 model steps
+    assert (cfg.horizon, cfg.action_repeat, cfg.population, cfg.top_k, cfg.iterations) == (25, 5, 100, 10, 5)
     assert not cfg.warm_start and cfg.noise_beta == 0 and cfg.min_std == 0 and cfg.momentum == 0
     assert not cfg.return_best and cfg.init_std == 1.0
 
@@ -236,7 +236,7 @@ def test_warm_start_is_per_element_and_resets_on_new_episode():
 
 def test_cem_batched_over_env_dims_and_writes_keys():
     model = KinematicBicycleModel()
-    planner = CEMPlanner(model, CEMConfig.notebook(population=20, iterations=2))
+    planner = CEMPlanner(model, CEMConfig.notebook(population=20, iterations=2, horizon=5, action_repeat=1))
     obs = state().expand(2, 3, 6).clone()
     goal = state(x=4.0).expand(2, 3, 6).clone()
     td = TensorDict({"observation": obs, "desired_goal": goal}, [2, 3])

@@ -116,10 +116,12 @@ def test_encode_decode_change_round_trip():
     torch.testing.assert_close(decode_change(obs, encode_change(obs, nxt)), nxt)
 
 
-def test_prior_residual_starts_as_the_env_dynamics():
+def test_prior_residual_with_given_values_is_that_bicycle():
     dynamics = CarDynamics(wheelbase=2.5, drag=0.3, max_acceleration=2.0, steering_gain=0.8)
     bike = KinematicBicycleModel(dynamics)
-    model = PriorResidualModel(wheelbase=2.5, drag=0.3, max_acceleration=2.0, steering_gain=0.8).double()
+    model = PriorResidualModel(wheelbase=2.5, drag=0.3, max_acceleration=2.0, steering_gain=0.8,
+                               max_steering=dynamics.max_steering, max_speed=dynamics.max_speed,
+                               max_reverse_speed=dynamics.max_reverse_speed).double()
     obs, act = random_states(200, dtype=torch.float64)
     # float32 log-parameters round the physical values by ~1e-7 relative.
     torch.testing.assert_close(model(obs, act), bike(obs, act), atol=1e-6, rtol=0)

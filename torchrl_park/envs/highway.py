@@ -77,6 +77,10 @@ def strict_parking_success(observation: torch.Tensor, desired_goal: torch.Tensor
 # ----------------------------------------------------------------------------------------------
 # Config
 # ----------------------------------------------------------------------------------------------
+OWN_KEYS = ("end_on_strict_success",)
+"""``HighwayParkingConfig`` fields that are the adapter's, not highway-env's."""
+
+
 @dataclass(frozen=True)
 class HighwayParkingConfig:
     """The part of highway-env's ``parking-v0`` config we pass through and rely on.
@@ -98,12 +102,19 @@ class HighwayParkingConfig:
     """Decisions per second (Hz)."""
     simulation_frequency: int = 15
     """Physics steps per second (Hz); must be a multiple of policy_frequency."""
+    end_on_strict_success: bool = False
+    """Keep the episode running past highway-env's loose success (reward > -0.12, which passes
+    a car 2 m from the spot centre at 3 m/s) until ParkingEnv's strict test passes, the car
+    crashes or the time limit truncates (not a highway-env key: ours)."""
 
     def __post_init__(self):
         if isinstance(self.vehicles_count, bool) or not isinstance(self.vehicles_count, int) \
                 or not 0 <= self.vehicles_count <= MAX_PARKED:
             raise ValueError(f"HighwayParkingConfig.vehicles_count must be an int in "
                              f"[0, {MAX_PARKED}], got {self.vehicles_count!r}")
+        if not isinstance(self.end_on_strict_success, bool):
+            raise ValueError(f"HighwayParkingConfig.end_on_strict_success must be True or False, got "
+                             f"{self.end_on_strict_success!r}")
         if not isinstance(self.add_walls, bool):
             raise ValueError(f"HighwayParkingConfig.add_walls must be True or False, got "
                              f"{self.add_walls!r}")
@@ -130,7 +141,8 @@ class HighwayParkingConfig:
         return cls(**config)
 
     def to_highway(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        """The highway-env config keys (without ours, ``OWN_KEYS``)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in OWN_KEYS}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -273,15 +285,19 @@ class HighwayParkingEnv(EnvBase):
     def _highway_success(self, obs: np.ndarray, goal: np.ndarray) -> bool:
         return bool(self.highway._is_success(obs / HIGHWAY_SCALES, goal / HIGHWAY_SCALES))
 
-    def _to_tensordict(self, state: dict[str, np.ndarray], success: bool, **extra) -> TensorDict:
+    def _strict_success(self) -> bool:
+        ego = self.highway.vehicle
+        return bool(self.strict(object_box(ego), np.asarray(ego.speed), self._goal_slot))
+
+    def _to_tensordict(self, state: dict[str, np.ndarray], success: bool, strict: bool | None = None,
+                       **extra) -> TensorDict:
         m = self.max_obstacles
         boxes = state["obstacles"]
         obstacles = np.zeros((m, K.BOX_DIM))
         obstacles[: len(boxes)] = boxes
         mask = np.zeros(m, dtype=bool)
         mask[: len(boxes)] = True
-        ego = self.highway.vehicle
-        strict = self.strict(object_box(ego), np.asarray(ego.speed), self._goal_slot)
+        strict = self._strict_success() if strict is None else strict
         f32 = torch.float32
         obs = torch.as_tensor(state["observation"], dtype=f32)
         out = {
@@ -354,9 +370,12 @@ class HighwayParkingEnv(EnvBase):
                 "crashed": bool(info["crashed"]),
             }
             success = bool(info["is_success"])
+        strict = self._strict_success()
+        if self.config.end_on_strict_success:  # past highway-env's loose test, until the strict one
+            terminated = bool(state["crashed"]) or strict
         terminated, truncated = bool(terminated), bool(truncated)
         return self._to_tensordict(
-            state, success,
+            state, success, strict=strict,
             reward=torch.tensor([reward], dtype=torch.float32),
             done=torch.tensor([terminated or truncated]),
             terminated=torch.tensor([terminated]),

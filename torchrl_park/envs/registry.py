@@ -19,13 +19,20 @@ import math
 from dataclasses import dataclass, field
 
 from torchrl_park.cli import check_choice
-from torchrl_park.envs.dynamics import CarDynamics
+from torchrl_park.envs.dynamics import CarDynamics, DynamicsRandomization
 from torchrl_park.envs.scenarios import SCENARIOS
 from torchrl_park.envs.simulator import ParkingConfig
 
 HIGHWAY_ENV_NAME = "parking-v0"
+HIGHWAY_VARIANTS = {
+    HIGHWAY_ENV_NAME: {},
+    "parking-v0-strict": {"end_on_strict_success": True},
+    "parking-v0-parked": {"vehicles_count": 10, "end_on_strict_success": True},
+}
+"""highway-env envs: its defaults (walls only; episodes end at its loose success), the same lot
+run until ParkingEnv's strict test passes, and a lot with 10 parked cars run to the strict test."""
 PARKING_SCENARIOS = tuple(name for name in ("empty", "perpendicular", "parallel", "pillars") if name in SCENARIOS)
-ENV_NAMES = (HIGHWAY_ENV_NAME, *PARKING_SCENARIOS)
+ENV_NAMES = (*HIGHWAY_VARIANTS, *PARKING_SCENARIOS)
 """Every env name the recipes and the benchmark accept."""
 PARKING_KIND, HIGHWAY_KIND = "parking", "highway"
 ENV_KINDS = (PARKING_KIND, HIGHWAY_KIND)
@@ -51,6 +58,10 @@ class Perturbation:
     """Standard deviation of the action noise, per component (normalised action units)."""
     size: float = 0.0
     """Severity on the suite's 0..1 scale, the x axis of the success-vs-mismatch figure."""
+    randomization: dict[str, tuple[float, float]] = field(default_factory=dict)
+    """Per-episode ranges ``{field: (low, high)}`` of ``CarDynamics`` fields (``RANDOMISABLE``):
+    every episode draws its own car (from the episode's seed: fixed per episode). The unknown-car
+    protocol; applied on top of ``dynamics_changes``."""
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -64,6 +75,9 @@ class Perturbation:
         for key, value in self.dynamics_changes.items():
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"Perturbation {self.name!r}: dynamics_changes[{key!r}] must be a finite number, got {value!r}")
+        if not isinstance(self.randomization, dict):
+            raise TypeError(f"Perturbation.randomization must be a dict, got {type(self.randomization).__name__}")
+        DynamicsRandomization(dict(self.randomization))  # validates names and ranges
         for name in ("obs_noise", "action_noise", "size"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
@@ -76,15 +90,17 @@ class Perturbation:
     def applies_to(self, env_kind: str) -> bool:
         """Whether the perturbation can be applied to envs of ``env_kind`` (``ENV_KINDS``)."""
         check_choice("env kind", env_kind, ENV_KINDS)
-        return env_kind == PARKING_KIND or not self.dynamics_changes
+        return env_kind == PARKING_KIND or not (self.dynamics_changes or self.randomization)
 
     def apply(self, config: ParkingConfig) -> ParkingConfig:
         """``config`` with its car's dynamics changed (noise is added by the env factory)."""
         if not isinstance(config, ParkingConfig):
             raise TypeError(f"Perturbation.apply needs a ParkingConfig, got {type(config).__name__}")
-        if not self.dynamics_changes:
-            return config
-        return dataclasses.replace(config, dynamics=config.dynamics.replace(**self.dynamics_changes))
+        if self.dynamics_changes:
+            config = dataclasses.replace(config, dynamics=config.dynamics.replace(**self.dynamics_changes))
+        if self.randomization:
+            config = dataclasses.replace(config, randomization=DynamicsRandomization(dict(self.randomization)))
+        return config
 
 
 NOMINAL = Perturbation("nominal")
@@ -101,7 +117,7 @@ class EnvSpec:
 
     @property
     def kind(self) -> str:
-        return HIGHWAY_KIND if self.name == HIGHWAY_ENV_NAME else PARKING_KIND
+        return PARKING_KIND if isinstance(self.config, ParkingConfig) else HIGHWAY_KIND
 
     @property
     def dt(self) -> float:
@@ -148,10 +164,10 @@ class EnvSpec:
 def env_spec(name: str, max_episode_steps: int | None = None) -> EnvSpec:
     """The spec of env ``name`` (nominal config); ``max_episode_steps`` shortens ParkingEnv's limit."""
     check_choice("env", name, ENV_NAMES)
-    if name == HIGHWAY_ENV_NAME:
+    if name in HIGHWAY_VARIANTS:
         from torchrl_park.envs.highway import HighwayParkingConfig
 
-        return EnvSpec(name, HighwayParkingConfig())
+        return EnvSpec(name, HighwayParkingConfig(**HIGHWAY_VARIANTS[name]))
     if max_episode_steps is None:
         return EnvSpec(name, ParkingConfig(scenario=name))
     return EnvSpec(name, ParkingConfig(scenario=name, max_episode_steps=int(max_episode_steps)))
@@ -165,7 +181,8 @@ def spec_of_config(config) -> EnvSpec:
     from torchrl_park.envs.highway import HighwayParkingConfig
 
     if isinstance(config, HighwayParkingConfig):
-        return EnvSpec(HIGHWAY_ENV_NAME, config)
+        names = [n for n, v in HIGHWAY_VARIANTS.items() if HighwayParkingConfig(**v) == config]
+        return EnvSpec(names[0] if names else HIGHWAY_ENV_NAME, config)
     raise TypeError(f"config must be a ParkingConfig or HighwayParkingConfig, got {type(config).__name__}")
 
 
@@ -193,8 +210,8 @@ class EnvFactory:
             raise ValueError(f"EnvFactory.batch_size must be an int >= 0, got {self.batch_size!r}")
         if not self.perturbation.applies_to(self.spec.kind):
             raise ValueError(f"perturbation {self.perturbation.name!r} changes the car dynamics "
-                             f"{sorted(self.perturbation.dynamics_changes)}, which highway-env's env "
-                             "does not expose; only noise perturbations apply to it")
+                             f"{sorted({**self.perturbation.dynamics_changes, **self.perturbation.randomization})}, "
+                             "which highway-env's env does not expose; only noise perturbations apply to it")
 
     @property
     def kind(self) -> str:

@@ -4,6 +4,7 @@
 method              model                                        planner (objective)
 ==================  ===========================================  ==========================
 brake / random      scripted floors                              --
+rs+tracker / nmpc   the nominal car (what users pick instead)    OMPL Reeds-Shepp + tracker / CasADi NMPC
 notebook            StructuredModel, notebook schedule           CEM, notebook settings
 residual+cem        ResidualModel                                improved CEM (nominal)
 residual+noise+cem  ResidualModel, bounded-noise training loss   improved CEM (nominal)
@@ -51,6 +52,22 @@ def build_brake(context: MethodContext) -> BrakePolicy:
     return BrakePolicy()
 
 
+def build_rs_tracker(context: MethodContext):
+    """OMPL Reeds-Shepp path (turning radius of the env's nominal car) + pure-pursuit tracker."""
+    from torchrl_park.baselines.reeds_shepp import ReedsSheppTrackerPolicy
+    from torchrl_park.evaluation.experiment import exact_dynamics
+
+    return ReedsSheppTrackerPolicy(exact_dynamics(context.env), dt=context.env.dt)
+
+
+def build_nmpc(context: MethodContext):
+    """CasADi/IPOPT nonlinear MPC on the nominal car's kinematic bicycle with obstacle constraints."""
+    from torchrl_park.baselines.nmpc import NonlinearMPCPolicy
+    from torchrl_park.evaluation.experiment import exact_dynamics
+
+    return NonlinearMPCPolicy(exact_dynamics(context.env), dt=context.env.dt)
+
+
 def build_random(context: MethodContext):
     """Uniform actions in [-1, 1] (no repeat) from a generator seeded by the training seed."""
     from torchrl_park.data import RandomActionRepeat
@@ -60,17 +77,19 @@ def build_random(context: MethodContext):
 
 
 def report_model_error(ctx, policy) -> dict:
-    """Multi-step open-loop error of the job's model on the *perturbed* env (tuning seeds): the
-    median position error after h steps and the fraction of windows whose prediction overflowed."""
+    """Multi-step open-loop error of the job's model on the *perturbed* env, on held-out data of
+    the report seed range (``seeds.report_seed``: disjoint from training, tuning and evaluation
+    seeds): the median position error after h steps and the fraction of windows whose
+    prediction overflowed."""
     from torchrl_park.data import collect_transitions
-    from torchrl_park.evaluation.episodes import TUNING_SEED_BASE
     from torchrl_park.evaluation.experiment import load_model
+    from torchrl_park.evaluation.seeds import report_seed
     from torchrl_park.models.train import open_loop_error
 
     if ctx.eval_env_factory is None:
         return {}
     n = QUICK_REPORT_TRANSITIONS if ctx.quick else REPORT_TRANSITIONS
-    data = collect_transitions(ctx.eval_env_factory, n, seed=TUNING_SEED_BASE + ctx.seed,
+    data = collect_transitions(ctx.eval_env_factory, n, seed=report_seed(ctx.seed),
                                action_repeat=ACTION_REPEAT, progress=False)
     model = load_model(ctx.experiment, ctx.env, ctx.seed, ctx.artifact, ctx.device)
     errors = open_loop_error(model, data, horizons=REPORT_HORIZONS)
@@ -82,11 +101,23 @@ def report_model_error(ctx, policy) -> dict:
 
 
 PRIOR = ExperimentSpec(model="prior_residual")
+NOTEBOOK = ExperimentSpec(model="structured", training="notebook", cem="notebook", cost="goal")
+"""The highway-env notebook as it is: structured model fitted on every transition (full batch,
+1500 epochs, last epoch, normalised units), CEM of 5 knots x 5-step hold (population 100, top-k
+10, 5 iterations), the plain goal reward."""
 METHOD_SPECS = (
     Method("brake", "scripted: straight wheels, brake to a stop", build=build_brake),
     Method("random", "uniform random actions", build=build_random),
-    Method("notebook", "highway-env notebook: structured model (full-batch, 1500 epochs) + notebook CEM",
-           experiment=ExperimentSpec(model="structured", notebook_training=True, notebook_cem=True),
+    Method("notebook", "highway-env notebook as it is: structured model (all transitions, full batch, 1500 epochs, "
+           "last epoch, normalised units) + its CEM (5 knots x 5 steps) on the plain goal reward",
+           experiment=NOTEBOOK, report=report_model_error),
+    Method("structured+cem", "the notebook's structured model + improved CEM with our cost (2x2: model vs planner)",
+           experiment=NOTEBOOK.replace(cem="improved", cost="ours"), report=report_model_error),
+    Method("prior+notebook-cem", "physics-prior+residual model + the notebook's CEM on the plain goal reward (2x2)",
+           experiment=PRIOR.replace(cem="notebook", cost="goal"), report=report_model_error),
+    Method("structured+5-step-cem", "structured model (full batch, 1500 epochs, best epoch, metres) + 5-step CEM "
+           "with our cost: what this project called 'notebook' before",
+           experiment=ExperimentSpec(model="structured", training="full_batch", cem="notebook_5_steps"),
            report=report_model_error),
     Method("residual+cem", "residual MLP model + improved CEM",
            experiment=ExperimentSpec(model="residual"), report=report_model_error),
@@ -105,6 +136,20 @@ METHOD_SPECS = (
            experiment=ExperimentSpec(model="oracle")),
     Method("oracle+robust", "5 exact cars around nominal (+-10% geometry, +-20% actuation) + robust CEM",
            experiment=ExperimentSpec(model="oracle", planner="robust")),
+    Method("rs+tracker", "classical: OMPL BIT* over Reeds-Shepp curves (nominal car's turning radius) + "
+           "pure-pursuit tracker, replanning on deviation", build=build_rs_tracker,
+           requires=("ompl",), extra="baselines"),
+    Method("nmpc", "nonlinear MPC (CasADi/IPOPT) on the nominal kinematic bicycle, footprint circles vs "
+           "obstacle boxes, 0.2 s CPU per decision, brake fallback", build=build_nmpc,
+           requires=("casadi",), extra="baselines"),
 )
-for _method in METHOD_SPECS:
+NO_COST_TO_GO = "/no-ctg"
+"""Suffix of the cost-to-go ablation of a method (``cost_to_go_weight=0``)."""
+ABLATIONS = tuple(
+    Method(m.name + NO_COST_TO_GO, m.description + " -- without the cost-to-go",
+           experiment=m.experiment.replace(cost_to_go_weight=0.0), report=m.report)
+    for m in METHOD_SPECS if m.experiment is not None and m.experiment.cost == "ours")
+"""Every method with our cost, once more with ``cost_to_go_weight=0``: what the lattice
+cost-to-go contributes (it is inside every one of their scores)."""
+for _method in (*METHOD_SPECS, *ABLATIONS):
     register_method(_method)

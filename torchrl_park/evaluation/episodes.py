@@ -5,9 +5,9 @@ whatever the policy: the env (and any noise transform, which TorchRL's ``set_see
 reach) is reseeded with ``s + i`` right before that episode's reset.
 
 Seeds. ``EVAL_SEED_BASE`` is where evaluation episodes start and ``TUNING_SEED_BASE`` where
-tuning episodes (choosing planner settings, horizons, noise levels) start; the two ranges are
-far apart so that nobody tunes on the episodes the results table reports. Use
-``TUNING_SEED_BASE`` (or anything below ``EVAL_SEED_BASE``) while tuning.
+tuning episodes (choosing planner settings, horizons, noise levels) start; every range (also
+training data, calibration and the held-out model error) is in ``torchrl_park.evaluation.seeds``,
+disjoint from the others, so nobody tunes or trains on the episodes the results table reports.
 """
 
 from __future__ import annotations
@@ -23,12 +23,10 @@ from tqdm.auto import tqdm
 from torchrl_park.envs.registry import EnvSpec, spec_of_config
 from torchrl_park.evaluation.metrics import EpisodeMetrics, episode_metrics
 from torchrl_park.evaluation.rollouts import split_rollout
+from torchrl_park.evaluation.seeds import EVAL_SEED_BASE, TUNING_SEED_BASE  # noqa: F401  (re-exported)
 
-EVAL_SEED_BASE = 1_000_000
-"""First env seed of evaluation episodes (episode i uses EVAL_SEED_BASE + i)."""
-TUNING_SEED_BASE = 0
-"""First env seed for tuning episodes; keep tuning below EVAL_SEED_BASE."""
 MAX_EPISODES = EVAL_SEED_BASE - TUNING_SEED_BASE
+"""Tuning seeds + episode counts stay below this, so tuning never reaches the evaluation seeds."""
 """Tuning seeds + episode counts stay below this, so the two ranges never overlap."""
 
 

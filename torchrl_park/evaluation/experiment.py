@@ -54,6 +54,9 @@ not a tuned number. (One bound for all dims, their max, made every 1.6 s box "ma
 lot: the velocity error, the largest, was also added to positions and cos/sin.)"""
 VAL_HORIZONS = (10, 25, 50)
 """Open-loop horizons of the held-out model error kept in the artifact."""
+TRAININGS = ("default", "notebook", "full_batch")
+CEMS = ("improved", "notebook", "notebook_5_steps")
+COSTS = ("ours", "goal")
 ORACLE_SET = (
     {},
     {"wheelbase": 1.10, "steering_gain": 0.90},
@@ -77,10 +80,20 @@ class ExperimentSpec:
     """Members of the learned model set (bootstrapped); 1 = one model."""
     planner: str = "cem"
     """``planning.factory.PLANNER_KINDS``: cem (nominal), robust (worst case), interval, drop."""
-    notebook_training: bool = False
-    """Train with the highway-env notebook's schedule (``TrainConfig.notebook()``)."""
-    notebook_cem: bool = False
-    """Plan with the notebook's CEM settings (``CEMConfig.notebook()``) instead of ours."""
+    training: str = "default"
+    """``TRAININGS``: ``default`` (minibatches, early stop on the held-out episodes, best epoch),
+    ``notebook`` (the highway-env notebook exactly: every transition, full batch, 1500 epochs,
+    last epoch, MSE in its normalised units, the model working in them) or ``full_batch`` (the
+    notebook's schedule on the training split, best validation epoch, metres: what the project
+    called "notebook" before)."""
+    cem: str = "improved"
+    """``CEMS``: ``improved`` (ours), ``notebook`` (5 knots each held 5 steps, population 100,
+    top-k 10, 5 iterations) or ``notebook_5_steps`` (the same with a 5-step horizon, no hold)."""
+    cost: str = "ours"
+    """``COSTS``: ``ours`` (goal reward, absorbing crash against the observed obstacles, -2
+    floor, the lattice cost-to-go) or ``goal`` (the notebook's: the plain goal reward only)."""
+    cost_to_go_weight: float | None = None
+    """Weight of the cost-to-go with ``cost="ours"`` (None = ``CostConfig``'s 1.5; 0 = off)."""
     obs_noise: tuple[float, float] | None = None
     """(sigma, L2 bound epsilon) of the bounded Gaussian training noise on the observation."""
     action_noise: tuple[float, float] | None = None
@@ -111,7 +124,7 @@ class ExperimentSpec:
         if self.model == "oracle":
             for name, unused in (("ensemble_size", self.ensemble_size != 1),
                                  ("num_transitions", self.num_transitions is not None),
-                                 ("notebook_training", self.notebook_training),
+                                 ("training", self.training != "default"),
                                  ("obs_noise", self.obs_noise is not None),
                                  ("action_noise", self.action_noise is not None)):
                 if unused:
@@ -124,10 +137,19 @@ class ExperimentSpec:
             for name in ("horizon", "population", "iterations"):
                 if getattr(self, name) is not None:
                     raise ValueError(f"{name} is a CEM option; planner {self.planner!r} does not use it")
-        if self.notebook_cem and (self.planner != "cem" or any(
+        check_choice("training", self.training, TRAININGS)
+        check_choice("cem", self.cem, CEMS)
+        check_choice("cost", self.cost, COSTS)
+        if self.cem != "improved" and (self.planner != "cem" or any(
                 getattr(self, n) is not None for n in ("horizon", "population", "iterations"))):
-            raise ValueError("notebook_cem is the notebook's fixed nominal CEM: planner must be 'cem' and "
+            raise ValueError(f"cem {self.cem!r} is the notebook's fixed nominal CEM: planner must be 'cem' and "
                              "horizon/population/iterations unset")
+        if self.cost_to_go_weight is not None:
+            if self.cost != "ours":
+                raise ValueError(f"cost_to_go_weight is part of cost 'ours'; cost {self.cost!r} has no cost-to-go")
+            if not (isinstance(self.cost_to_go_weight, (int, float)) and math.isfinite(self.cost_to_go_weight)
+                    and self.cost_to_go_weight >= 0):
+                raise ValueError(f"cost_to_go_weight must be None or finite and >= 0, got {self.cost_to_go_weight!r}")
 
     @property
     def learned(self) -> bool:
@@ -161,21 +183,31 @@ def exact_dynamics(env: EnvSpec):
     return model_dynamics(env) or env.dynamics
 
 
-def collect(env: EnvSpec, seed: int, quick: bool = False, num_transitions: int | None = None, progress=False):
-    """The (env, seed) dataset: random actions with action repeat, the same for every method."""
+def collect(env: EnvSpec, seed: int, quick: bool = False, num_transitions: int | None = None, progress=False,
+            collection_seed: int | None = None, perturbation=None):
+    """Random transitions (random actions with action repeat) of ``env``: by default the training
+    data of training seed ``seed``, collected from ``seeds.training_data_seed(seed)`` (the same
+    for every method); ``collection_seed`` / ``perturbation`` collect other data the same way
+    (held-out report data, calibration data, a perturbed car)."""
     from torchrl_park.data import collect_transitions
+    from torchrl_park.envs.registry import NOMINAL
+    from torchrl_park.evaluation.seeds import training_data_seed
 
     batch = COLLECTION_BATCH if env.kind == "parking" else 0
     n = num_transitions or (QUICK_TRANSITIONS if quick else NUM_TRANSITIONS)
-    return collect_transitions(env.factory(seed=seed, batch_size=batch), n, seed=seed,
-                               action_repeat=ACTION_REPEAT, progress=progress)
+    start = training_data_seed(seed) if collection_seed is None else int(collection_seed)
+    factory = env.factory(perturbation or NOMINAL, seed=start, batch_size=batch)
+    return collect_transitions(factory, n, seed=start, action_repeat=ACTION_REPEAT, progress=progress)
 
 
 def train_config(spec: ExperimentSpec, seed: int, quick: bool, device: str = "cpu"):
     from torchrl_park.models.train import TrainConfig
 
-    if spec.notebook_training:
-        return TrainConfig.notebook(seed=seed, device=device, **({"epochs": QUICK_NOTEBOOK_EPOCHS} if quick else {}))
+    if spec.training != "default":
+        quick_epochs = {"epochs": QUICK_NOTEBOOK_EPOCHS} if quick else {}
+        if spec.training == "notebook":
+            return TrainConfig.notebook(seed=seed, device=device, **quick_epochs)
+        return TrainConfig.notebook(seed=seed, device=device, keep_best=True, loss_scale=None, **quick_epochs)
     return TrainConfig(seed=seed, device=device, **({"epochs": QUICK_EPOCHS} if quick else {}))
 
 
@@ -188,8 +220,13 @@ def new_model(spec: ExperimentSpec, env: EnvSpec, seed: int):
         if spec.planner in SET_PLANNERS:
             return exact_model_set(exact_dynamics(env), ORACLE_SET, env.dt)
         return make_world_model("oracle", dt=env.dt, dynamics=exact_dynamics(env))
+    kwargs = {}
+    if spec.training == "notebook" and spec.model == "structured":
+        from torchrl_park.models.train import NOTEBOOK_STATE_SCALE
+
+        kwargs["state_scale"] = NOTEBOOK_STATE_SCALE  # the notebook's model works in its units
     return make_world_model(spec.model, ensemble_size=spec.ensemble_size, seed=seed, dt=env.dt,
-                            dynamics=model_dynamics(env))
+                            dynamics=model_dynamics(env), **kwargs)
 
 
 def prepare(spec: ExperimentSpec, env: EnvSpec, seed: int, quick: bool = False, device: str = "cpu",
@@ -206,6 +243,8 @@ def prepare(spec: ExperimentSpec, env: EnvSpec, seed: int, quick: bool = False, 
     started = time.perf_counter()
     data = collect(env, seed, quick, spec.num_transitions, progress=progress)
     train, val = split_by_episode(data, VAL_FRACTION, seed=seed)
+    if spec.training == "notebook":
+        train = val = data  # the notebook fits every transition; its validation split is only plotted
     model = new_model(spec, env, seed)
     augmentation = None
     if spec.obs_noise or spec.action_noise:
@@ -246,7 +285,6 @@ def build_policy(spec: ExperimentSpec, env: EnvSpec, seed: int, artifact: dict |
                  quick: bool = False, device: str = "cpu"):
     """The planner of ``spec`` on its (fitted) model, with the env's cost and brake fallback."""
     from torchrl_park.planning.cem import CEMConfig
-    from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.factory import default_cem, default_drop, make_planner
     from torchrl_park.planning.fallback import BrakePolicy
     from torchrl_park.planning.rollout import IntervalConfig
@@ -257,8 +295,10 @@ def build_policy(spec: ExperimentSpec, env: EnvSpec, seed: int, artifact: dict |
     cem = drop = interval = None
     if spec.planner == "drop":
         drop = default_drop(env.dt, **({"budget": QUICK_DROP_BUDGET} if quick else {}))
-    elif spec.notebook_cem:
+    elif spec.cem == "notebook":
         cem = CEMConfig.notebook(seed=seed)
+    elif spec.cem == "notebook_5_steps":
+        cem = CEMConfig.notebook(seed=seed, horizon=5, action_repeat=1)
     else:
         cem = default_cem(spec.planner, seed=seed, dt=env.dt, **{**(QUICK_CEM if quick else {}), **overrides})
     if spec.planner == "interval":
@@ -266,8 +306,46 @@ def build_policy(spec: ExperimentSpec, env: EnvSpec, seed: int, artifact: dict |
         interval = IntervalConfig(state_epsilon=eps)
     max_acceleration = (env.dynamics.max_acceleration if env.dynamics is not None
                         else exact_dynamics(env).max_acceleration)
-    return make_planner(spec.planner, model, cem=cem, cost=CostConfig.for_env(env), interval=interval,
+    return make_planner(spec.planner, model, cem=cem, cost=planning_cost(spec, env, model), interval=interval,
                         drop=drop, device=device, fallback=BrakePolicy.to_stop(max_acceleration, env.dt))
+
+
+def turning_geometry(model, env: EnvSpec) -> tuple[float, float]:
+    """(wheelbase, full-lock steering) the cost-to-go lattice turns with: the *model's* car — the
+    fitted physics prior's (a set's mean), the exact car's for the oracle — never the env's
+    for a learned model; models without a car (structured, residual) get the prior's generic
+    starting car (``world_models.GENERIC_CAR``)."""
+    from torchrl_park.models.bicycle import KinematicBicycleModel
+    from torchrl_park.models.highway_vehicle import HighwayVehicleModel
+    from torchrl_park.models.world_models import GENERIC_CAR
+
+    inner = getattr(model, "stacked", None)
+    if inner is None and getattr(model, "num_members", 0):
+        members = list(getattr(model, "members", []) or [])
+        inner = members[0] if members else None
+    car = inner if inner is not None else model
+    if hasattr(car, "turning_geometry"):
+        return car.turning_geometry()
+    if isinstance(car, (KinematicBicycleModel, HighwayVehicleModel)):
+        exact = exact_dynamics(env)
+        wheelbase = getattr(exact, "wheelbase", None) or exact.length
+        return float(wheelbase), min(float(getattr(exact, "steering_gain", 1.0)), 1.0) * float(exact.max_steering)
+    return GENERIC_CAR.wheelbase, min(GENERIC_CAR.steering_gain, 1.0) * GENERIC_CAR.max_steering
+
+
+def planning_cost(spec: ExperimentSpec, env: EnvSpec, model):
+    """The planner's cost: ours (the env's goal weights, crash against the observed obstacles,
+    the cost-to-go with the model's turning geometry) or the notebook's plain goal reward."""
+    from torchrl_park.planning.cost import CostConfig
+    from torchrl_park.planning.cost_to_go import CostToGoConfig
+
+    if spec.cost == "goal":
+        return CostConfig.for_env(env, collision=False, cost_to_go_weight=0.0, reward_floor=math.inf)
+    wheelbase, max_steering = turning_geometry(model, env)
+    overrides = {"cost_to_go": CostToGoConfig(wheelbase=wheelbase, max_steering=max_steering)}
+    if spec.cost_to_go_weight is not None:
+        overrides["cost_to_go_weight"] = float(spec.cost_to_go_weight)
+    return CostConfig.for_env(env, **overrides)
 
 
 # ---- the method catalogue's glue (module-level, so methods pickle by reference) ---------------

@@ -91,6 +91,10 @@ class Method:
     ``torchrl_park.models.train.open_loop_error`` on transitions of ``context.eval_env_factory``."""
     experiment: ExperimentSpec | None = None
     """The experiment this method is (model, training, planner); see the module docstring."""
+    requires: tuple[str, ...] = ()
+    """Optional packages the method imports (e.g. ``("ompl",)``); ``missing()`` names the absent ones."""
+    extra: str = ""
+    """The optional extra that installs them (``pip install "torchrl_park[<extra>]"``)."""
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name or "," in self.name:
@@ -119,6 +123,12 @@ class Method:
 
     def supports(self, env_kind: str) -> bool:
         return env_kind in self.env_kinds
+
+    def missing(self) -> list[str]:
+        """The packages of ``requires`` that are not installed (nothing is imported)."""
+        import importlib.util
+
+        return [name for name in self.requires if importlib.util.find_spec(name) is None]
 
 
 METHODS: dict[str, Method] = {}

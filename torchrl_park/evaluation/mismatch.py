@@ -19,7 +19,7 @@ from __future__ import annotations
 from torchrl_park.envs.dynamics import CarDynamics
 from torchrl_park.envs.registry import NOMINAL, PERTURBABLE, Perturbation
 
-__all__ = ["NOMINAL", "PERTURBABLE", "Perturbation", "default_suite", "select"]
+__all__ = ["NOMINAL", "PERTURBABLE", "Perturbation", "default_suite", "select", "unknown_car"]
 
 
 def default_suite(quick: bool = False, nominal: CarDynamics | None = None) -> list[Perturbation]:
@@ -64,3 +64,19 @@ def select(suite: list[Perturbation], names) -> list[Perturbation]:
     if unknown:
         raise ValueError(f"unknown perturbation(s) {unknown}; allowed: {list(by_name)}")
     return [by_name[n] for n in names]
+
+
+def unknown_car(nominal: CarDynamics | None = None) -> Perturbation:
+    """The unknown-car protocol: every evaluation episode draws its own car (from the episode's
+    seed, so the same episode always gets the same car) that no model was trained on, uniformly
+    from wheelbase +-15%, steering gain 0.7-1.2, acceleration limit x0.6-1.2, drag +0..+0.5 (1/s)
+    and actuation lag +0..+0.25 s around ``nominal``. ParkingEnv only."""
+    car = nominal or CarDynamics()
+    ranges = {
+        "wheelbase": (car.wheelbase * 0.85, car.wheelbase * 1.15),
+        "steering_gain": (0.7, 1.2),
+        "max_acceleration": (car.max_acceleration * 0.6, car.max_acceleration * 1.2),
+        "drag": (car.drag, car.drag + 0.5),
+        "actuation_lag": (car.actuation_lag, car.actuation_lag + 0.25),
+    }
+    return Perturbation("unknown_car", randomization=ranges, size=1.0)

@@ -37,6 +37,7 @@ from torchrl_park.envs.registry import ENV_NAMES, NOMINAL, EnvFactory, Perturbat
 from torchrl_park.evaluation.episodes import EVAL_SEED_BASE, evaluate_policy
 from torchrl_park.evaluation.methods import Method, MethodContext
 from torchrl_park.evaluation.metrics import TIMING_FIELDS, EpisodeMetrics, summarize
+from torchrl_park.evaluation.seeds import eval_seed
 from torchrl_park.seeding import seed_everything, stable_seed
 
 BACKENDS = ("process", "ray", "serial")
@@ -221,8 +222,11 @@ class _Executor:
             import ray
 
             if not ray.is_initialized():
-                kwargs = {"address": self.ray_address} if self.ray_address else {
-                    "num_cpus": self.workers, "include_dashboard": False}
+                if self.ray_address:  # an existing cluster: it has its own resources
+                    kwargs = {"address": self.ray_address}
+                else:  # a private local instance on loopback, even when a cluster is running
+                    kwargs = {"address": "local", "num_cpus": self.workers, "include_dashboard": False,
+                              "_node_ip_address": "127.0.0.1"}
                 ray.init(log_to_driver=False, **kwargs)
                 self._started_ray = True
             self._ray = ray
@@ -316,7 +320,9 @@ def run_jobs(jobs: Sequence[Job], backend: str = "process", workers: int = 2,
 def make_grid(methods: Sequence[Method], envs: Sequence[str], seeds: Sequence[int],
               perturbations: Sequence[Perturbation], **job_options) -> list[Job]:
     """Every applicable (method, env, seed, perturbation) job: a method runs only on env kinds it
-    supports, and dynamics perturbations only on ParkingEnv (highway-env gets nominal + noise)."""
+    supports, and dynamics perturbations only on ParkingEnv (highway-env gets nominal + noise).
+    Training seed s is evaluated on its own episodes (``seeds.eval_seed(s) + i``, the same for
+    every method and condition), so episodes pooled over training seeds are unique."""
     jobs = []
     for method in methods:
         for env in envs:
@@ -324,9 +330,10 @@ def make_grid(methods: Sequence[Method], envs: Sequence[str], seeds: Sequence[in
             if not method.supports(kind):
                 continue
             for seed in seeds:
+                options = {"eval_seed": eval_seed(int(seed)), **job_options}
                 for perturbation in perturbations:
                     if perturbation.applies_to(kind):
-                        jobs.append(Job(method, env, int(seed), perturbation, **job_options))
+                        jobs.append(Job(method, env, int(seed), perturbation, **options))
     return jobs
 
 

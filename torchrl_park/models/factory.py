@@ -24,7 +24,8 @@ highway-env's vehicle for a ``HighwayVehicleParams``); the others are learned.""
 
 
 def make_world_model(kind: str, *, ensemble_size: int = 1, seed: int = 0, dt: float = 0.1,
-                     substeps: int = 5, dynamics: CarDynamics | HighwayVehicleParams | None = None) -> nn.Module:
+                     substeps: int = 5, dynamics: CarDynamics | HighwayVehicleParams | None = None,
+                     **model_kwargs) -> nn.Module:
     """An unfitted world model (or an ``Ensemble`` of ``ensemble_size`` members, seeds seed..seed+K-1).
 
     ``dt`` is the env's decision period (ParkingEnv 0.1 s, highway-env parking 0.2 s). The
@@ -32,6 +33,7 @@ def make_world_model(kind: str, *, ensemble_size: int = 1, seed: int = 0, dt: fl
     ignores ``dt``/``substeps`` for a ``HighwayVehicleParams`` (which carries its own
     frequencies). ``prior_residual`` with a ``HighwayVehicleParams`` gets highway-env's prior
     structure (``highway_prior``: its period, sub-steps, velocity convention and documented limits).
+    ``model_kwargs`` go to the learned model's constructor (e.g. ``state_scale`` of the structured model).
     """
     check_choice("model", kind, MODEL_KINDS)
     if isinstance(ensemble_size, bool) or not isinstance(ensemble_size, int) or ensemble_size < 1:
@@ -40,6 +42,8 @@ def make_world_model(kind: str, *, ensemble_size: int = 1, seed: int = 0, dt: fl
         if ensemble_size > 1:
             raise ValueError("model 'oracle' is one exact car: ensemble_size must be 1 (a set of exact "
                              f"cars is exact_model_set), got {ensemble_size}")
+        if model_kwargs:
+            raise ValueError(f"model 'oracle' takes no model options, got {sorted(model_kwargs)}")
         if isinstance(dynamics, HighwayVehicleParams):
             return HighwayVehicleModel(dynamics)
         return KinematicBicycleModel(dynamics or CarDynamics(), dt=dt, substeps=substeps)
@@ -50,6 +54,7 @@ def make_world_model(kind: str, *, ensemble_size: int = 1, seed: int = 0, dt: fl
     }[kind]
     if kind == "prior_residual" and isinstance(dynamics, HighwayVehicleParams):
         kwargs = highway_prior(dynamics)
+    kwargs = {**kwargs, **model_kwargs}
     if ensemble_size > 1:
         return make_ensemble(cls, ensemble_size, seed=seed, **kwargs)
     with torch.random.fork_rng(devices=[]):

@@ -107,11 +107,12 @@ class HighwayVehicleModel(nn.Module):
 def highway_prior(params: HighwayVehicleParams | None = None) -> dict:
     """``PriorResidualModel`` kwargs for a physics prior with highway-env's *structure*.
 
-    Fixed: the decision period and sub-steps, the velocity convention (along the heading) and
-    the limits the action space and vehicle class document (+-45 deg steering, +-40 m/s). The
-    *learned* parameters (wheelbase, acceleration, drag, steering gain) keep
-    ``PriorResidualModel``'s generic starting values (ParkingEnv's car) and are fitted to data,
-    so the prior is not the oracle in disguise.
+    Fixed: the decision period and sub-steps, the velocity convention (along the heading), the
+    steering limit the action space documents (+-45 deg) and no rolling resistance. The speed
+    limits start at the documented +-40 m/s; the other *learned* parameters (wheelbase,
+    acceleration, drag, steering gain) start at ``PriorResidualModel``'s generic car
+    (``world_models.GENERIC_CAR``) and are fitted to data, so the prior is not the oracle in
+    disguise.
     """
     p = params or HighwayVehicleParams()
     return {"dt": p.dt, "substeps": p.simulation_frequency // p.policy_frequency,

@@ -27,6 +27,10 @@ from torchrl_park.models.noise import NoiseAugmentation
 NEXT_OBSERVATION = ("next", OBSERVATION)
 
 
+NOTEBOOK_STATE_SCALE = (100.0, 100.0, 5.0, 5.0, 1.0, 1.0)
+"""highway-env's ``parking-v0`` observation scales: the notebook's state units are metres / these."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Options of ``fit_world_model``."""
@@ -49,6 +53,12 @@ class TrainConfig:
     """Call ``model.fit_normalization`` on the training split first (models that have one)."""
     grad_clip: float | None = None
     """Clip the global gradient norm to this value; ``None`` = no clipping."""
+    keep_best: bool = True
+    """Restore the weights of the epoch with the lowest validation MSE (False: keep the last
+    epoch's, as the notebook does)."""
+    loss_scale: tuple[float, ...] | None = None
+    """Per-state-dim divisor of the prediction error in the training loss: the MSE is taken in
+    those units (the notebook's: highway-env's normalised ``x/100, y/100, vx/5, vy/5, cos, sin``)."""
     seed: int = 0
     """Seed of the shuffling / bootstrap generator (model initialisation is the caller's)."""
     device: str = "cpu"
@@ -63,11 +73,17 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.lr must be > 0, got {self.lr}")
         if self.patience is not None and self.patience < 1:
             raise ValueError(f"TrainConfig.patience must be >= 1 or None, got {self.patience}")
+        if self.loss_scale is not None and (len(self.loss_scale) != 6 or not all(
+                math.isfinite(v) and v > 0 for v in self.loss_scale)):
+            raise ValueError(f"TrainConfig.loss_scale must be None or 6 finite values > 0, got {self.loss_scale!r}")
 
     @classmethod
     def notebook(cls, **changes) -> TrainConfig:
-        """The highway-env notebook's schedule: full batch, 1500 epochs, Adam lr 0.01, no early stop."""
-        return cls(**{"epochs": 1500, "batch_size": None, "lr": 0.01, "patience": None, **changes})
+        """The highway-env notebook's schedule: full batch, 1500 epochs, Adam lr 0.01, no early
+        stop, the last epoch's weights, MSE in highway-env's normalised units (its validation
+        split is only plotted, so train it on all transitions: ``fit_world_model(m, data, data)``)."""
+        return cls(**{"epochs": 1500, "batch_size": None, "lr": 0.01, "patience": None, "keep_best": False,
+                      "loss_scale": NOTEBOOK_STATE_SCALE, **changes})
 
 
 @dataclass
@@ -163,7 +179,8 @@ def fit_world_model(model: nn.Module, train_data, val_data, config: TrainConfig 
                     noise: NoiseAugmentation | None = None, progress: bool = True) -> TrainHistory:
     """Fit ``model`` in place with MSE (the report's loss, or its modified loss with ``noise``).
 
-    Keeps the weights of the epoch with the lowest clean validation MSE.
+    Keeps the weights of the epoch with the lowest clean validation MSE (``keep_best``), or the
+    last epoch's.
     """
     config = config or TrainConfig()
     if noise is not None and not isinstance(noise, NoiseAugmentation):
@@ -188,6 +205,7 @@ def fit_world_model(model: nn.Module, train_data, val_data, config: TrainConfig 
     else:
         members_rows = torch.arange(n).expand(k, n)
     batch = n if config.batch_size is None else min(config.batch_size, n)
+    loss_scale = None if config.loss_scale is None else torch.tensor(config.loss_scale, dtype=obs.dtype, device=device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     history = TrainHistory()
     best_state = copy.deepcopy(model.state_dict())
@@ -205,7 +223,8 @@ def fit_world_model(model: nn.Module, train_data, val_data, config: TrainConfig 
             if noise_generator is not None:
                 o, a = noise.perturb(o, a, noise_generator)
             pred = _predict(model, o, a, per_member=ensemble)
-            per_member = ((pred - y) ** 2).mean(dim=(-1, -2)) if ensemble else ((pred - y) ** 2).mean()
+            error = pred - y if loss_scale is None else (pred - y) / loss_scale
+            per_member = (error ** 2).mean(dim=(-1, -2)) if ensemble else (error ** 2).mean()
             # Summing member losses gives every member its own gradient: K fits in one step.
             loss = per_member.sum()
             optimizer.zero_grad(set_to_none=True)
@@ -237,7 +256,8 @@ def fit_world_model(model: nn.Module, train_data, val_data, config: TrainConfig 
             history.stopped_early = True
             break
     bar.close()
-    model.load_state_dict(best_state)
+    if config.keep_best:
+        model.load_state_dict(best_state)
     model.eval()
     history.seconds = time.perf_counter() - start_time
     return history

@@ -117,15 +117,26 @@ class StructuredModel(WorldModel):
     the position entries, so the model is only translation invariant once A's position columns
     are learned to be 0; ``exact_translation_invariance=True`` drops those columns (not in the
     notebook, off by default).
+
+    ``state_scale``: the notebook works in highway-env's normalised units (``x/100, y/100,
+    vx/5, vy/5, cos, sin``); with ``state_scale=(100, 100, 5, 5, 1, 1)`` the A/B networks see and
+    predict normalised states (``A`` acts on the normalised state) while the module's inputs and
+    outputs stay in the contract's metres: the notebook's model, exactly, behind our units.
     """
 
-    def __init__(self, hidden_size: int = 64, dt: float = 0.1, exact_translation_invariance: bool = False):
+    def __init__(self, hidden_size: int = 64, dt: float = 0.1, exact_translation_invariance: bool = False,
+                 state_scale: tuple[float, ...] | None = None):
         super().__init__(hidden_size=hidden_size, dt=dt,
-                         exact_translation_invariance=exact_translation_invariance)
+                         exact_translation_invariance=exact_translation_invariance, state_scale=state_scale)
         if hidden_size < 1:
             raise ValueError(f"hidden_size must be >= 1, got {hidden_size}")
         if not dt > 0:
             raise ValueError(f"dt must be > 0, got {dt}")
+        if state_scale is not None:
+            state_scale = tuple(float(v) for v in state_scale)
+            if len(state_scale) != STATE_DIM or not all(math.isfinite(v) and v > 0 for v in state_scale):
+                raise ValueError(f"state_scale must be None or {STATE_DIM} finite values > 0, got {state_scale!r}")
+        self.state_scale = state_scale
         n, m = STATE_DIM, ACTION_DIM
         self.dt = float(dt)
         self.A1 = Linear(n + m, hidden_size)
@@ -143,8 +154,9 @@ class StructuredModel(WorldModel):
     # forward = head(core(features(...))): only ``core`` touches weights, and it also runs with
     # member-stacked weights ``[K, ...]`` (``Linear``, ``_member_view``), so an Ensemble
     # evaluates all members with batched matmuls and no vmap on the hot path.
-    @staticmethod
-    def features(observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def features(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        if self.state_scale is not None:
+            observation = observation / observation.new_tensor(self.state_scale)
         return torch.cat([observation, action], dim=-1)
 
     def core(self, xu: torch.Tensor) -> torch.Tensor:
@@ -157,8 +169,9 @@ class StructuredModel(WorldModel):
         dx = (A * state.unsqueeze(-2)).sum(-1) + (B * action.unsqueeze(-2)).sum(-1)
         return self.dt * dx
 
-    @staticmethod
-    def head(observation: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    def head(self, observation: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        if self.state_scale is not None:
+            out = out * out.new_tensor(self.state_scale)
         return observation + out
 
     def matrices(self, observation: torch.Tensor, action: torch.Tensor):
@@ -170,6 +183,13 @@ class StructuredModel(WorldModel):
 
     def forward_interval(self, obs_lo, obs_hi, act_lo, act_hi):
         obs_lo, obs_hi, act_lo, act_hi = _interval_inputs(obs_lo, obs_hi, act_lo, act_hi)
+        if self.state_scale is not None:  # a positive per-dim scale maps boxes to boxes
+            scale = obs_lo.new_tensor(self.state_scale)
+            lo, hi = self._forward_interval(obs_lo / scale, obs_hi / scale, act_lo, act_hi)
+            return lo * scale, hi * scale
+        return self._forward_interval(obs_lo, obs_hi, act_lo, act_hi)
+
+    def _forward_interval(self, obs_lo, obs_hi, act_lo, act_hi):
         xu = (torch.cat([obs_lo, act_lo], -1) * self.input_mask,
               torch.cat([obs_hi, act_hi], -1) * self.input_mask)
         A = _ibp_mlp(xu, [self.A1, self.A2])
@@ -355,16 +375,24 @@ class ResidualModel(WorldModel):
 # Physics prior + learned residual
 # ----------------------------------------------------------------------------------------------
 
-LEARNED_BICYCLE_PARAMS = ("wheelbase", "max_acceleration", "drag", "steering_gain")
-FIXED_BICYCLE_PARAMS = ("max_steering", "max_speed", "max_reverse_speed", "rolling_resistance")
+LEARNED_BICYCLE_PARAMS = ("wheelbase", "max_acceleration", "drag", "steering_gain", "max_speed", "max_reverse_speed")
+FIXED_BICYCLE_PARAMS = ("max_steering", "rolling_resistance")
+GENERIC_CAR = CarDynamics(length=4.3, width=1.8, wheelbase=2.3, max_steering=math.radians(40.0),
+                          steering_gain=1.2, max_acceleration=2.2, max_speed=3.6, max_reverse_speed=2.5,
+                          drag=0.13, rolling_resistance=0.0)
+"""Where the physics prior starts: a generic compact car that is *not* ParkingEnv's
+(``CarDynamics()``): wheelbase 2.3 m (-18%), acceleration 2.2 m/s^2 (-27%), drag 0.13 1/s
+(+30%), steering gain 1.2 (+20%), speed limits 3.6 / 2.5 m/s (+20% / +25%); every one of these
+is fitted. Fixed structure: the steering limit 40 deg (the gain scales into it) and no rolling
+resistance."""
 
 
 class PriorResidualModel(WorldModel):
     """Kinematic bicycle with fitted positive parameters plus a small car-frame residual network.
 
-    The learned parameters (``wheelbase``, ``max_acceleration``, ``drag``, ``steering_gain``)
-    are stored as logs so they stay positive; they start at ``CarDynamics()`` defaults (or the
-    values given). The residual's last layer starts at zero, so an untrained model *is* the
+    The learned parameters (``LEARNED_BICYCLE_PARAMS``: wheelbase, acceleration, drag, steering
+    gain, speed limits) are stored as logs so they stay positive; they start at ``GENERIC_CAR``
+    (or the values given), not at the simulator's car. The residual's last layer starts at zero, so an untrained model *is* the
     prior; ``residual_scale`` bounds how far the network may move the prediction per step.
     ``velocity_along_heading`` picks how the car reports its velocity (see ``bicycle_step``):
     False for ParkingEnv, True for highway-env (``modules.highway_vehicle.highway_prior``).
@@ -373,7 +401,7 @@ class PriorResidualModel(WorldModel):
     def __init__(self, hidden_size: int = 32, dt: float = 0.1, substeps: int = 5,
                  residual_scale: float = 0.1, velocity_along_heading: bool = False,
                  **bicycle_params: float):
-        defaults = CarDynamics()
+        defaults = GENERIC_CAR
         allowed = LEARNED_BICYCLE_PARAMS + FIXED_BICYCLE_PARAMS
         unknown = set(bicycle_params) - set(allowed)
         if unknown:
@@ -403,6 +431,12 @@ class PriorResidualModel(WorldModel):
         params = {name: getattr(self, f"log_{name}").exp() for name in LEARNED_BICYCLE_PARAMS}
         params.update({name: getattr(self, name) for name in FIXED_BICYCLE_PARAMS})
         return params
+
+    def turning_geometry(self) -> tuple[float, float]:
+        """(wheelbase, full-lock steering angle) of the fitted car: the turning radius the
+        cost-to-go plans with (the steering gain scales into the fixed limit)."""
+        p = {k: float(v.detach().double().mean()) for k, v in self.physical_params().items()}
+        return p["wheelbase"], min(p["steering_gain"], 1.0) * p["max_steering"]
 
     # forward = head(core(features(...))), as for the other models: an Ensemble runs ``core`` on
     # member-stacked weights and parameters (one batched computation, no vmap on the hot path).

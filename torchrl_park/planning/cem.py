@@ -78,19 +78,21 @@ class CEMConfig:
 
     @classmethod
     def notebook(cls, **overrides) -> CEMConfig:
-        """highway-env's ``parking_model_based.ipynb`` ``cem_planner`` defaults, exactly:
-        horizon 5, population 100, selection (top_k) 10, iterations 5, N(0, 1) restart every
-        decision, elite std with ``unbiased=False``, act on the final mean's first action,
-        undiscounted sum of rewards."""
-        return replace(cls(horizon=5, population=100, top_k=10, iterations=5), **overrides)
+        """highway-env's ``parking_model_based.ipynb`` ``cem_planner``, exactly: 5 action knots
+        each held for 5 model steps (``predict_trajectory(..., action_repeat=5)``: 25 predicted
+        steps, 5 s on parking-v0), population 100, selection (top_k) 10, iterations 5, N(0, 1)
+        restart every decision, elite std with ``unbiased=False``, act on the final mean's first
+        action; the notebook scores with the plain goal reward summed undiscounted (the cost's
+        business: ``experiment.planning_cost`` with ``cost="goal"``)."""
+        return replace(cls(horizon=25, action_repeat=5, population=100, top_k=10, iterations=5), **overrides)
 
     @classmethod
     def improved(cls, **overrides) -> CEMConfig:
         """Our default: a 4 s look-ahead searched in 0.4 s knots (action repeat 4), warm start,
         std floor, momentum, coloured noise, elites kept, act on the best candidate.
 
-        The long horizon matters more than anything else on ParkingEnv: with the notebook's
-        0.5 s look-ahead the car lines up with the slot but stalls beside it (a lateral offset
+        The long horizon matters more than anything else on ParkingEnv: with a 0.5 s look-ahead
+        (5 unheld steps) the car lines up with the slot but stalls beside it (a lateral offset
         is a local minimum of the goal reward over a short horizon)."""
         base = cls(horizon=40, population=100, top_k=10, iterations=3, init_std=1.0,
                    min_std=0.05, momentum=0.1, warm_start=True, warm_start_std=0.5,
