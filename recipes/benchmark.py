@@ -35,7 +35,8 @@ from torchrl_park import validation as V
 from torchrl_park.envs.registry import ENV_NAMES  # NumPy + pymunk: no torch
 
 QUICK_ENVS = "perpendicular,parking-v0"
-HEADLINE_ENV = "parking-v0"
+HEADLINE_ENVS = ("parking-v0", "parking-v0-parked")
+"""The headline cells (nominal): highway-env's own lot, and one with 10 parked cars run to the strict test."""
 FULL_PERTURBATIONS = ",".join(("nominal", "wheelbase_severe", "steering_gain_severe", "actuation_lag_severe",
                                "obs_noise_severe", "action_noise_severe", "combined_severe"))
 """Full mode's suite (7 conditions): wheelbase, steering gain, actuation lag, observation and
@@ -43,20 +44,26 @@ action noise singly at their severe level, and everything combined (severe). Cut
 minutes on 2 shared cores: the mild levels (``combined_mild`` included), ``drag_severe`` and
 ``max_acceleration_severe`` (speed terms, still inside ``combined_severe``); ``--perturbations``
 takes any names of ``default_suite()``."""
-FULL_ENVS = "parking-v0,perpendicular,parallel,pillars"
+FULL_ENVS = "parking-v0,parking-v0-parked,perpendicular,parallel,pillars"
 FULL_SUITE_ENVS = "parking-v0,perpendicular"
+ABLATION_ENVS = ("parking-v0", "perpendicular")
+"""Where the cost-to-go ablations (``<method>/no-ctg``) run, nominal only."""
 """Envs that get the whole mismatch suite in full mode; the others (parallel, pillars) run
 nominal only. Parallel's suite alone would cost ~25 min on 2 cores (its robust-planner
 episodes run to the 30 s limit); ``--suite-envs parking-v0,perpendicular,parallel`` runs it."""
-FULL_METHODS = ",".join(("notebook", "residual+cem", "residual+noise+cem", "prior+cem", "ensemble+robust",
-                         "interval", "drop", "oracle+cem", "oracle+robust"))
-"""Full mode's methods: the issue's (the brake / random floors are cut: 0% success, and on
-parking-v0's 100 headline episodes they cost as much as a planner); ``--methods`` adds them."""
-FULL_SEEDS, FULL_SUITE_SEEDS, FULL_EPISODES, FULL_HEADLINE_EPISODES, FULL_MAX_SECONDS = 2, 1, 10, 50, 30.0
+FULL_METHODS = ",".join(("notebook", "structured+cem", "prior+notebook-cem", "structured+5-step-cem",
+                         "residual+cem", "residual+noise+cem", "prior+cem", "ensemble+robust",
+                         "interval", "drop", "oracle+cem", "oracle+robust", "rs+tracker", "nmpc",
+                         "prior+cem/no-ctg", "ensemble+robust/no-ctg", "oracle+cem/no-ctg"))
+"""Full mode's methods: the catalogue's, the notebook 2x2 (structured / prior model x notebook /
+improved CEM), the users' alternatives, and cost-to-go ablations (the brake / random floors are
+cut: 0% success, and on parking-v0's headline episodes they cost as much as a planner);
+``--methods`` adds any registered method."""
+FULL_SEEDS, FULL_SUITE_SEEDS, FULL_EPISODES, FULL_HEADLINE_EPISODES, FULL_MAX_SECONDS = 3, 1, 30, 34, 30.0
 QUICK_MAX_SECONDS = 20.0
-"""Full-mode defaults, sized for <= 60 minutes on 2 cores: 2 training seeds x 50 fixed
-episodes on nominal parking-v0 (100 pooled, the headline), 1 seed x 10 episodes (one batched
-call) on every other cell, episodes cut at 30 s of simulated time (ParkingEnv's own limit,
+"""Full-mode defaults, sized for the counts a reviewer can trust, not for 2 cores (run it on the
+Ray backend): 3 training seeds x 34 episodes on nominal parking-v0 (102 unique episodes: each
+training seed has its own, ``seeds.eval_seed``), 1 seed x 30 episodes on every other cell, episodes cut at 30 s of simulated time (ParkingEnv's own limit,
 300 decisions; 150 decisions on parking-v0, whose own limit is 100 s; a cut episode counts as
 a timeout)."""
 
@@ -126,11 +133,20 @@ BACKENDS = ("process", "ray", "serial")
 """= ``torchrl_park.evaluation.runner.BACKENDS``."""
 
 
+def selectable_conditions() -> list:
+    """Every condition ``--perturbations`` may name: the mismatch suite and the unknown-car protocol."""
+    from torchrl_park.evaluation.mismatch import (  # NumPy + pymunk: no torch
+        default_suite,
+        unknown_car,
+    )
+
+    return [*default_suite(quick=False), unknown_car()]
+
+
 def check_options(options: BenchmarkOptions) -> None:
     """Every option as given (before ``resolved``), cheaply: ``validation.OptionError`` naming it.
     Method names are :func:`check_methods`' (after the catalogue and ``--method-modules`` are
     imported, before any work)."""
-    from torchrl_park.evaluation.mismatch import default_suite  # NumPy + pymunk: no torch
 
     V.output_folder("out", options.out)
     modules = V.names("method_modules", options.method_modules)
@@ -138,7 +154,7 @@ def check_options(options: BenchmarkOptions) -> None:
     envs = V.names("envs", options.envs, ENV_NAMES)
     if options.envs is not None and not envs:
         raise V.OptionError("--envs names no env")
-    V.names("perturbations", options.perturbations, [p.name for p in default_suite(quick=False)])
+    V.names("perturbations", options.perturbations, [p.name for p in selectable_conditions()])
     suite_envs = V.names("suite_envs", options.suite_envs, ENV_NAMES)
     for name in ("seeds", "episodes", "headline_episodes", "episodes_per_batch"):
         V.positive_int(name, getattr(options, name), none=True)
@@ -246,7 +262,8 @@ def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -
         f"({options.workers} workers); {len(results)} jobs in {wall_s:.0f} s.",
         f"Training seeds {options.first_seed}..{options.first_seed + options.seeds - 1}; "
         f"{options.episodes} evaluation episodes per job ({options.headline_episodes} on nominal "
-        f"{HEADLINE_ENV}; env seeds from EVAL_SEED_BASE), "
+        f"{' and '.join(HEADLINE_ENVS)}; training seed s gets its own env seeds from "
+        f"seeds.eval_seed(s) = EVAL_SEED_BASE + {10_000} s, so pooled episodes are unique), "
         f"episodes cut at {options.max_seconds:g} s of simulated time" if options.max_seconds else
         "episodes run to the env's own limit",
         f"; {options.episodes_per_batch} episodes per batch (planning ms is then the time of one "
@@ -303,14 +320,21 @@ def build_jobs(options: BenchmarkOptions) -> list:
     outside ``suite_envs``), with the headline cells (nominal ``parking-v0``) at
     ``headline_episodes`` and the other cells run for the first ``suite_seeds`` training seeds
     only; episodes cut at ``max_seconds`` of each env's simulated time."""
+    from torchrl_park.evaluation.catalogue import NO_COST_TO_GO
     from torchrl_park.evaluation.methods import get_methods
     from torchrl_park.evaluation.mismatch import default_suite, select
     from torchrl_park.evaluation.runner import make_grid
 
     methods = get_methods(_names(options.methods) or None)
+    if not options.methods:  # quick: every registered method but the ablations
+        methods = [m for m in methods if not m.name.endswith(NO_COST_TO_GO)]
+    for method in [m for m in methods if m.missing()]:
+        print(f"skipping {method.name}: needs {', '.join(method.missing())} "
+              f"(pip install \"torchrl_park[{method.extra or method.requires[0]}]\")", flush=True)
+    methods = [m for m in methods if not m.missing()]
     suite = default_suite(quick=options.quick)
     if options.perturbations:
-        suite = select(default_suite(quick=False), _names(options.perturbations))
+        suite = select(selectable_conditions(), _names(options.perturbations))
     seeds = list(range(options.first_seed, options.first_seed + options.seeds))
     envs = _names(options.envs)
     jobs = make_grid(methods, envs, seeds, suite, num_episodes=options.episodes, quick=options.quick,
@@ -322,10 +346,12 @@ def build_jobs(options: BenchmarkOptions) -> list:
     if unknown:
         raise ValueError(f"--suite-envs {unknown} are not among --envs {envs}")
     jobs = [dataclasses.replace(j, max_steps=max_steps(j.env, options.max_seconds)) for j in jobs
-            if j.env in suite_envs or j.perturbation.name == "nominal"]
+            if (j.env in suite_envs or j.perturbation.name == "nominal")
+            and (not j.method.name.endswith(NO_COST_TO_GO)
+                 or (j.env in ABLATION_ENVS and j.perturbation.name == "nominal"))]
 
     def headline(job):
-        return job.env == HEADLINE_ENV and job.perturbation.name == "nominal"
+        return job.env in HEADLINE_ENVS and job.perturbation.name == "nominal"
 
     suite_seeds = set(seeds[: options.suite_seeds or len(seeds)])
     jobs = [dataclasses.replace(j, num_episodes=options.headline_episodes) if headline(j) else j

@@ -102,8 +102,11 @@ class Options:
     differ): reuse its model.pt and its finished episodes."""
     device: str = "cpu"
     """Torch device for the models and planners (the simulators run on the CPU)."""
-    threads: int = 2
-    """torch.set_num_threads for this process."""
+    threads: int = 1
+    """CPU threads of torch and of MKL/OpenMP (set before torch loads). 1 by measurement: on a
+    loaded 2-core machine one robust-CEM decision took 20x longer with 2 threads than with 1
+    (their teams spin against the other load); on an idle machine 2 threads gained little for
+    these small matmuls (see the README's threads row)."""
     rerun: bool = True
     """Log every evaluation episode to rollouts.rrd (headless)."""
     progress: bool = True
@@ -239,6 +242,8 @@ def main(argv: list[str] | None = None) -> Path:
     options = V.parse_cli(Options, argv, description=__doc__.splitlines()[0])
     try:
         check_options(options)  # cheap: no torch yet
+        for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # torch.set_num_threads misses MKL's vector math
+            os.environ.setdefault(name, str(options.threads))
         experiment = experiment_of(options)  # the catalogue: method name, ExperimentSpec's rules
     except ValueError as error:  # a bad option: one clear line, no traceback, no work done
         V.fail(error)

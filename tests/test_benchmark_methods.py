@@ -183,13 +183,17 @@ def test_full_mode_grid_is_the_planned_one():
     recipe = load_recipe()
     options = recipe.parse_options([]).resolved()
     jobs = recipe.build_jobs(options)
-    headline = [j for j in jobs if j.env == "parking-v0" and j.perturbation.name == "nominal"]
+    headline = [j for j in jobs if j.env in recipe.HEADLINE_ENVS and j.perturbation.name == "nominal"]
     others = [j for j in jobs if j not in headline]
-    assert {j.seed for j in headline} == set(range(options.seeds)) and options.seeds >= 2
+    assert {j.seed for j in headline} == set(range(options.seeds)) and options.seeds >= 3
     assert all(j.num_episodes == options.headline_episodes for j in headline)
-    assert options.headline_episodes * options.seeds >= 100
-    assert {j.seed for j in others} == {0} and all(j.num_episodes == options.episodes for j in others)
-    assert {j.method.name for j in jobs} == set(recipe.FULL_METHODS.split(","))
+    assert options.headline_episodes * options.seeds >= 100  # unique: each seed has its own episodes
+    assert len({(j.env, j.method.name, j.eval_seed) for j in headline}) == len(headline)
+    assert {j.seed for j in others} == {0} and all(j.num_episodes == options.episodes >= 30 for j in others)
+    available = {m for m in recipe.FULL_METHODS.split(",") if not METHODS[m].missing()}
+    assert {j.method.name for j in jobs} == available
+    ablations = [j for j in jobs if j.method.name.endswith("/no-ctg")]
+    assert ablations and all(j.env in recipe.ABLATION_ENVS and j.perturbation.name == "nominal" for j in ablations)
     assert not any(j.env == "parking-v0" and j.perturbation.dynamics_changes for j in jobs)
     names = {j.perturbation.name for j in jobs if j.env == "perpendicular"}
     assert {"nominal", "combined_severe", "steering_gain_severe", "obs_noise_severe"} <= names
