@@ -17,7 +17,11 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from torchrl_park import validation as V
-from torchrl_park.envs.registry import ENV_NAMES, HIGHWAY_ENV_NAME  # NumPy + pymunk: no torch
+from torchrl_park.envs.registry import (  # NumPy + pymunk: no torch
+    ENV_NAMES,
+    HIGHWAY_ENV_NAME,
+    HIGHWAY_VARIANTS,
+)
 
 
 @dataclass
@@ -49,8 +53,9 @@ def check_options(options: CollectOptions) -> None:
     V.real("duration", options.duration, 0.0, low_open=True, none=True)
     V.positive_int("num_envs", options.num_envs)
     for name in ("vehicles_count", "duration"):
-        if getattr(options, name) is not None and options.env != HIGHWAY_ENV_NAME:
-            raise V.OptionError(f"{V.flag(name)} is a {HIGHWAY_ENV_NAME} option; env {options.env!r} does not use it")
+        if getattr(options, name) is not None and options.env not in HIGHWAY_VARIANTS:
+            raise V.OptionError(f"{V.flag(name)} is a highway-env option ({', '.join(HIGHWAY_VARIANTS)}); "
+                                f"env {options.env!r} does not use it")
     V.output_file("out", options.out)
 
 

@@ -78,7 +78,8 @@ class Options:
     num_transitions: int | None = None
     """Random transitions to fit the model on (action repeat 2, as in the notebook); None = 2000."""
     episodes: int = 10
-    """Evaluation episodes (fixed seeds from EVAL_SEED_BASE: the same lots for every run)."""
+    """Evaluation episodes (fixed env seeds seeds.eval_seed(seed) + i, as the benchmark's job for
+    this training seed: the same lots for every run)."""
     max_steps: int | None = None
     """Decisions per episode at most; None = the env's own time limit."""
     horizon: int | None = None
@@ -181,7 +182,7 @@ def check_options(options: Options) -> None:
         V.real(name, getattr(options, name), 0.0)
     check_noise(options)
     V.integer("num_transitions", options.num_transitions, 100, none=True)
-    V.integer("episodes", options.episodes, 1, 1_000_000)  # EVAL_SEED_BASE seeds apart from tuning's
+    V.integer("episodes", options.episodes, 1, 10_000)  # seeds.EVAL_STRIDE: a training seed's own episodes
     for name in ("max_steps", "horizon", "iterations"):
         V.positive_int(name, getattr(options, name), none=True)
     V.population("population", options.population)
@@ -586,9 +587,10 @@ def _run(options: Options, experiment: ExperimentSpec, state: dict) -> None:
     import torch
 
     from torchrl_park.envs.registry import NOMINAL, env_spec
-    from torchrl_park.evaluation.episodes import EVAL_SEED_BASE, evaluate_policy
+    from torchrl_park.evaluation.episodes import evaluate_policy
     from torchrl_park.evaluation.metrics import to_markdown, write_text_atomic
     from torchrl_park.evaluation.runner import Job, build_job_policy
+    from torchrl_park.evaluation.seeds import eval_seed
     from torchrl_park.planning.preview import PlanPreview
     from torchrl_park.viz.figures import plot_loss_curves
 
@@ -599,7 +601,7 @@ def _run(options: Options, experiment: ExperimentSpec, state: dict) -> None:
     env = env_spec(options.env, options.max_steps)
     state.update(method=method, env=env)
     job = Job(method, options.env, options.seed, NOMINAL, num_episodes=options.episodes,
-              eval_seed=EVAL_SEED_BASE, max_steps=options.max_steps,
+              eval_seed=eval_seed(options.seed), max_steps=options.max_steps,
               episodes_per_batch=options.batch_episodes, device=options.device)
     batch = min(options.batch_episodes, options.episodes)
     try:
@@ -662,13 +664,13 @@ def _run(options: Options, experiment: ExperimentSpec, state: dict) -> None:
 
 def write_summary(options: Options, state: dict) -> list[str]:
     """results.md (+ trajectories.png) of the kept episodes; the names written."""
-    from torchrl_park.evaluation.episodes import EVAL_SEED_BASE
     from torchrl_park.evaluation.metrics import (
         summarize,
         summary_cells,
         to_markdown,
         write_text_atomic,
     )
+    from torchrl_park.evaluation.seeds import eval_seed
     from torchrl_park.viz.figures import plot_trajectories
 
     out, log, env = state["out"], state["log"], state["env"]
@@ -682,7 +684,7 @@ def write_summary(options: Options, state: dict) -> list[str]:
         f"{summary['episodes']} of {options.episodes} evaluation episodes (the run stopped early; "
         f"--resume continues it)")
     report = [f"# robust_mpc: {method.name} on {options.env}", "",
-              f"{done} (seeds {EVAL_SEED_BASE}..), wall time {wall:.0f} s. "
+              f"{done} (env seeds {eval_seed(options.seed)}..), wall time {wall:.0f} s. "
               "Rates: % [95% Wilson interval]; times and errors: median [IQR]; smoothness in "
               "normalised action units; planning ms is one planner call, which plans the "
               f"{min(options.batch_episodes, options.episodes)} episodes that run side by side.", "", table]
