@@ -162,3 +162,18 @@ def test_highway_env_can_run_on_to_the_strict_test():
     strict = rollout["next", "is_success_strict"].squeeze(-1) | rollout["next", "crashed"].squeeze(-1)
     assert torch.equal(ended, strict)  # it ends on the strict test or a crash, not on highway's loose one
     env.close()
+
+
+def test_the_fitted_prior_is_reported_against_the_true_car(monkeypatch):
+    from torchrl_park.evaluation.runner import Job, prepare_job
+
+    monkeypatch.setattr(ex, "QUICK_TRANSITIONS", 200)
+    monkeypatch.setattr(ex, "QUICK_EPOCHS", 3)
+    monkeypatch.setattr(catalogue, "QUICK_REPORT_TRANSITIONS", 150)
+    job = Job(METHODS["prior+cem"], "perpendicular", 0, quick=True)
+    artifact = prepare_job(job)
+    assert set(artifact["fitted_car"]) >= {"wheelbase", "max_acceleration", "drag", "steering_gain"}
+    extra = METHODS["prior+cem"].report(job.context(artifact, with_eval_env=True), None)
+    true = env_spec("perpendicular").dynamics
+    assert extra["fit_wheelbase_rel_err"] == pytest.approx(artifact["fitted_car"]["wheelbase"] / true.wheelbase - 1)
+    assert "fit_full_lock_rel_err" in extra

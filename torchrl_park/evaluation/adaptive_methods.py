@@ -121,6 +121,20 @@ def build_adaptive(ctx: MethodContext):
                                  device=ctx.device, fallback=_fallback(ctx), seed=ctx.seed)
 
 
+HULL_STEPS = 5
+"""``adaptive+robust+hull``: the first 0.5 s of every candidate also checked on the sound box."""
+
+
+def build_adaptive_hull(ctx: MethodContext):
+    """``build_adaptive`` with ``SafeNominal(hull_steps=HULL_STEPS)``: a crash also where the
+    sound box of the parameter set may touch in the first ``HULL_STEPS`` steps."""
+    from torchrl_park.planning.objectives import SafeNominal
+
+    planner = build_adaptive(ctx)
+    planner.objective = SafeNominal(hull_steps=HULL_STEPS)
+    return planner
+
+
 def build_told(ctx: MethodContext):
     """``OraclePlanner``: the improved CEM on the episode's true car (needs ``expose_car``)."""
     from torchrl_park.planning.cost import CostConfig
@@ -165,6 +179,9 @@ ADAPTIVE_METHODS = (
     Method("adaptive+robust", "grey-box car, online confidence set (delta 0.05, RLS per episode from a wide "
            "offline prior) + CEM: crash if any of 5 members touches, progress on the estimate",
            build=build_adaptive, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust+hull", "adaptive+robust, and the first 0.5 s of each candidate checked on the "
+           "sound box of the whole parameter set (any point touching = crash)",
+           build=build_adaptive_hull, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("oracle+told", "the episode's true car (lag included; privileged car_params key) + improved CEM",
            build=build_told, env_kinds=("parking",)),
 )

@@ -45,6 +45,10 @@ REPORT_TRANSITIONS = 600
 """Transitions of the perturbed env collected for the multi-step model error."""
 QUICK_REPORT_TRANSITIONS = 200
 REPORT_HORIZONS = (10, 25, 50)
+REPORTED_CAR = ("wheelbase", "max_acceleration", "drag", "max_speed")
+"""Fitted physics-prior parameters reported as relative error against the true nominal car
+(and ``fit_full_lock_rel_err``: the steering gain times the prior's fixed limit, the effective
+full-lock angle, against the car's)."""
 
 
 def build_brake(context: MethodContext) -> BrakePolicy:
@@ -94,6 +98,13 @@ def report_model_error(ctx, policy) -> dict:
     model = load_model(ctx.experiment, ctx.env, ctx.seed, ctx.artifact, ctx.device)
     errors = open_loop_error(model, data, horizons=REPORT_HORIZONS)
     out = {}
+    true_car = ctx.env.dynamics  # the nominal car the model was fitted on (ParkingEnv only)
+    fitted = (ctx.artifact or {}).get("fitted_car", {})
+    if true_car is not None and fitted:
+        for name in REPORTED_CAR:
+            out[f"fit_{name}_rel_err"] = fitted[name] / getattr(true_car, name) - 1.0
+        lock = min(fitted["steering_gain"], 1.0) * fitted["max_steering"]
+        out["fit_full_lock_rel_err"] = lock / (min(true_car.steering_gain, 1.0) * true_car.max_steering) - 1.0
     for h in REPORT_HORIZONS:  # median over windows (a mean is inf once one window overflows)
         out[f"pos_err_h{h}_m"] = float(errors[h]["position_error_median"])  # NaN: no episode that long
         out[f"diverged_h{h}"] = errors[h]["diverged"] / max(errors[h]["windows"], 1)

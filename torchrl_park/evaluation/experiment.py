@@ -261,7 +261,10 @@ def prepare(spec: ExperimentSpec, env: EnvSpec, seed: int, quick: bool = False, 
         err = err.amax(0) if spec.ensemble_size > 1 else err  # worst member
         state_epsilon = torch.quantile(err.reshape(-1, err.shape[-1]), INTERVAL_QUANTILE, dim=0).tolist()
     multi = open_loop_error(model, val, horizons=VAL_HORIZONS)
-    return {"model": spec.model, "ensemble_size": spec.ensemble_size,
+    car = getattr(model, "stacked", model)  # a set's member-stacked parameters: their mean
+    fitted = ({k: float(v.detach().double().mean()) for k, v in car.physical_params().items()}
+              if hasattr(car, "physical_params") else {})
+    return {"model": spec.model, "ensemble_size": spec.ensemble_size, "fitted_car": fitted,
             "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
             "transitions": int(data.shape[0]), "epochs": len(history.val_loss),
             "train_loss": list(history.train_loss), "val_loss": list(history.val_loss),

@@ -95,6 +95,10 @@ class Method:
     """Optional packages the method imports (e.g. ``("ompl",)``); ``missing()`` names the absent ones."""
     extra: str = ""
     """The optional extra that installs them (``pip install "torchrl_park[<extra>]"``)."""
+    env_changes: tuple[tuple[str, object], ...] = ()
+    """Changes to the evaluation env's config for this method's jobs, as (field, value) pairs,
+    e.g. ``(("expose_car", True),)`` for a privileged oracle that reads the episode's true car;
+    they must change no draw (the same lots, cars and seeds as every other method's)."""
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name or "," in self.name:

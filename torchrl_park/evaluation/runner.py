@@ -107,10 +107,13 @@ class Job:
             eval_env_factory=spec.factory(self.perturbation) if with_eval_env else None)
 
     def eval_env_factory(self) -> EnvFactory:
-        """The evaluation env: the perturbed env, ``episodes_per_batch`` lots side by side."""
+        """The evaluation env: the perturbed env (with the method's ``env_changes``),
+        ``episodes_per_batch`` lots side by side."""
         batch = self.episodes_per_batch if self.episodes_per_batch > 1 else 0
-        return env_spec(self.env, self.max_steps).factory(
-            self.perturbation, seed=self.eval_seed, batch_size=min(batch, self.num_episodes))
+        spec = env_spec(self.env, self.max_steps)
+        if self.method.env_changes:
+            spec = dataclasses.replace(spec, config=dataclasses.replace(spec.config, **dict(self.method.env_changes)))
+        return spec.factory(self.perturbation, seed=self.eval_seed, batch_size=min(batch, self.num_episodes))
 
 
 @dataclass
