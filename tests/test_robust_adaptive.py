@@ -238,6 +238,8 @@ def test_methods_prepare_build_and_pickle():
     assert all(np.isfinite(v) for v in artifact["physical"].values())
     planner = am.build_adaptive(dataclasses.replace(ctx, artifact=again))
     assert isinstance(planner, RobustAdaptivePlanner) and planner.adaptive.num_axes == am.NUM_AXES
+    hull = am.build_adaptive_hull(dataclasses.replace(ctx, artifact=artifact))
+    assert isinstance(hull.objective, SafeNominal) and hull.objective.hull_steps == am.HULL_STEPS
     assert isinstance(am.build_told(ctx), OraclePlanner)
     pickle.dumps(am.ADAPTIVE_METHODS)
     with pytest.raises(ValueError, match="artifact"):
@@ -272,3 +274,38 @@ def test_rerun_logger_draws_the_set(tmp_path, prior):
     td = TensorDict({K.OBSERVATION: torch.zeros(6), K.SET_THETA: torch.zeros(7)}, [])
     with RolloutLogger(tmp_path / "bad.rrd") as logger, pytest.raises(ValueError, match="together"):
         logger._step_arrays(td)
+
+
+class _StubIntervals:
+    """A sound-box "predictor": candidate 1's box reaches the obstacle at step 1."""
+
+    def rollout(self, observation, actions):
+        n, m = actions.shape[:2]
+        lo = observation[:, None, :].expand(n, m, 6).clone()
+        hi = lo.clone()
+        hi[1, 1:, 1] = 10.0  # row 1 = env row 0, candidate 1
+        return lo, hi
+
+
+def test_safe_nominal_hull_steps_count_a_box_that_may_touch():
+    from torchrl_park.planning.objectives import _hull_crashes, safe_nominal_scores
+
+    cost = CostConfig(cost_to_go_weight=0.0)
+    planner = _FakePlanner(cost)
+    planner.interval_model = _StubIntervals
+    h = 4
+    obs = torch.tensor([[0.0, 0.0, 0.0, 0.0, 1.0, 0.0]])
+    actions = torch.zeros(1, 2, h, 2)
+    obstacles = torch.tensor([[[0.0, 10.0, 1.0, 1.0, 1.0, 0.0]]])
+    mask = torch.ones(1, 1, dtype=torch.bool)
+    crash = _hull_crashes(planner, obs, actions, obstacles, mask, 2)
+    assert crash.shape == (1, 2, 2)
+    assert crash.tolist() == [[[False, False], [False, True]]]
+    states = obs.expand(1, 1, 2, h, 6).clone()
+    goal = torch.tensor([[5.0, 0.0, 0.0, 0.0, 1.0, 0.0]])
+    scores = safe_nominal_scores(planner, states, goal, obstacles, mask, crash)
+    assert float(scores[0, 1]) < float(scores[0, 0]) - 1.0
+    with pytest.raises(ValueError, match="hull_steps"):
+        SafeNominal(hull_steps=-1)
+    with pytest.raises(TypeError, match="interval_model"):
+        _hull_crashes(_FakePlanner(cost), obs, actions, obstacles, mask, 2)

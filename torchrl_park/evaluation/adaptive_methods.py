@@ -6,6 +6,8 @@ method          model                                                       plan
 adaptive+robust grey-box car, offline prior + online confidence set at      CEM, ``SafeNominal``
                 delta=0.05 (RLS per episode), 2 longest axes + estimate     (crash: any member;
                                                                             progress: estimate)
+adaptive+robust the same, and the first 0.5 s of each candidate checked on     CEM, ``SafeNominal
++hull           the sound box of the whole parameter set                    (hull_steps=5)``
 oracle+told     the episode's true car, actuation lag included              CEM (its one member)
                 (``ExactCarSet``; privileged ``car_params`` key)
 ==============  ==========================================================  ========================
@@ -23,6 +25,12 @@ held-out unknown cars: 0.31 at weight 1, 0.70 already at 0.02, 1.0 at 0). At 0 t
 places the centre (``recentre``: the ridge's prior mean) and sets the noise scales and the
 calibrated step error; the set starts as the a-priori ball and the car's own transitions shrink
 it within seconds.
+
+``adaptive+robust+hull`` is a variant added after the first unknown-car results (collisions
+while entering the bay): on the first 10 unknown-car evaluation episodes it did worse (4/10
+strict, 2 collisions, 4 timeouts vs 7/10, 0, 3), since once a near obstacle makes every box
+"may touch", the candidates are ranked by their least-bad crash; kept for the record, not
+recommended.
 
 ``oracle+told`` reads ``car_params``, which ParkingEnv writes only when built with
 ``ParkingConfig(expose_car=True)``; the benchmark runner builds its envs from the registry's

@@ -25,6 +25,7 @@ import torch
 
 from torchrl_park.planning.cost import (
     collides,
+    collides_box,
     cull_obstacles,
     discounted_return,
     footprint_reach,
@@ -144,9 +145,21 @@ class SafeNominal(Objective):
     member (the estimate, first in every ``AdaptiveCarSet`` kind). Caution then buys safety
     (no member may touch anything) without the stalling of ``WorstCase``, whose worst member
     also scores the progress.
+
+    ``hull_steps = m > 0`` also counts as a crash any of the first m steps whose sound box
+    (``planner.interval_model()``: every car of the parameter box, widened by the calibrated
+    one-step error) may put the footprint on an obstacle: a finite member set does not cover the
+    set (their hull holds the true next state in ~8% of held-out steps, the box in 99.9%), and
+    the first steps are where a touch is decided; the box grows too fast to plan a 4 s horizon
+    on it (median 1.6 s position box: 2.3 m after 1 s of data, 0.8 m after 13 s).
     """
 
     name = "safe_nominal"
+
+    def __init__(self, hull_steps: int = 0):
+        if isinstance(hull_steps, bool) or not isinstance(hull_steps, int) or hull_steps < 0:
+            raise ValueError(f"hull_steps must be an int >= 0, got {hull_steps!r}")
+        self.hull_steps = hull_steps
 
     def check_model(self, model) -> None:
         if num_members(model) < 1:
@@ -155,12 +168,33 @@ class SafeNominal(Objective):
 
     def score(self, planner, obs, goal, obstacles, mask, actions):
         states = rollout_members(planner.model, obs, actions)  # [K, B, N, H, 6]
-        return safe_nominal_scores(planner, states, goal, obstacles, mask)
+        hull_crash = None
+        if self.hull_steps and obstacles is not None and planner.cost.collision:
+            hull_crash = _hull_crashes(planner, obs, actions, obstacles, mask, self.hull_steps)
+        return safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash)
+
+    def __repr__(self) -> str:
+        return f"SafeNominal(hull_steps={self.hull_steps})"
 
 
-def safe_nominal_scores(planner, states, goal, obstacles, mask) -> torch.Tensor:
+def _hull_crashes(planner, obs, actions, obstacles, mask, steps: int) -> torch.Tensor:
+    """``[B, N, m]``: the sound box of step t < m may touch an obstacle (``planner.interval_model()``)."""
+    make = getattr(planner, "interval_model", None)
+    if not callable(make):
+        raise TypeError(f"SafeNominal(hull_steps > 0) needs a planner with interval_model(), "
+                        f"got {type(planner).__name__}")
+    b, n, _, _ = actions.shape
+    m = min(steps, actions.shape[2])
+    lo, hi = make().rollout(obs.repeat_interleave(n, 0), actions[:, :, :m].reshape(b * n, m, actions.shape[-1]))
+    lo, hi = lo.reshape(b, n, m, -1).to(obs.dtype), hi.reshape(b, n, m, -1).to(obs.dtype)
+    return collides_box(lo, hi, obstacles[:, None, None], None if mask is None else mask[:, None, None],
+                        planner.cost)
+
+
+def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None) -> torch.Tensor:
     """``[B, N]`` scores of member trajectories ``states [K, B, N, H, 6]``: goal reward and
-    cost-to-go of member 0, a crash wherever any member collides (see ``SafeNominal``)."""
+    cost-to-go of member 0, a crash wherever any member collides (see ``SafeNominal``), or
+    where ``hull_crash [B, N, m]`` says the first m steps' box may."""
     cost = planner.cost
     nominal = states[0]  # [B, N, H, 6]
     rewards = goal_reward(nominal, goal[:, None, None, :], cost)  # [B, N, H]
@@ -171,6 +205,11 @@ def safe_nominal_scores(planner, states, goal, obstacles, mask) -> torch.Tensor:
         if obstacles is not None:
             hit = collides(states, obstacles[:, None, None], None if mask is None else mask[:, None, None], cost)
             crashed = hit.any(0)  # [B, N, H]: any member touching is a crash
+    if hull_crash is not None:
+        m = hull_crash.shape[-1]
+        if crashed is None:
+            crashed = torch.zeros(rewards.shape, dtype=torch.bool, device=rewards.device)
+        crashed = torch.cat([crashed[..., :m] | hull_crash, crashed[..., m:]], -1)
     terminal = planner._terminal_cost(nominal[..., -1, :])  # [B, N]
     return discounted_return(rewards, crashed, cost, terminal_cost=terminal)
 

@@ -126,6 +126,10 @@ class RobustAdaptivePlanner(_TransitionMemory):
         if self.adaptive.batch_size != len(index) or not torch.equal(index, torch.arange(len(index))):
             self.adaptive.keep_rows(index)
 
+    def interval_model(self):
+        """The current parameter box as a sound interval predictor (``SafeNominal(hull_steps)``)."""
+        return self.adaptive.interval_model()
+
     def _update_set(self, obs: torch.Tensor, goal: torch.Tensor, new_episode: torch.Tensor) -> None:
         starts = self._starts(obs, goal, new_episode)
         b = obs.shape[0]
