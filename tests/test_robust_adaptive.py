@@ -244,7 +244,11 @@ def test_methods_prepare_build_and_pickle():
     pickle.dumps(am.ADAPTIVE_METHODS)
     with pytest.raises(ValueError, match="artifact"):
         am.build_adaptive(ctx)
-    # told env: same lots as the plain env, plus the key
+    from torchrl_park.evaluation.runner import Job
+
+    job_env = Job(METHODS["oracle+told"], "perpendicular", 0, unknown_car(), num_episodes=1).eval_env_factory()()
+    assert K.CAR_PARAMS in job_env.reset().keys()  # the runner builds the privileged env from env_changes
+        # told env: same lots as the plain env, plus the key
     told = am.told_env_spec("perpendicular").make(seed=3).reset()
     plain = spec.make(seed=3).reset()
     assert torch.equal(told[K.OBSERVATION], plain[K.OBSERVATION]) and K.CAR_PARAMS in told.keys()

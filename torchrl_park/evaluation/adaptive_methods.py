@@ -33,9 +33,9 @@ strict, 2 collisions, 4 timeouts vs 7/10, 0, 3), since once a near obstacle make
 recommended.
 
 ``oracle+told`` reads ``car_params``, which ParkingEnv writes only when built with
-``ParkingConfig(expose_car=True)``; the benchmark runner builds its envs from the registry's
-nominal configs, so evaluate it with ``run_told_job`` (the same episodes, seeds and batching as
-``runner.run_job``) until the runner learns privileged envs.
+``ParkingConfig(expose_car=True)``: the method's ``env_changes`` asks the runner for it (no draw
+changes). ``run_told_job`` is the same evaluation without the runner's hook (how the numbers of
+the issue-13 report were run; identical episodes).
 """
 
 from __future__ import annotations
@@ -191,7 +191,7 @@ ADAPTIVE_METHODS = (
            "sound box of the whole parameter set (any point touching = crash)",
            build=build_adaptive_hull, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("oracle+told", "the episode's true car (lag included; privileged car_params key) + improved CEM",
-           build=build_told, env_kinds=("parking",)),
+           build=build_told, env_kinds=("parking",), env_changes=(("expose_car", True),)),
 )
 for _method in ADAPTIVE_METHODS:
     register_method(_method)
