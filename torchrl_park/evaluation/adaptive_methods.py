@@ -15,7 +15,7 @@ oracle+told     the episode's true car, actuation lag included              CEM 
 ``prepare`` (seeded by the training seed alone) fits the grey-box prior on the (env, seed)
 random transitions of ``experiment.collect`` -- the data every learned method sees -- and
 calibrates its one-step error on random transitions of *random cars* (the unknown-car ranges of
-``mismatch.unknown_car``) collected with env seeds ``CALIBRATION_SEED_BASE + seed``, a range
+``mismatch.unknown_car``) collected with env seeds ``seeds.calibration_seed(seed)``, a range
 disjoint from the evaluation (``EVAL_SEED_BASE`` = 1,000,000 upward, < 1,000,000 episodes) and
 tuning seeds. The artifact is plain data (``greybox.fit_to_dict``).
 
@@ -45,9 +45,8 @@ import time
 
 from torchrl_park.envs.registry import EnvSpec
 from torchrl_park.evaluation.methods import Method, MethodContext, register_method
+from torchrl_park.evaluation.seeds import CALIBRATION_SEED_BASE  # noqa: F401  (2,000,000: re-exported)
 
-CALIBRATION_SEED_BASE = 2_000_000
-"""First env seed of the random-car calibration data (disjoint from tuning and evaluation seeds)."""
 CALIBRATION_TRANSITIONS = 2000
 """Random-car transitions for the step-error calibration (``QUICK_CALIBRATION`` in quick mode)."""
 QUICK_CALIBRATION = 400
@@ -76,13 +75,15 @@ def greybox_config(env: EnvSpec):
 
 
 def calibration_data(env: EnvSpec, seed: int, quick: bool = False):
-    """Random transitions of random cars (``unknown_car`` ranges), env seeds from ``CALIBRATION_SEED_BASE + seed``."""
+    """Random transitions of random cars (``unknown_car`` ranges), env seeds from
+    ``seeds.calibration_seed(seed)`` (the calibration range, 2,000,000 + 10,000 seed)."""
     from torchrl_park.data import collect_transitions
     from torchrl_park.evaluation.experiment import ACTION_REPEAT, COLLECTION_BATCH
     from torchrl_park.evaluation.mismatch import unknown_car
+    from torchrl_park.evaluation.seeds import calibration_seed
 
     n = QUICK_CALIBRATION if quick else CALIBRATION_TRANSITIONS
-    start = CALIBRATION_SEED_BASE + int(seed)
+    start = calibration_seed(int(seed))  # CALIBRATION_SEED_BASE + EVAL_STRIDE * seed
     factory = env.factory(unknown_car(env.config.dynamics), seed=start, batch_size=COLLECTION_BATCH)
     return collect_transitions(factory, n, seed=start, action_repeat=ACTION_REPEAT, progress=False)
 
