@@ -758,3 +758,15 @@ def test_cem_on_a_model_set_is_nominal_unless_the_worst_case_is_asked_for():
     assert (worst <= nominal + 1e-6).all() and (worst < nominal - 1e-4).any()
     with pytest.raises(TypeError, match="model set"):
         CEMPlanner(KinematicBicycleModel(), config, cost, objective=WorstCase())
+
+
+def test_a_real_obstacle_row_with_nan_is_refused_not_skipped():
+    planner = CEMPlanner(KinematicBicycleModel(), CEMConfig(horizon=4, population=8, top_k=2),
+                         CostConfig(cost_to_go_weight=0.0))
+    obstacles = torch.tensor([[[3.0, 0.0, 1.0, 1.0, 1.0, 0.0], [float("nan"), 0.0, 1.0, 1.0, 1.0, 0.0]]])
+    td = TensorDict({"observation": state()[None], "desired_goal": state(x=5.0)[None], "obstacles": obstacles,
+                     "obstacles_mask": torch.tensor([[True, True]])}, [1])
+    with pytest.raises(ValueError, match="obstacles.*NaN"):
+        planner(td.clone())
+    td["obstacles_mask"] = torch.tensor([[True, False]])  # a padding row may hold anything
+    assert torch.isfinite(planner(td.clone())["action"]).all()

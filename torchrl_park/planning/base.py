@@ -82,6 +82,11 @@ class PlannerBase(TensorDictModuleBase):
             obstacles = obstacles.reshape(flat, -1, K.BOX_DIM).to(self.device, obs.dtype)
             mask = (torch.ones(obstacles.shape[:2], dtype=torch.bool, device=self.device) if mask is None
                     else mask.reshape(flat, -1).to(self.device, torch.bool))
+            bad = mask & ~torch.isfinite(obstacles).all(-1)
+            if bool(bad.any()):  # a real obstacle the collision test could not see: refuse, never skip
+                row, index = (int(i) for i in bad.nonzero()[0])
+                raise ValueError(f"{K.OBSTACLES!r} has {int(bad.sum())} real (masked-in) row(s) with NaN/inf, "
+                                 f"the first at batch row {row}, obstacle {index}: {obstacles[row, index].tolist()}")
         new_episode = self._episode_starts(tensordict, flat)
         # Open road (no obstacles key, as highway-env's parking-v0): the plain goal reward; the
         # lattice's full-lock arcs would only make small lateral corrections look expensive.
