@@ -227,6 +227,7 @@ def test_fit_round_trips_through_plain_data(prior):
 
 def test_methods_prepare_build_and_pickle():
     import torchrl_park.evaluation.adaptive_methods as am
+    import torchrl_park.evaluation.catalogue  # noqa: F401  (registers them)
     from torchrl_park.evaluation.methods import METHODS, MethodContext
 
     assert {m.name for m in am.ADAPTIVE_METHODS} <= set(METHODS)

@@ -44,7 +44,7 @@ import dataclasses
 import time
 
 from torchrl_park.envs.registry import EnvSpec
-from torchrl_park.evaluation.methods import Method, MethodContext, register_method
+from torchrl_park.evaluation.methods import Method, MethodContext
 from torchrl_park.evaluation.seeds import CALIBRATION_SEED_BASE  # noqa: F401  (2,000,000: re-exported)
 
 CALIBRATION_TRANSITIONS = 2000
@@ -194,5 +194,4 @@ ADAPTIVE_METHODS = (
     Method("oracle+told", "the episode's true car (lag included; privileged car_params key) + improved CEM",
            build=build_told, env_kinds=("parking",), env_changes=(("expose_car", True),)),
 )
-for _method in ADAPTIVE_METHODS:
-    register_method(_method)
+"""Registered by ``torchrl_park.evaluation.catalogue`` with the other named methods."""

@@ -14,7 +14,12 @@ interval            PriorResidualModel [1]                       CEM, interval l
 drop                5 x PriorResidualModel (bootstrapped) [1]    DROP
 oracle+cem          the env's exact car [2]                      improved CEM (nominal)
 oracle+robust       5 exact cars around nominal (ORACLE_SET)     CEM, worst case over the set
+adaptive+robust     grey-box car, online confidence set [3]      CEM, SafeNominal
+oracle+told         the episode's true car (privileged key)      improved CEM
 ==================  ===========================================  ==========================
+
+[3] ``evaluation.adaptive_methods``: fitted offline, re-estimated from every transition of the
+    episode (robust-adaptive control, Leurent et al.); ParkingEnv only.
 
 [1] On highway-env with highway-env's prior structure, learned values (``experiment.model_dynamics``).
 [2] ParkingEnv: KinematicBicycleModel(nominal CarDynamics); highway-env: HighwayVehicleModel
@@ -31,6 +36,7 @@ from __future__ import annotations
 import torch
 
 from torchrl_park import contract as K
+from torchrl_park.evaluation.adaptive_methods import ADAPTIVE_METHODS
 from torchrl_park.evaluation.experiment import ACTION_REPEAT, ExperimentSpec
 from torchrl_park.evaluation.methods import Method, MethodContext, register_method
 from torchrl_park.planning.fallback import BrakePolicy
@@ -162,5 +168,5 @@ ABLATIONS = tuple(
     for m in METHOD_SPECS if m.experiment is not None and m.experiment.cost == "ours")
 """Every method with our cost, once more with ``cost_to_go_weight=0``: what the lattice
 cost-to-go contributes (it is inside every one of their scores)."""
-for _method in (*METHOD_SPECS, *ABLATIONS):
+for _method in (*METHOD_SPECS, *ADAPTIVE_METHODS, *ABLATIONS):
     register_method(_method)
