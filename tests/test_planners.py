@@ -770,3 +770,21 @@ def test_a_real_obstacle_row_with_nan_is_refused_not_skipped():
         planner(td.clone())
     td["obstacles_mask"] = torch.tensor([[True, False]])  # a padding row may hold anything
     assert torch.isfinite(planner(td.clone())["action"]).all()
+
+
+def test_a_boxed_in_car_sets_the_no_safe_plan_flag():
+    """Every candidate crashes (walls on every side, touching the footprint): the planner still
+    acts, and says it found no safe plan; in an open lot it does not."""
+    planner = CEMPlanner(KinematicBicycleModel(), CEMConfig(horizon=6, population=16, top_k=2),
+                         CostConfig(cost_to_go_weight=0.0))
+    walls = torch.tensor([[2.5, 0.0, 0.2, 3.0, 1.0, 0.0], [-2.5, 0.0, 0.2, 3.0, 1.0, 0.0],
+                          [0.0, 1.1, 3.0, 0.2, 1.0, 0.0], [0.0, -1.1, 3.0, 0.2, 1.0, 0.0]])[None]
+    td = TensorDict({"observation": state(speed=1.0)[None], "desired_goal": state(x=8.0)[None],
+                     "obstacles": walls, "obstacles_mask": torch.ones(1, 4, dtype=torch.bool)}, [1])
+    out = planner(td.clone())
+    assert out["planner_no_safe_plan"].all() and not out["planner_fallback"].any()
+    assert torch.isfinite(out["action"]).all()
+    far = walls.clone()
+    far[..., :2] *= 20.0  # the same walls, far away
+    out = planner(td.clone().set("obstacles", far))
+    assert not out["planner_no_safe_plan"].any()

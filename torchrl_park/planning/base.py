@@ -32,7 +32,8 @@ class PlannerBase(TensorDictModuleBase):
     def __init__(self, model: nn.Module, cost: CostConfig | None, device, fallback: BrakePolicy | None):
         super().__init__()
         self.in_keys = [K.OBSERVATION, K.DESIRED_GOAL, K.OBSTACLES, K.OBSTACLES_MASK]
-        self.out_keys = [K.ACTION, K.PLAN, K.PLANNING_MS, K.PLANNER_FALLBACK]
+        self.out_keys = [K.ACTION, K.PLAN, K.PLANNING_MS, K.PLANNER_FALLBACK, K.PLANNER_NO_SAFE_PLAN]
+        self._no_safe_plan: torch.Tensor | None = None  # [B] set by ``_plan`` where it can tell
         self.model = model
         self.cost = cost or CostConfig()
         self.device = torch.device(device)
@@ -98,6 +99,7 @@ class PlannerBase(TensorDictModuleBase):
                 self.cost_to_go.update(goal, obstacles, mask, slot)
         # inference_mode skips autograd bookkeeping on the many small ops of a decision; the
         # outputs are cloned out of it so callers may modify them in place.
+        self._no_safe_plan = None
         with torch.inference_mode():
             plan, ok = self._plan(obs, goal, obstacles, mask, new_episode)
             action = torch.where(ok[:, None], plan[:, 0], self.fallback.action(obs))
@@ -109,6 +111,8 @@ class PlannerBase(TensorDictModuleBase):
         tensordict.set(K.PLAN, plan.reshape(*batch, plan.shape[-2], K.ACTION_DIM).to(out_device, torch.float32))
         tensordict.set(K.PLANNING_MS, torch.full((*batch, 1), elapsed, device=out_device))
         tensordict.set(K.PLANNER_FALLBACK, (~ok).reshape(*batch, 1).to(out_device))
+        no_safe = self._no_safe_plan if self._no_safe_plan is not None else torch.zeros_like(ok)
+        tensordict.set(K.PLANNER_NO_SAFE_PLAN, no_safe.reshape(*batch, 1).to(out_device))
         return tensordict
 
     @staticmethod

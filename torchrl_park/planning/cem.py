@@ -241,6 +241,9 @@ class CEMPlanner(PlannerBase):
             mean = elite_mean
             std = elite_std.clamp_min_(cfg.min_std) if cfg.min_std > 0 else elite_std
         ok = torch.isfinite(best_score)
+        if obstacles is not None and self.cost.collision and math.isfinite(self.cost.reward_floor):
+            # every candidate it scored crashes: say so (the car acts on the least bad one)
+            self._no_safe_plan = ok & (best_score < self.cost.crash_threshold(h))
         plan = best_plan if cfg.return_best else mean.clamp(-1.0, 1.0)
         if cfg.warm_start:
             self._prev_plan = torch.where(ok[:, None, None], plan, torch.zeros_like(plan))

@@ -117,6 +117,13 @@ class CostConfig:
         values = {"reward_weights": HIGHWAY_REWARD_WEIGHTS_METRES, "car_length": length, "car_width": width}
         return cls(**{**values, **overrides})
 
+    def crash_threshold(self, horizon: int) -> float:
+        """The lowest return a non-crashing trajectory of ``horizon`` steps can score (every step
+        at the reward floor, the worst cost-to-go): a best candidate below it crashes."""
+        discount_sum = sum(self.gamma ** t for t in range(horizon))
+        terminal = self.cost_to_go_weight * self.gamma ** horizon * self.cost_to_go.unreachable
+        return -self.reward_floor * discount_sum - terminal
+
     def crash_reward(self, horizon: int) -> float:
         """Per-step reward of the absorbing crash state.
 
