@@ -106,8 +106,8 @@ class Options:
     threads: int = 1
     """CPU threads of torch and of MKL/OpenMP (set before torch loads). 1 by measurement: on a
     loaded 2-core machine one robust-CEM decision took 20x longer with 2 threads than with 1
-    (their teams spin against the other load); on an idle machine 2 threads gained little for
-    these small matmuls (see the README's threads row)."""
+    (their teams spin against the other load); on an idle one 2 threads were 8% slower
+    (benchmarks/threads.py; the README's threads rows)."""
     rerun: bool = True
     """Log every evaluation episode to rollouts.rrd (headless)."""
     progress: bool = True
