@@ -105,7 +105,7 @@ class Options:
     """Torch device for the models and planners (the simulators run on the CPU)."""
     threads: int = 1
     """CPU threads of torch and of MKL/OpenMP (set before torch loads). 1 by measurement: on a
-    loaded 2-core machine one robust-CEM decision took 20x longer with 2 threads than with 1
+    loaded 2-core machine the main job's decision took 11x longer with 2 threads than with 1
     (their teams spin against the other load); on an idle one 2 threads were 8% slower
     (benchmarks/threads.py; the README's threads rows)."""
     rerun: bool = True
