@@ -122,7 +122,11 @@ def test_pooled_training_seeds_are_evaluated_on_unique_episodes():
 # ---- the physics prior ----------------------------------------------------------------------
 def test_the_physics_prior_does_not_start_at_the_simulators_car():
     from torchrl_park.envs.dynamics import CarDynamics
-    from torchrl_park.models.world_models import GENERIC_CAR, LEARNED_BICYCLE_PARAMS, PriorResidualModel
+    from torchrl_park.models.world_models import (
+        GENERIC_CAR,
+        LEARNED_BICYCLE_PARAMS,
+        PriorResidualModel,
+    )
 
     true, prior = CarDynamics(), PriorResidualModel().physical_params()
     for name in LEARNED_BICYCLE_PARAMS:
