@@ -24,15 +24,6 @@ CAR = CarDynamics(actuation_lag=0.15, max_acceleration=2.4, drag=0.3, rolling_re
                   steering_gain=0.85, wheelbase=3.0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The shared 2-core machine is oversubscribed; tiny ops are 100x slower with 2 threads.
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def random_actions(e, t, seed, repeat=3):
     g = torch.Generator().manual_seed(seed)
     knots = torch.rand(e, -(-t // repeat), 2, generator=g, dtype=torch.float64) * 2 - 1

@@ -45,15 +45,6 @@ def drive(car, e, t, seed):
     return simulate_free_motion(car, torch.zeros(e, 3, dtype=torch.float64), actions), actions
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The shared 2-core machine is oversubscribed; tiny ops are 100x slower with 2 threads.
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 @pytest.fixture(scope="module")
 def lagged_fit(_one_thread):
     obs, actions = drive(LAGGED, 30, 60, seed=0)
