@@ -44,14 +44,6 @@ LAGGED = CarDynamics(actuation_lag=0.2, steering_gain=0.8, wheelbase=3.1, max_ac
                      rolling_resistance=0.05)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def _drive(cars, e, t, seed):
     g = torch.Generator().manual_seed(seed)
     actions = (torch.rand(e, -(-t // 3), 2, generator=g, dtype=torch.float64) * 2 - 1).repeat_interleave(3, 1)[:, :t]
