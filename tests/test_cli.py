@@ -71,8 +71,8 @@ CATALOGUE = {
                    ("--method oracle+cem --num-transitions 500", "num_transitions")],
     "benchmark": [("--methods nope", "nope"), ("--methods nope --method-modules json", "nope")],
 }
-"""Refused by the catalogue / ExperimentSpec, which import torch: one line and exit 2 as well,
-before any work and before creating anything, but seconds later (not under LATENCY_S)."""
+"""Refused by the catalogue / ExperimentSpec (importable without torch): one line, exit 2,
+before any work and before creating anything, under LATENCY_S too."""
 OUT_FLAG = {"robust_mpc": "--out", "collect": "--out", "train_world_model": "--output-dir", "benchmark": "--out"}
 CASES = [(recipe, args) for recipe, cases in BAD.items() for args in cases]
 SLOW_CASES = [(recipe, args, word) for recipe, cases in CATALOGUE.items() for args, word in cases]
@@ -127,8 +127,9 @@ def test_a_bad_option_is_one_line_exit_2_fast_and_creates_nothing(tmp_path, reci
 
 @pytest.mark.parametrize("recipe, args, word", SLOW_CASES, ids=[f"{r}:{a}" for r, a, _ in SLOW_CASES])
 def test_a_bad_method_or_combination_is_one_line_exit_2_and_creates_nothing(tmp_path, recipe, args, word):
-    result, _ = run_bad(tmp_path, recipe, args)
+    result, elapsed = run_bad(tmp_path, recipe, args)
     assert word in result.stderr
+    assert elapsed < LATENCY_S, f"{elapsed:.2f} s"
 
 
 @pytest.mark.parametrize("recipe", list(BAD))

@@ -33,13 +33,15 @@ data and disagree arbitrarily off it, and their interval bounds are too loose to
 
 from __future__ import annotations
 
-import torch
+from typing import TYPE_CHECKING
 
 from torchrl_park import contract as K
 from torchrl_park.evaluation.adaptive_methods import ADAPTIVE_METHODS
 from torchrl_park.evaluation.experiment import ACTION_REPEAT, ExperimentSpec
 from torchrl_park.evaluation.methods import Method, MethodContext, register_method
-from torchrl_park.planning.fallback import BrakePolicy
+
+if TYPE_CHECKING:  # pragma: no cover
+    from torchrl_park.planning.fallback import BrakePolicy
 
 ENSEMBLE_SIZE = 5
 """Members of the learned model set of ensemble+robust and drop."""
@@ -59,6 +61,8 @@ full-lock angle, against the car's)."""
 
 def build_brake(context: MethodContext) -> BrakePolicy:
     """Straight wheels, brake to a stop: the "do nothing safely" floor."""
+    from torchrl_park.planning.fallback import BrakePolicy
+
     return BrakePolicy()
 
 
@@ -80,6 +84,8 @@ def build_nmpc(context: MethodContext):
 
 def build_random(context: MethodContext):
     """Uniform actions in [-1, 1] (no repeat) from a generator seeded by the training seed."""
+    import torch
+
     from torchrl_park.data import RandomActionRepeat
 
     return RandomActionRepeat(-torch.ones(K.ACTION_DIM), torch.ones(K.ACTION_DIM),

@@ -19,8 +19,6 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-import torch
-
 from torchrl_park.cli import check_choice
 from torchrl_park.envs.registry import EnvSpec
 from torchrl_park.models.factory import MODEL_KINDS
@@ -234,6 +232,8 @@ def prepare(spec: ExperimentSpec, env: EnvSpec, seed: int, quick: bool = False, 
     """Collect, fit the spec's model (or set) and return a picklable artifact: the weights, the
     loss history, held-out errors (one-step MSE, per-dim q90 for the interval bound, open-loop
     position error) and timings. Seeded by ``seed`` alone."""
+    import torch
+
     from torchrl_park.data import split_by_episode
     from torchrl_park.models.noise import BoundedGaussianNoise, NoiseAugmentation
     from torchrl_park.models.train import fit_world_model, one_step_mse, open_loop_error

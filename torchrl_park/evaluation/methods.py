@@ -23,12 +23,13 @@ from __future__ import annotations
 import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
-
-from tensordict.nn import TensorDictModuleBase
+from typing import TYPE_CHECKING, Any
 
 from torchrl_park.envs.registry import ENV_KINDS, EnvFactory, EnvSpec
 from torchrl_park.evaluation.experiment import ExperimentSpec, build_method, prepare_method
+
+if TYPE_CHECKING:  # pragma: no cover
+    from tensordict.nn import TensorDictModuleBase
 
 
 @dataclass(frozen=True)

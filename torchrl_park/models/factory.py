@@ -4,19 +4,19 @@ and the tests share. Names are validated before any work (a typo fails with the 
 
 from __future__ import annotations
 
-import torch
-from torch import nn
+from typing import TYPE_CHECKING
 
 from torchrl_park.cli import check_choice
 from torchrl_park.envs.dynamics import CarDynamics
-from torchrl_park.models.bicycle import KinematicBicycleModel
-from torchrl_park.models.ensemble import Ensemble, make_ensemble
-from torchrl_park.models.highway_vehicle import (
-    HighwayVehicleModel,
-    HighwayVehicleParams,
-    highway_prior,
-)
-from torchrl_park.models.world_models import PriorResidualModel, ResidualModel, StructuredModel
+
+if TYPE_CHECKING:  # pragma: no cover
+    from torch import nn
+
+    from torchrl_park.models.ensemble import Ensemble
+    from torchrl_park.models.highway_vehicle import HighwayVehicleParams
+
+# The names are importable without torch (the recipes validate options before torch loads);
+# the models are imported when one is made.
 
 MODEL_KINDS = ("structured", "residual", "prior_residual", "oracle")
 """``oracle`` is the env's exact free-space dynamics (ParkingEnv's bicycle for a ``CarDynamics``,
@@ -35,6 +35,17 @@ def make_world_model(kind: str, *, ensemble_size: int = 1, seed: int = 0, dt: fl
     structure (``highway_prior``: its period, sub-steps, velocity convention and documented limits).
     ``model_kwargs`` go to the learned model's constructor (e.g. ``state_scale`` of the structured model).
     """
+    import torch
+
+    from torchrl_park.models.bicycle import KinematicBicycleModel
+    from torchrl_park.models.ensemble import make_ensemble
+    from torchrl_park.models.highway_vehicle import (
+        HighwayVehicleModel,
+        HighwayVehicleParams,
+        highway_prior,
+    )
+    from torchrl_park.models.world_models import PriorResidualModel, ResidualModel, StructuredModel
+
     check_choice("model", kind, MODEL_KINDS)
     if isinstance(ensemble_size, bool) or not isinstance(ensemble_size, int) or ensemble_size < 1:
         raise ValueError(f"ensemble_size must be an int >= 1, got {ensemble_size!r}")
@@ -75,6 +86,9 @@ def exact_model_set(dynamics: CarDynamics | HighwayVehicleParams, changes, dt: f
     """An ``Ensemble`` of exact car models, one per entry of ``changes`` (dicts of multiplicative
     factors on ``CarDynamics`` fields; ``drag`` multiplies ``drag + 0.1`` so a zero drag still
     varies; on highway-env the factors act through ``HIGHWAY_FIELDS``)."""
+    from torchrl_park.models.ensemble import Ensemble
+    from torchrl_park.models.highway_vehicle import HighwayVehicleParams
+
     members = []
     for change in changes:
         values = {}

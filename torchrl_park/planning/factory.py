@@ -12,15 +12,21 @@ drop       optimistic tree search      worst case over the set, built into DROP
 
 from __future__ import annotations
 
-from torch import nn
+from typing import TYPE_CHECKING
 
 from torchrl_park.cli import check_choice
-from torchrl_park.planning.cem import CEMConfig, CEMPlanner
-from torchrl_park.planning.cost import CostConfig
-from torchrl_park.planning.drop import DROPConfig, DROPPlanner
-from torchrl_park.planning.fallback import BrakePolicy
-from torchrl_park.planning.objectives import IntervalLowerBound, Nominal, WorstCase
-from torchrl_park.planning.rollout import IntervalConfig
+
+if TYPE_CHECKING:  # pragma: no cover
+    from torch import nn
+
+    from torchrl_park.planning.cem import CEMConfig
+    from torchrl_park.planning.cost import CostConfig
+    from torchrl_park.planning.drop import DROPConfig
+    from torchrl_park.planning.fallback import BrakePolicy
+    from torchrl_park.planning.rollout import IntervalConfig
+
+# The names and presets' look-aheads are importable without torch (the recipes validate options
+# before torch loads); the planners are imported when one is made.
 
 PLANNER_KINDS = ("cem", "robust", "interval", "drop")
 """Nominal CEM, worst case over a model set, interval-hull lower bound, DROP tree search."""
@@ -42,6 +48,8 @@ With 0.2 s edges the 64-leaf tree looks < 1 s ahead and the car stalls beside th
 def default_cem(kind: str, seed: int = 0, dt: float = 0.1, **overrides) -> CEMConfig:
     """``CEMConfig.improved()`` for planner ``kind``; for ``interval`` the horizon is
     ``INTERVAL_LOOKAHEAD_S`` at the env's decision period ``dt``."""
+    from torchrl_park.planning.cem import CEMConfig
+
     check_choice("planner", kind, CEM_PLANNERS)
     if not dt > 0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
@@ -52,6 +60,8 @@ def default_cem(kind: str, seed: int = 0, dt: float = 0.1, **overrides) -> CEMCo
 
 def default_drop(dt: float = 0.1, **overrides) -> DROPConfig:
     """``DROPConfig`` whose edges last ``DROP_EDGE_S`` at the env's decision period ``dt``."""
+    from torchrl_park.planning.drop import DROPConfig
+
     if not dt > 0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
     overrides.setdefault("action_repeat", max(1, round(DROP_EDGE_S / dt)))
@@ -62,6 +72,10 @@ def make_planner(kind: str, model: nn.Module, *, cem: CEMConfig | None = None,
                  cost: CostConfig | None = None, interval: IntervalConfig | None = None,
                  drop: DROPConfig | None = None, device="cpu", fallback: BrakePolicy | None = None):
     """The planner ``kind`` over ``model`` (a single model or a model set); see the table above."""
+    from torchrl_park.planning.cem import CEMPlanner
+    from torchrl_park.planning.drop import DROPPlanner
+    from torchrl_park.planning.objectives import IntervalLowerBound, Nominal, WorstCase
+
     check_choice("planner", kind, PLANNER_KINDS)
     if kind == "drop":
         return DROPPlanner(model, drop, cost, device=device, fallback=fallback)
