@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from greybox_data import drive
 
 from torchrl_park.envs.dynamics import CarDynamics
 from torchrl_park.models.confidence import ConfidenceEllipsoid
@@ -15,24 +16,12 @@ from torchrl_park.models.greybox import (
     dataset_from_rollouts,
     fit_greybox,
     physical_parameters,
-    simulate_free_motion,
     transition_features,
 )
 from torchrl_park.planning.adaptive import AdaptiveCarSet, coverage
 
 CAR = CarDynamics(actuation_lag=0.15, max_acceleration=2.4, drag=0.3, rolling_resistance=0.1,
                   steering_gain=0.85, wheelbase=3.0)
-
-
-def random_actions(e, t, seed, repeat=3):
-    g = torch.Generator().manual_seed(seed)
-    knots = torch.rand(e, -(-t // repeat), 2, generator=g, dtype=torch.float64) * 2 - 1
-    return knots.repeat_interleave(repeat, 1)[:, :t]
-
-
-def drive(car, e, t, seed):
-    actions = random_actions(e, t, seed)
-    return simulate_free_motion(car, torch.zeros(e, 3, dtype=torch.float64), actions), actions
 
 
 @pytest.fixture(scope="module")

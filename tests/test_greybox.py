@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from greybox_data import drive, random_actions
 from highway_env.interval import LPV
 
 from torchrl_park.envs.dynamics import CarDynamics
@@ -26,23 +27,11 @@ from torchrl_park.models.greybox import (
     lag_weight,
     lpv_interval_step,
     physical_parameters,
-    simulate_free_motion,
     theta_from_dynamics,
 )
 
 LAGGED = CarDynamics(actuation_lag=0.2, max_acceleration=2.2, drag=0.35, rolling_resistance=0.15,
                      steering_gain=0.85, wheelbase=3.1)
-
-
-def random_actions(e, t, seed, repeat=3):
-    g = torch.Generator().manual_seed(seed)
-    knots = torch.rand(e, -(-t // repeat), 2, generator=g, dtype=torch.float64) * 2 - 1
-    return knots.repeat_interleave(repeat, 1)[:, :t]
-
-
-def drive(car, e, t, seed):
-    actions = random_actions(e, t, seed)
-    return simulate_free_motion(car, torch.zeros(e, 3, dtype=torch.float64), actions), actions
 
 
 @pytest.fixture(scope="module")
