@@ -16,6 +16,7 @@ from torchrl_park.models.greybox import (
     dataset_from_rollouts,
     fit_greybox,
     physical_parameters,
+    theta_from_dynamics,
     transition_features,
 )
 from torchrl_park.planning.adaptive import AdaptiveCarSet, coverage
@@ -161,3 +162,86 @@ def test_bad_inputs_name_the_argument(offline):
         online.observe(torch.zeros(3, 6), torch.zeros(2, 2), torch.zeros(2, 6))
     with pytest.raises(ValueError, match="horizon"):
         coverage(offline, dataset_from_rollouts(*drive(CAR, 1, 5, 0)), horizon=0)
+
+
+# --- noise-robust estimation: online noise scales and the state filter ---------------------------
+def _noisy(obs, sigma, seed):
+    g = torch.Generator().manual_seed(seed)
+    return obs + sigma * torch.randn(obs.shape, generator=g, dtype=obs.dtype)
+
+
+def _run(offline, obs, actions, **options):
+    online = AdaptiveCarSet(offline, obs.shape[0], prior_weight=0.0, recentre=True, **options)
+    for t in range(actions.shape[1]):
+        online.observe(obs[:, t], actions[:, t], obs[:, t + 1])
+    return online
+
+
+def test_online_noise_scale_keeps_the_set_honest_under_observation_noise(offline):
+    # Observation noise the offline (clean) fit never saw: with its scale the set is confidently
+    # wrong; with the scale estimated from the episode's residuals it holds the true car.
+    obs, actions = drive(CAR, 16, 100, seed=11)
+    noisy = _noisy(obs, 0.05, seed=12)
+    truth = theta_from_dynamics(CAR, offline.config).expand(16, -1)
+    fixed = _run(offline, noisy, actions)
+    online = _run(offline, noisy, actions, online_noise=True)
+    assert fixed.estimator.contains(truth, 0.05).double().mean() < 0.5
+    assert online.estimator.contains(truth, 0.05).double().mean() >= 0.95
+    assert (online.channel_noise > 5 * offline.noise_scale).all()  # the noise was noticed
+    assert torch.equal(fixed.channel_noise, offline.noise_scale.expand(16, -1))
+
+
+def test_online_noise_rss_from_the_sums_equals_the_direct_residuals(offline):
+    obs, actions = drive(CAR, 2, 30, seed=13)
+    obs = _noisy(obs, 0.02, seed=17)
+    online = AdaptiveCarSet(offline, 2, prior_weight=0.0, recentre=True, online_noise=True)
+    rows = []
+    for t in range(30):
+        rows.append(transition_features(obs[:, t], actions[:, t], obs[:, t + 1], online.actuator, online._q))
+        online.observe(obs[:, t], actions[:, t], obs[:, t + 1])
+    phi = torch.cat([r[0] for r in rows], 1)
+    y = torch.cat([r[1] for r in rows], 1)
+    ok = torch.stack([r[2] for r in rows], 1)  # [B, T, 3]
+    res = (y.reshape(2, 30, 3) - (phi.reshape(2, 30, 3, -1) * online.theta[:, None, None]).sum(-1)) * ok
+    n0, base = online.noise_prior_count, offline.noise_scale
+    expected = ((n0 * base ** 2 + (res ** 2).sum(1)) / (n0 + ok.sum(1))).sqrt().maximum(base)
+    assert torch.allclose(online.channel_noise, expected, rtol=1e-6)
+    # Restarted rows forget the episode's residuals.
+    online.reset(torch.tensor([True, False]))
+    assert torch.equal(online.channel_noise[0], base) and not torch.equal(online.channel_noise[1], base)
+
+
+def test_state_filter_estimates_the_noise_and_beats_the_raw_observation(offline):
+    obs, actions = drive(CAR, 16, 120, seed=14)
+    sigma = 0.15
+    noisy = _noisy(obs, sigma, seed=15)
+    online = AdaptiveCarSet(offline, 16, prior_weight=0.0, recentre=True, online_noise=True, filter_state=True)
+    raw, filtered = [], []
+    for t in range(120):
+        online.observe(noisy[:, t], actions[:, t], noisy[:, t + 1])
+        if t >= 20:
+            raw.append((noisy[:, t + 1, :2] - obs[:, t + 1, :2]).norm(dim=-1))
+            filtered.append((online.filtered(noisy[:, t + 1])[:, :2] - obs[:, t + 1, :2]).norm(dim=-1))
+    r_position = online.observation_noise()[:, :2].mean()
+    assert 0.7 * sigma ** 2 < r_position < 1.3 * sigma ** 2
+    assert torch.stack(filtered).mean() < 0.8 * torch.stack(raw).mean()
+
+
+def test_state_filter_leaves_clean_observations_bit_for_bit(offline):
+    obs, actions = drive(CAR, 3, 60, seed=16)
+    online = AdaptiveCarSet(offline, 3, prior_weight=0.0, recentre=True, online_noise=True, filter_state=True)
+    for t in range(60):
+        online.observe(obs[:, t], actions[:, t], obs[:, t + 1])
+        assert torch.equal(online.filtered(obs[:, t + 1]), obs[:, t + 1])
+    assert (online.observation_noise() == 0).all()
+    online.keep_rows(torch.tensor([1]))
+    assert online.state.shape == (1, 6) and online._cross.shape == (1, 6)
+
+
+def test_noise_options_are_checked(offline):
+    with pytest.raises(TypeError, match="online_noise"):
+        AdaptiveCarSet(offline, 1, online_noise="yes")
+    with pytest.raises(TypeError, match="filter_state"):
+        AdaptiveCarSet(offline, 1, filter_state=1)
+    with pytest.raises(ValueError, match="noise_prior_count"):
+        AdaptiveCarSet(offline, 1, noise_prior_count=0)

@@ -437,6 +437,34 @@ def test_drop_drives_towards_the_goal_and_plans_a_path():
     assert odd.last_expansions.tolist() == [5, 5]  # exactly the budget, per env element
 
 
+def test_drop_reports_a_robust_value_without_the_heuristic():
+    # robust_value is the worst member's plain discounted return of the chosen path: replaying
+    # the plan (padded with more steps, which only add rewards >= 0) with every member gives at
+    # least that much -- a lower bound with no cost-to-go in it.
+    from torchrl_park.planning.cost import goal_reward
+
+    members = [CarDynamics(), CarDynamics(max_acceleration=2.0, wheelbase=3.0)]
+    config = DROPConfig(budget=16, leaves_per_call=4)
+    planner = DROPPlanner(BicycleSet(members), config)
+    obs, goal = state(), state(x=5.0, y=1.0)
+    out = planner(inputs(obs, goal))
+    value = out["robust_value"]
+    assert value.shape == (1, 1) and torch.isfinite(value).all()
+    assert 0.0 <= float(value) <= 1.0 / (1.0 - config.gamma)
+    cost = planner.cost
+    replayed = []
+    for car in members:
+        model, x, total = KinematicBicycleModel(car), obs, 0.0
+        for depth, action in enumerate(out["plan"][0]):
+            edge = 0.0
+            for _ in range(config.action_repeat):
+                x = model(x, action[None])
+                edge += float((1.0 + goal_reward(x, goal, cost) / cost.reward_floor).clamp(0.0, 1.0))
+            total += config.gamma ** depth * edge / config.action_repeat
+        replayed.append(total)
+    assert float(value) <= min(replayed) + 1e-5
+
+
 class PessimistSet(nn.Module):
     """Member 0: the bicycle. Member 1: the same, except that accelerating hard lands the car on
     the point ``crash_xy`` (a member that predicts a crash for one action only)."""

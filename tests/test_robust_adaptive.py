@@ -306,3 +306,30 @@ def test_safe_nominal_hull_steps_count_a_box_that_may_touch():
         SafeNominal(hull_steps=-1)
     with pytest.raises(TypeError, match="interval_model"):
         _hull_crashes(_FakePlanner(cost), obs, actions, obstacles, mask, 2)
+
+
+def test_observation_noise_grows_the_margin_and_clean_runs_keep_it(prior):
+    # Under the suite's observation noise the planner notices it (anti-correlated innovations),
+    # plans from the filtered state and grows its footprint margin; on clean observations the
+    # cost is the configured one and the planned-from state is the observation itself.
+    from torchrl_park.evaluation.mismatch import default_suite, select
+
+    spec = env_spec("perpendicular")
+    for name, noisy in (("obs_noise_severe", True), ("nominal", False)):
+        planner = _planner(prior)
+        factory = spec.factory(select(default_suite(), name)[0], seed=TUNING_SEED_BASE + 3, batch_size=2)
+        env = factory()
+        td = env.reset()
+        for _ in range(12):
+            out = planner(td)  # the planner has now observed td's observation
+            seen = td[K.OBSERVATION].double()
+            td = env.step(out)["next"].clone()
+        margin = planner.cost.safety_margin - planner.base_cost.safety_margin
+        planned_from = planner.adaptive.filtered(seen)
+        if noisy:
+            assert margin > 0.05 and bool((planner.adaptive.observation_noise()[:, :2] > 0).all())
+            assert not torch.equal(planned_from, seen)
+            assert (planned_from[:, 4:].norm(dim=-1) - 1).abs().max() < 1e-6  # a unit heading
+        else:
+            assert margin == 0.0 and planner.cost is planner.base_cost
+            assert torch.equal(planned_from, seen)

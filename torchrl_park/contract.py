@@ -30,6 +30,7 @@ HULL_HI = "hull_hi"  # [*B, H, 6] upper corner
 PLANNING_MS = "planning_ms"  # [*B, 1] wall time of the decision
 PLANNER_FALLBACK = "planner_fallback"  # [*B, 1] bool: no finite candidate, safe action used
 PLANNER_NO_SAFE_PLAN = "planner_no_safe_plan"  # [*B, 1] bool: every candidate scored crashes (boxed in)
+ROBUST_VALUE = "robust_value"  # [*B, 1] DROP: worst case over the set of the chosen path's plain return (no heuristic)
 
 # Privileged (opt-in, ParkingConfig(expose_car=True)): the episode's true car, for oracles only
 CAR_PARAMS = "car_params"  # [*B, 9] CarDynamics fields in envs.simulator.PARAM_NAMES order

@@ -1,16 +1,20 @@
 """Robust-adaptive methods (issue 13): the online-set planner and the oracle told the true car.
 
-==============  ==========================================================  ========================
-method          model                                                       planner (objective)
-==============  ==========================================================  ========================
-adaptive+robust grey-box car, offline prior + online confidence set at      CEM, ``SafeNominal``
-                delta=0.05 (RLS per episode), 2 longest axes + estimate     (crash: any member;
-                                                                            progress: estimate)
-adaptive+robust the same, and the first 0.5 s of each candidate checked on     CEM, ``SafeNominal
-+hull           the sound box of the whole parameter set                    (hull_steps=5)``
-oracle+told     the episode's true car, actuation lag included              CEM (its one member)
-                (``ExactCarSet``; privileged ``car_params`` key)
-==============  ==========================================================  ========================
+===========================  =================================================  ========================
+method                       model                                              planner (objective)
+===========================  =================================================  ========================
+adaptive+robust              grey-box car, offline prior + online confidence    CEM, ``SafeNominal``
+                             set at delta=0.05 (RLS per episode), 2 longest     (crash: any member;
+                             axes + estimate; noise scales from the episode's   progress: estimate)
+                             residuals; state filtered under observation noise
+adaptive+robust/fixed-noise  the same with the offline noise scales and raw     the same, plain margin
+                             observations (the first version; for the record)
+adaptive+robust+hull         adaptive+robust/fixed-noise, and the first 0.5 s   CEM, ``SafeNominal
+                             of each candidate checked on the sound box of the  (hull_steps=5)``
+                             whole parameter set
+oracle+told                  the episode's true car, actuation lag included     CEM (its one member)
+                             (``ExactCarSet``; privileged ``car_params`` key)
+===========================  =================================================  ========================
 
 ``prepare`` (seeded by the training seed alone) fits the grey-box prior on the (env, seed)
 random transitions of ``experiment.collect`` -- the data every learned method sees -- and
@@ -25,6 +29,18 @@ held-out unknown cars: 0.31 at weight 1, 0.70 already at 0.02, 1.0 at 0). At 0 t
 places the centre (``recentre``: the ridge's prior mean) and sets the noise scales and the
 calibrated step error; the set starts as the a-priori ball and the car's own transitions shrink
 it within seconds.
+
+Noise-robust estimation (``ONLINE_NOISE``, ``FILTER_STATE``; ``planning.adaptive``): the
+offline fit's noise scales come from clean data of one car, so under action noise, observation
+noise or a car whose dynamics the grey box fits less well, every transition looked exact and
+the set became confidently wrong (the first version collided in 4/10 action-noise and 8/10
+observation-noise episodes). Each channel's scale is now re-estimated from the episode's
+residuals (never below the offline one), and where consecutive position innovations
+anti-correlate -- the signature of white observation noise -- the planner plans from a
+filtered state and grows the footprint margin by two standard deviations of it. On free-motion
+data at observation noise 0.15 the set then holds the true car, but it is wide (parameter
+intervals ~10x the values after 15 s): single-step differences carry little information at
+that noise, which is where the method still stalls.
 
 ``adaptive+robust+hull`` is a variant added after the first unknown-car results (collisions
 while entering the bay): on the first 10 unknown-car evaluation episodes it did worse (4/10
@@ -55,6 +71,10 @@ PRIOR_WEIGHT = 0.0
 held-out unknown cars: one-step coverage 1.0 at 0, 0.70 at 0.02)."""
 DELTA = 0.05
 """Confidence level of the online set."""
+ONLINE_NOISE, FILTER_STATE = True, True
+"""Noise-robust estimation (see the module docstring): each channel's noise scale from the
+episode's own residuals, and the planned-from state filtered (with the footprint margin grown by
+its uncertainty) where the innovations show observation noise."""
 SET_KIND, NUM_AXES = "axes", 2
 """Members: the estimate and both ends of the 2 longest semi-axes (5 members; see the report
 for the latency that sets this)."""
@@ -117,8 +137,9 @@ def _fallback(ctx: MethodContext):
     return BrakePolicy.to_stop(ctx.env.dynamics.max_acceleration, ctx.dt)
 
 
-def build_adaptive(ctx: MethodContext):
-    """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 members)."""
+def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter_state: bool = FILTER_STATE):
+    """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 members,
+    noise scales estimated online, the state filtered under observation noise)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
@@ -127,7 +148,13 @@ def build_adaptive(ctx: MethodContext):
         raise ValueError(f"adaptive+robust needs the artifact of its prepare step, got {type(ctx.artifact).__name__}")
     return RobustAdaptivePlanner(fit_from_dict(ctx.artifact["fit"]), _cem(ctx), CostConfig.for_env(ctx.env),
                                  delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND, num_axes=NUM_AXES,
-                                 device=ctx.device, fallback=_fallback(ctx), seed=ctx.seed)
+                                 device=ctx.device, fallback=_fallback(ctx), seed=ctx.seed,
+                                 online_noise=online_noise, filter_state=filter_state)
+
+
+def build_adaptive_fixed_noise(ctx: MethodContext):
+    """``build_adaptive`` as first built: the offline noise scales, raw observations."""
+    return build_adaptive(ctx, online_noise=False, filter_state=False)
 
 
 HULL_STEPS = 5
@@ -139,7 +166,7 @@ def build_adaptive_hull(ctx: MethodContext):
     sound box of the parameter set may touch in the first ``HULL_STEPS`` steps."""
     from torchrl_park.planning.objectives import SafeNominal
 
-    planner = build_adaptive(ctx)
+    planner = build_adaptive_fixed_noise(ctx)
     planner.objective = SafeNominal(hull_steps=HULL_STEPS)
     return planner
 
@@ -186,9 +213,13 @@ def run_told_job(job):
 
 ADAPTIVE_METHODS = (
     Method("adaptive+robust", "grey-box car, online confidence set (delta 0.05, RLS per episode from a wide "
-           "offline prior) + CEM: crash if any of 5 members touches, progress on the estimate",
+           "offline prior; noise scales estimated online, state filtered under observation noise) + CEM: "
+           "crash if any of 5 members touches, progress on the estimate",
            build=build_adaptive, prepare=prepare_adaptive, env_kinds=("parking",)),
-    Method("adaptive+robust+hull", "adaptive+robust, and the first 0.5 s of each candidate checked on the "
+    Method("adaptive+robust/fixed-noise", "adaptive+robust as first built: the offline (clean-data) noise scales, "
+           "raw observations, the plain margin",
+           build=build_adaptive_fixed_noise, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust+hull", "adaptive+robust/fixed-noise, and the first 0.5 s of each candidate checked on the "
            "sound box of the whole parameter set (any point touching = crash)",
            build=build_adaptive_hull, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("oracle+told", "the episode's true car (lag included; privileged car_params key) + improved CEM",

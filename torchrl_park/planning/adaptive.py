@@ -76,7 +76,8 @@ class AdaptiveCarSet:
 
     def __init__(self, prior: GreyBoxFit, batch_size: int, delta: float = 0.05, prior_weight: float = 1.0,
                  kind: str = "vertices", num_samples: int = 16, seed: int = 0, num_axes: int = 2,
-                 recentre: bool = False):
+                 recentre: bool = False, online_noise: bool = False, noise_prior_count: float = 10.0,
+                 filter_state: bool = False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (fit_greybox), got {type(prior).__name__}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
@@ -87,7 +88,15 @@ class AdaptiveCarSet:
             raise ValueError(f"num_samples must be an int >= 1, got {num_samples!r}")
         if isinstance(num_axes, bool) or not isinstance(num_axes, int) or not 1 <= num_axes <= prior.estimator.dim:
             raise ValueError(f"num_axes must be an int in [1, {prior.estimator.dim}], got {num_axes!r}")
+        for name, value in (("online_noise", online_noise), ("filter_state", filter_state)):
+            if not isinstance(value, bool):
+                raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
+        if isinstance(noise_prior_count, bool) or not isinstance(noise_prior_count, (int, float)) \
+                or not noise_prior_count > 0:
+            raise ValueError(f"noise_prior_count must be a number > 0, got {noise_prior_count!r}")
         self.num_axes = num_axes
+        self.online_noise, self.noise_prior_count = online_noise, float(noise_prior_count)
+        self.filter_state = filter_state
         self.delta = _check_delta(delta)
         self.fit = prior
         self.config = prior.config
@@ -101,6 +110,163 @@ class AdaptiveCarSet:
         self.actuator = torch.zeros(batch_size, 2, dtype=torch.float64)
         self.actuator_lo = torch.zeros_like(self.actuator)
         self.actuator_hi = torch.zeros_like(self.actuator)
+        self._zero_channel_stats(torch.ones(batch_size, dtype=torch.bool))
+        self.state: torch.Tensor | None = None
+        """The filtered current state ``[B, 6]`` (``filter_state``), None before any transition."""
+        self.state_variance = torch.zeros(batch_size, 6, dtype=torch.float64)
+        """Variance ``[B, 6]`` of the filtered state's error (0 where no observation noise is seen)."""
+        self._innovation = torch.zeros(batch_size, 6, dtype=torch.float64)
+        self._innovation_ok = torch.zeros(batch_size, dtype=torch.bool)
+        self._cross = torch.zeros(batch_size, 6, dtype=torch.float64)
+        self._square = torch.zeros(batch_size, 6, dtype=torch.float64)
+        self._pairs = torch.zeros(batch_size, dtype=torch.float64)
+        self._singles = torch.zeros(batch_size, dtype=torch.float64)
+
+    # --- online noise scales ---------------------------------------------------------------
+    _CHANNEL_STATS = ("_chan_gram", "_chan_moment", "_chan_rss0", "_chan_count")
+
+    def _zero_channel_stats(self, rows: torch.Tensor) -> None:
+        """This episode's unscaled per-channel sums (``online_noise``), zeroed for ``rows``."""
+        b, p, c = self.batch_size, self.estimator.dim, len(self.noise_scale)
+        shapes = {"_chan_gram": (b, c, p, p), "_chan_moment": (b, c, p), "_chan_rss0": (b, c), "_chan_count": (b, c)}
+        for name, shape in shapes.items():
+            old = getattr(self, name, None)
+            zero = torch.zeros(shape, dtype=torch.float64)
+            if old is None or old.shape != shape:
+                setattr(self, name, zero)
+            else:
+                setattr(self, name, torch.where(rows.view(-1, *([1] * (len(shape) - 1))), zero, old))
+
+    @property
+    def channel_noise(self) -> torch.Tensor:
+        """Per-row channel noise scales ``[B, 3]`` the set is built with.
+
+        Without ``online_noise`` the offline fit's (``GreyBoxFit.noise_scale``). With it, the
+        larger of that and this episode's residual scale: ``sigma^2 = (n0 sigma_0^2 + RSS) /
+        (n0 + n)``, RSS of the current estimate on this episode's rows, ``n0 =
+        noise_prior_count`` pseudo-rows at the offline scale. Why: under observation or action
+        noise the offline (clean-data) scale makes every noisy transition look exact and the
+        set becomes confidently wrong; the self-normalised bound assumes the noise scale
+        (Abbasi-Yadkori et al. 2011), so the scale is estimated from the car's own data.
+        """
+        base = self.noise_scale.expand(self.batch_size, -1)
+        if not self.online_noise:
+            return base
+        d = self.estimator.theta - self.estimator.prior_mean  # [B, p]
+        rss = self._chan_rss0 - 2.0 * (self._chan_moment * d[:, None]).sum(-1) \
+            + torch.einsum("bp,bcpq,bq->bc", d, self._chan_gram, d)
+        n0 = self.noise_prior_count
+        var = (n0 * base ** 2 + rss.clamp(min=0.0)) / (n0 + self._chan_count)
+        return torch.maximum(base, var.sqrt())
+
+    def _learn_scaled(self, phi: torch.Tensor, y: torch.Tensor, ok: torch.Tensor) -> None:
+        """``online_noise``: add the rows unscaled, re-estimate the scales, rebuild the set from
+        the prior plus this episode's rows at the current scales (a 7 x 7 solve per row)."""
+        keep = ok.to(torch.float64)
+        phi = torch.where(ok[..., None], phi, torch.zeros_like(phi))
+        residual = torch.where(ok, y - (phi * self.estimator.prior_mean[:, None]).sum(-1), torch.zeros_like(y))
+        self._chan_gram = self._chan_gram + phi[..., :, None] * phi[..., None, :]
+        self._chan_moment = self._chan_moment + phi * residual[..., None]
+        self._chan_rss0 = self._chan_rss0 + residual ** 2
+        self._chan_count = self._chan_count + keep
+        for _ in range(2):  # scales <- estimate <- scales: one more pass settles both
+            inv_var = self.channel_noise.reciprocal() ** 2  # [B, 3]
+            est, prior = self.estimator, self.prior
+            est.gram = prior.gram.expand_as(est.gram) + (self._chan_gram * inv_var[..., None, None]).sum(1)
+            est.moment = prior.moment.expand_as(est.moment) + (self._chan_moment * inv_var[..., None]).sum(1)
+            est.refresh()
+        self.estimator.count = self.estimator.count + ok.sum(-1)
+
+    # --- the state filter -------------------------------------------------------------------
+    _FILTER_STATS = ("_innovation", "_innovation_ok", "_cross", "_square", "_pairs", "_singles", "state_variance")
+    MIN_FILTER_PAIRS = 5
+    """Innovation pairs a row needs before its observation-noise estimate is used."""
+    NOISE_CORRELATION = 0.2
+    """A lag-1 position-innovation correlation below ``-NOISE_CORRELATION`` means observation
+    noise (measured on free-motion data: -0.58..-0.43 with noise of 0.02-0.15, +0.1..+0.95 clean)."""
+    _STEP_ERROR_OF_DIM = (0, 1, 4, 5, 2, 2)
+    """``STEP_ERROR_DIMS`` index of each observation dim (x, y, vx, vy, cos, sin -> heading)."""
+
+    def _reset_filter(self, rows: torch.Tensor) -> None:
+        for name in self._FILTER_STATS:
+            value = getattr(self, name)
+            mask = rows.view(-1, *([1] * (value.dim() - 1)))
+            setattr(self, name, torch.where(mask, torch.zeros_like(value), value))
+        if self.state is not None:
+            self.state = torch.where(rows[:, None], torch.full_like(self.state, float("nan")), self.state)
+
+    def observation_noise(self) -> torch.Tensor:
+        """Per-row observation-noise variance ``[B, 6]`` (0 until ``MIN_FILTER_PAIRS``).
+
+        White observation noise ``v`` makes consecutive one-step innovations ``e_t = z_{t+1} -
+        f(z_t)`` share ``v_{t+1}`` with opposite signs, ``cov(e_t, e_{t+1}) ~ -r``, while model
+        error and process noise are positively or not correlated: ``r = max(0, -mean(e_t
+        e_{t+1}))``, pooled over (x, y), (vx, vy) and (cos, sin), in rows whose position
+        innovations correlate below ``-NOISE_CORRELATION`` (0 elsewhere).
+        """
+        pairs = self._pairs.clamp(min=1.0)[:, None]
+        cross = (-self._cross / pairs).reshape(self.batch_size, 3, 2).mean(-1)
+        square = (self._square / self._singles.clamp(min=1.0)[:, None]).reshape(self.batch_size, 3, 2).mean(-1)
+        # Only a clearly negative lag-1 correlation of the position innovations is noise (white
+        # noise alone gives -0.5; model error is positively correlated): that decides per row.
+        noisy = (cross[:, 0] > self.NOISE_CORRELATION * square[:, 0])[:, None]
+        r = torch.where(noisy, cross.clamp(min=0.0), torch.zeros_like(cross)).repeat_interleave(2, dim=-1)
+        return torch.where((self._pairs >= self.MIN_FILTER_PAIRS)[:, None], r, torch.zeros_like(r))
+
+    def _filter(self, obs: torch.Tensor, act: torch.Tensor, nxt: torch.Tensor, valid) -> None:
+        """One predict/correct step per row (a steady-state Kalman gain per dim).
+
+        Prediction: the current estimate's car from the last filtered state (the actuators it
+        tracks). Gain ``K = P / (P + r)`` with ``P = (q + sqrt(q^2 + 4 q r)) / 2`` (the steady
+        state of a random walk with step variance ``q`` seen through noise ``r``), ``q`` the larger
+        of the calibrated one-step error squared and the innovations' variance net of ``2 r``.
+        Rows without observation noise (``r = 0``) keep the observation itself, bit for bit.
+        """
+        from torchrl_park.models.greybox import greybox_step
+
+        theta, q_rate = self.estimator.theta, self._q
+        pred_raw, _ = greybox_step(theta, obs, act, self.actuator, self.config, q_rate)
+        innovation = nxt - pred_raw
+        ok = torch.ones(self.batch_size, dtype=torch.bool) if valid is None \
+            else torch.as_tensor(valid).reshape(self.batch_size).bool()
+        ok = ok & torch.isfinite(innovation).all(-1)
+        pair = ok & self._innovation_ok
+        self._cross = self._cross + torch.where(pair[:, None], innovation * self._innovation, 0.0)
+        self._pairs = self._pairs + pair.double()
+        self._square = self._square + torch.where(ok[:, None], innovation ** 2, 0.0)
+        self._singles = self._singles + ok.double()
+        self._innovation = torch.where(ok[:, None], innovation, self._innovation)
+        self._innovation_ok = ok
+        r = self.observation_noise()
+        step = self.fit.step_error
+        floor = (step[list(self._STEP_ERROR_OF_DIM)] ** 2).expand_as(r) if step is not None else torch.zeros_like(r)
+        q = torch.maximum(floor, self._square / self._singles.clamp(min=1.0)[:, None] - 2.0 * r)
+        if self.state is None:
+            self.state = torch.full_like(nxt, float("nan"))
+        start = ~torch.isfinite(self.state).all(-1) | ~ok
+        prior_state = torch.where(start[:, None], obs, self.state)
+        pred, _ = greybox_step(theta, prior_state, act, self.actuator, self.config, q_rate)
+        p = 0.5 * (q + torch.sqrt(q * q + 4.0 * q * r))
+        gain = p / (p + r).clamp(min=1e-300)
+        corrected = pred + gain * (nxt - pred)
+        heading = corrected[:, 4:6] / corrected[:, 4:6].norm(dim=-1, keepdim=True).clamp(min=1e-9)
+        corrected = torch.cat([corrected[:, :4], heading], -1)
+        use = (r > 0).any(-1) & ~start & torch.isfinite(corrected).all(-1)
+        self.state = torch.where(use[:, None], corrected, nxt)
+        posterior = torch.where(use[:, None], p * (1.0 - gain), torch.where(r > 0, r, torch.zeros_like(r)))
+        self.state_variance = torch.where(torch.isfinite(posterior), posterior, r)
+
+    def position_std(self) -> torch.Tensor:
+        """Standard deviation ``[B]`` of the filtered position (per axis, the larger of x and y)."""
+        return self.state_variance[:, :2].amax(-1).clamp(min=0.0).sqrt()
+
+    def filtered(self, observation: torch.Tensor) -> torch.Tensor:
+        """The filtered state where one exists (``filter_state``), else ``observation`` itself;
+        ``observation`` is the one of the last ``observe`` (its ``next_observation``)."""
+        if not self.filter_state or self.state is None or self.state.shape != observation.shape:
+            return observation
+        ok = torch.isfinite(self.state).all(-1)
+        return torch.where(ok[:, None], self.state.to(observation.dtype), observation)
 
     # --- state -----------------------------------------------------------------------------
     def reset(self, rows: torch.Tensor | None = None) -> None:
@@ -111,6 +277,8 @@ class AdaptiveCarSet:
         if rows.dtype != torch.bool or rows.shape != (self.batch_size,):
             raise ValueError(f"rows must be a bool tensor [{self.batch_size}], got {rows.dtype} {tuple(rows.shape)}")
         self.estimator.reset_rows(rows, self.prior)
+        self._zero_channel_stats(rows)
+        self._reset_filter(rows)
         self._q = filter_rate(self.estimator.theta, self.config)
         zero = torch.zeros_like(self.actuator)
         for name in ("actuator", "actuator_lo", "actuator_hi"):
@@ -125,7 +293,9 @@ class AdaptiveCarSet:
         est.batch_size = len(index)
         self.batch_size = len(index)
         self._q = self._q[index]
-        for name in ("actuator", "actuator_lo", "actuator_hi"):
+        if self.state is not None:
+            self.state = self.state[index]
+        for name in ("actuator", "actuator_lo", "actuator_hi", *self._CHANNEL_STATS, *self._FILTER_STATS):
             setattr(self, name, getattr(self, name)[index])
 
     def _check_rows(self, name: str, value: torch.Tensor, last: int) -> torch.Tensor:
@@ -146,6 +316,8 @@ class AdaptiveCarSet:
         nxt = self._check_rows("next_observation", next_observation, 6)
         if new_episode is not None:
             self.reset(torch.as_tensor(new_episode).reshape(self.batch_size).bool())
+        if self.filter_state:
+            self._filter(obs, act, nxt, valid)
         phi, y, ok = transition_features(obs, act, nxt, self.actuator, self._q, self.config)
         if valid is not None:
             ok = ok & torch.as_tensor(valid).reshape(self.batch_size, 1).bool()
@@ -156,7 +328,10 @@ class AdaptiveCarSet:
         lo, hi = iv.add((act, act), iv.mul(iv.sub((self.actuator_lo, self.actuator_hi), (act, act)), r_box))
         self.actuator_lo, self.actuator_hi = lo, hi
         self.actuator = act + (self.actuator - act) * (self._q[:, None] ** n)
-        if learn:
+        if learn and self.online_noise:
+            self._learn_scaled(phi, y, ok)
+            self._q = filter_rate(self.estimator.theta, self.config)
+        elif learn:
             self.estimator.update(phi / self.noise_scale[:, None], y / self.noise_scale, ok)
             self._q = filter_rate(self.estimator.theta, self.config)
 

@@ -4,7 +4,10 @@
 DROP keeps its own search: its value is the worst case over the model set (``u^r = min_k R_k``)
 by construction, so it does not take an objective. With the cost-to-go on, the lattice value
 enters as a [0, 1] progress reward mixed into every edge reward (so the optimistic bound stays
-valid).
+valid), which makes the searched value a *heuristic* one. The two parts are kept apart: the
+planner writes ``robust_value``, the worst case over the set of the chosen path's plain
+discounted return (goal reward in [0, 1], 0 once crashed) -- a guaranteed value for the model
+set, with no cost-to-go in it -- next to the search that ranks by plain + heuristic.
 """
 
 from __future__ import annotations
@@ -80,18 +83,31 @@ class DROPPlanner(PlannerBase):
         grid = torch.cartesian_prod(torch.tensor(self.config.accelerations, dtype=torch.float32),
                                     torch.tensor(self.config.steerings, dtype=torch.float32))
         self.register_buffer("action_grid", grid.to(self.device), persistent=False)
+        self.out_keys = [*self.out_keys, K.ROBUST_VALUE]
+        self._robust_value: torch.Tensor | None = None
 
     def _step_reward(self, states, goal, obstacles, mask):
-        """Per-member reward in [0, 1] and crash flag for ``states [K, B, X, 6]``."""
-        reward = (1.0 + goal_reward(states, goal[:, None, :], self.cost) / self.cost.reward_floor).clamp(0.0, 1.0)
+        """Per-member search reward in [0, 1], the plain goal reward in [0, 1], and the crash
+        flag, for ``states [K, B, X, 6]``."""
+        plain = (1.0 + goal_reward(states, goal[:, None, :], self.cost) / self.cost.reward_floor).clamp(0.0, 1.0)
+        reward = plain
         terminal = self._terminal_cost(states)
         if terminal is not None:
             # cost-to-go mixed in as a [0, 1] progress reward, so the optimistic bound stays valid
             scale = DROP_COST_TO_GO_SCALE
             progress = 1.0 - terminal.clamp(0.0, scale) / scale
-            reward = (1.0 - DROP_COST_TO_GO_MIX) * reward + DROP_COST_TO_GO_MIX * progress
+            reward = (1.0 - DROP_COST_TO_GO_MIX) * plain + DROP_COST_TO_GO_MIX * progress
         crash = collides(states, _unsq(obstacles), _unsq(mask), self.cost)
-        return reward, crash
+        return reward, plain, crash
+
+    def forward(self, tensordict):
+        self._robust_value = None
+        out = super().forward(tensordict)
+        if self._robust_value is not None:
+            batch = tensordict.get(K.OBSERVATION).shape[:-1]
+            out.set(K.ROBUST_VALUE, self._robust_value.reshape(*batch, 1).to(tensordict.device or self.device,
+                                                                             torch.float32))
+        return out
 
     def _plan(self, obs, goal, obstacles, mask, new_episode):
         cfg = self.config
@@ -104,6 +120,7 @@ class DROPPlanner(PlannerBase):
         states = obs.new_zeros(b, capacity, kk, K.STATE_DIM)
         states[:, 0] = obs[:, None, :]
         returns = obs.new_zeros(b, capacity, kk)
+        plain_returns = obs.new_zeros(b, capacity, kk)
         crashed = torch.zeros(b, capacity, kk, dtype=torch.bool, device=dev)
         bad = torch.zeros(b, capacity, dtype=torch.bool, device=dev)
         depth = torch.zeros(b, capacity, dtype=torch.long, device=dev)
@@ -131,24 +148,29 @@ class DROPPlanner(PlannerBase):
             child = child.permute(3, 0, 1, 2, 4).reshape(kk, b * leaves * n_actions, K.STATE_DIM)
             act = grid[None, None].expand(b, leaves, n_actions, 2).reshape(-1, 2)
             reward_sum = obs.new_zeros(kk, b, leaves * n_actions)
+            plain_sum = obs.new_zeros(kk, b, leaves * n_actions)
             parent_crash = crashed[batch_idx, top_i]  # [B, L, K]
             crash = parent_crash[:, :, None].expand(b, leaves, n_actions, kk).permute(3, 0, 1, 2)
             crash = crash.reshape(kk, b, leaves * n_actions)
             for _ in range(cfg.action_repeat):
                 child = self.model(child, act) if members else self.model(child[0], act)[None]
                 view = child.view(kk, b, leaves * n_actions, K.STATE_DIM)
-                r, c = self._step_reward(view, goal, obstacles, mask)
+                r, r_plain, c = self._step_reward(view, goal, obstacles, mask)
                 crash = crash | c
                 reward_sum = reward_sum + torch.where(crash, torch.zeros_like(r), r)
+                plain_sum = plain_sum + torch.where(crash, torch.zeros_like(r_plain), r_plain)
             child_states = child.view(kk, b, leaves, n_actions, K.STATE_DIM).permute(1, 2, 3, 0, 4)
             edge_reward = (reward_sum / cfg.action_repeat).view(kk, b, leaves, n_actions).permute(1, 2, 3, 0)
             parent_depth = depth[batch_idx, top_i]  # [B, L]
             discount = gamma ** parent_depth.to(dtype)
             child_returns = returns[batch_idx, top_i][:, :, None] + discount[:, :, None, None] * edge_reward
+            edge_plain = (plain_sum / cfg.action_repeat).view(kk, b, leaves, n_actions).permute(1, 2, 3, 0)
+            child_plain = plain_returns[batch_idx, top_i][:, :, None] + discount[:, :, None, None] * edge_plain
             finite = torch.isfinite(child_states).all(-1).all(-1) & torch.isfinite(child_returns).all(-1)
             sl = slice(n_nodes, n_nodes + leaves * n_actions)
             states[:, sl] = torch.nan_to_num(child_states, nan=0.0, posinf=0.0, neginf=0.0).reshape(b, -1, kk, K.STATE_DIM)
             returns[:, sl] = torch.nan_to_num(child_returns, nan=0.0, posinf=0.0, neginf=0.0).reshape(b, -1, kk)
+            plain_returns[:, sl] = torch.nan_to_num(child_plain, nan=0.0, posinf=0.0, neginf=0.0).reshape(b, -1, kk)
             crashed[:, sl] = crash.view(kk, b, leaves, n_actions).permute(1, 2, 3, 0).reshape(b, -1, kk)
             bad[:, sl] = (~finite).reshape(b, -1)
             depth[:, sl] = (parent_depth + 1)[:, :, None].expand(b, leaves, n_actions).reshape(b, -1)
@@ -166,6 +188,9 @@ class DROPPlanner(PlannerBase):
         score = torch.where(usable, u + 1e-9 * depth[:, :n_nodes].to(dtype), torch.full_like(u, -math.inf))
         best_score, best = score.max(dim=1)
         ok = torch.isfinite(best_score)
-        best_path = path[torch.arange(b, device=dev), best]  # [B, P]
+        rows = torch.arange(b, device=dev)
+        best_path = path[rows, best]  # [B, P]
+        # The guaranteed part of the chosen path's value: worst member, plain reward only.
+        self._robust_value = torch.where(ok, plain_returns[rows, best].amin(-1), torch.full_like(best_score, math.nan))
         plan = torch.where((best_path >= 0)[..., None], grid[best_path.clamp_min(0)], torch.zeros(1, dtype=dtype, device=dev))
         return plan, ok

@@ -25,6 +25,8 @@ lag-aware car (``models.greybox.ExactCarSet``).
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from tensordict import TensorDictBase
 
@@ -38,7 +40,11 @@ from torchrl_park.planning.fallback import BrakePolicy
 from torchrl_park.planning.objectives import Objective, SafeNominal, WorstCase
 from torchrl_park.planning.rollout import rollout_members
 
-__all__ = ["RobustAdaptivePlanner", "OraclePlanner"]
+__all__ = ["MARGIN_SIGMAS", "RobustAdaptivePlanner", "OraclePlanner"]
+
+MARGIN_SIGMAS = 2.0
+"""``filter_state``: the footprint margin grows by this many standard deviations of the
+filtered position where the innovations show observation noise (unchanged without noise)."""
 
 
 class _TransitionMemory(CEMPlanner):
@@ -95,17 +101,22 @@ class RobustAdaptivePlanner(_TransitionMemory):
         write_set: write ``set_theta*`` and the members' hull along the plan into the output.
         recentre: centre each episode's set on the offline estimate (``discounted_prior``), not
             on ``GenericCar`` (matters at ``prior_weight`` ~0).
+        online_noise: estimate each channel's noise scale from this episode's residuals
+            (``AdaptiveCarSet.channel_noise``) instead of trusting the clean offline scale.
+        filter_state: plan from a filtered state where the innovations show observation
+            noise (``AdaptiveCarSet.filtered``; the raw observation where they do not).
     """
 
     def __init__(self, prior: GreyBoxFit, config: CEMConfig | None = None, cost: CostConfig | None = None,
                  delta: float = 0.05, prior_weight: float = 0.0, kind: str = "axes", num_axes: int = 2,
                  num_samples: int = 4, objective: Objective | None = None, device="cpu",
                  fallback: BrakePolicy | None = None, write_set: bool = True, seed: int = 0,
-                 recentre: bool = True):
+                 recentre: bool = True, online_noise: bool = True, filter_state: bool = True):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         self._set_options = dict(delta=delta, prior_weight=prior_weight, kind=kind, num_axes=num_axes,
-                                 num_samples=num_samples, seed=seed, recentre=recentre)
+                                 num_samples=num_samples, seed=seed, recentre=recentre,
+                                 online_noise=online_noise, filter_state=filter_state)
         adaptive = AdaptiveCarSet(prior, 1, **self._set_options)  # validates the options
         super().__init__(adaptive.model_set(), config, cost, objective=objective or SafeNominal(),
                          device=device, fallback=fallback)
@@ -113,6 +124,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
             raise ValueError(f"device must be 'cpu' (the online estimator runs there), got {device!r}")
         self.prior = prior
         self.adaptive = adaptive
+        self.base_cost = self.cost
         self.write_set = bool(write_set)
         if self.write_set:
             self.out_keys = [*self.out_keys, K.SET_THETA, K.SET_THETA_LO, K.SET_THETA_HI, K.HULL_LO, K.HULL_HI,
@@ -147,6 +159,12 @@ class RobustAdaptivePlanner(_TransitionMemory):
         self._last_obs = obs.to(torch.float64).clone()
         self._last_goal = goal.clone()
         self.model = self.adaptive.model_set()
+        obs = self.adaptive.filtered(obs.to(torch.float64)).to(obs.dtype)
+        # The current state is itself a set under observation noise: every footprint check of
+        # this decision grows by MARGIN_SIGMAS standard deviations of the filtered position.
+        extra = MARGIN_SIGMAS * float(self.adaptive.position_std().max()) if self.adaptive.filter_state else 0.0
+        self.cost = self.base_cost if extra == 0.0 else dataclasses.replace(
+            self.base_cost, safety_margin=self.base_cost.safety_margin + extra)
         plan, ok = super()._plan(obs, goal, obstacles, mask, new_episode)
         if self.write_set:
             lo, hi = self.adaptive.parameter_box()
