@@ -54,6 +54,10 @@ BAD = {
         "--horizons 0,10", "--horizons ten", "--threads -1", "--output-dir {file}",
         "--output-dir {file}/sub", "--output-dir " + READ_ONLY,
     ],
+    "coverage": [
+        "--env parking-v0", "--env garage", "--seed -1", "--episodes 0", "--steps 0", "--delta 1",
+        "--delta nan", "--horizons 0,16", "--horizons ten", "--out {file}/x.json", "--out " + READ_ONLY + "/x.json",
+    ],
     "benchmark": [
         "--seeds -1", "--seeds 0", "--max-seconds nan", "--max-seconds -1", "--max-seconds inf",
         "--episodes 0", "--headline-episodes -3", "--episodes-per-batch 0", "--suite-seeds -1",
@@ -73,7 +77,8 @@ CATALOGUE = {
 }
 """Refused by the catalogue / ExperimentSpec (importable without torch): one line, exit 2,
 before any work and before creating anything, under LATENCY_S too."""
-OUT_FLAG = {"robust_mpc": "--out", "collect": "--out", "train_world_model": "--output-dir", "benchmark": "--out"}
+OUT_FLAG = {"robust_mpc": "--out", "collect": "--out", "train_world_model": "--output-dir", "benchmark": "--out",
+            "coverage": "--out"}
 CASES = [(recipe, args) for recipe, cases in BAD.items() for args in cases]
 SLOW_CASES = [(recipe, args, word) for recipe, cases in CATALOGUE.items() for args, word in cases]
 
@@ -94,7 +99,7 @@ def run_bad(tmp_path, recipe, args):
     work.mkdir()
     afile = work / "afile"
     afile.write_text("not a folder")
-    out = work / ("run.pt" if recipe == "collect" else "run")
+    out = work / {"collect": "run.pt", "coverage": "run.json"}.get(recipe, "run")
     argv = [a.replace("{file}", str(afile)).replace("{out}", str(work)) for a in args.split()]
     argv = ["" if a == "''" else a for a in argv]
     if OUT_FLAG[recipe] not in argv:
