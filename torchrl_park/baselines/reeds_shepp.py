@@ -255,9 +255,11 @@ def require_ompl():
 class ReedsSheppConfig:
     """Planner and tracker settings of ``rs+tracker``."""
 
-    planner: str = "bitstar"
-    """``"bitstar"`` (og.BITstar; here it returns its first solution, typically within
-    0.1 s) or ``"rrtstar"`` (og.RRTstar, which refines for the whole budget)."""
+    planner: str = "rrtstar"
+    """``"rrtstar"`` (og.RRTstar, which refines for the whole budget) or ``"bitstar"``
+    (og.BITstar; it returns its first solution, typically within 0.1 s, but the OMPL 2.0.1
+    wheels' BIT* segfaults inside ``solve()`` on some perpendicular lots -- reproducibly on one
+    lot of the first 30 evaluation episodes -- so it is not the default)."""
     planning_time: float = 1.0
     """OMPL time budget per plan (s); RRT* keeps improving the path until it runs out."""
     radius_factor: float = 1.15
@@ -511,7 +513,8 @@ class ReedsSheppPlanner:
         bounds.setHigh(1, float(hi[1]))
         space.setBounds(bounds)
         setup = og.SimpleSetup(space)
-        setup.setStateValidityChecker(self._valid(obstacles, margin))
+        checker = self._valid(obstacles, margin)  # kept referenced while OMPL calls it
+        setup.setStateValidityChecker(checker)
         info = setup.getSpaceInformation()
         info.setStateValidityCheckingResolution(min(cfg.check_resolution / space.getMaximumExtent(), 0.5))
         s_state, g_state = space.allocState(), space.allocState()

@@ -159,7 +159,7 @@ METHOD_SPECS = (
            experiment=ExperimentSpec(model="oracle")),
     Method("oracle+robust", "5 exact cars around nominal (+-10% geometry, +-20% actuation) + robust CEM",
            experiment=ExperimentSpec(model="oracle", planner="robust")),
-    Method("rs+tracker", "classical: OMPL BIT* over Reeds-Shepp curves (nominal car's turning radius) + "
+    Method("rs+tracker", "classical: OMPL RRT* over Reeds-Shepp curves (nominal car's turning radius) + "
            "pure-pursuit tracker, replanning on deviation", build=build_rs_tracker,
            requires=("ompl",), extra="baselines"),
     Method("nmpc", "nonlinear MPC (CasADi/IPOPT) on the nominal kinematic bicycle, footprint circles vs "
