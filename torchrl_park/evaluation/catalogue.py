@@ -5,6 +5,7 @@ method              model                                        planner (object
 ==================  ===========================================  ==========================
 brake / random      scripted floors                              --
 rs+tracker / nmpc   the nominal car (what users pick instead)    OMPL Reeds-Shepp + tracker / CasADi NMPC
+sac+her             none: model-free SB3 SAC + HER [4]           the trained actor (no planning)
 notebook            StructuredModel, notebook schedule           CEM, notebook settings
 residual+cem        ResidualModel                                improved CEM (nominal)
 residual+noise+cem  ResidualModel, bounded-noise training loss   improved CEM (nominal)
@@ -20,6 +21,9 @@ oracle+told         the episode's true car (privileged key)      improved CEM
 
 [3] ``evaluation.adaptive_methods``: fitted offline, re-estimated from every transition of the
     episode (robust-adaptive control, Leurent et al.); ParkingEnv only.
+
+[4] ``baselines.sac_her``: trained on the env's gymnasium goal env (50k env steps on ParkingEnv,
+    30k on parking-v0; quick: one warm-up episode + 300), checkpoint cached on disk.
 
 [1] On highway-env with highway-env's prior structure, learned values (``experiment.model_dynamics``).
 [2] ParkingEnv: KinematicBicycleModel(nominal CarDynamics); highway-env: HighwayVehicleModel
@@ -80,6 +84,20 @@ def build_nmpc(context: MethodContext):
     from torchrl_park.evaluation.experiment import exact_dynamics
 
     return NonlinearMPCPolicy(exact_dynamics(context.env), dt=context.env.dt)
+
+
+def prepare_sac_her(context: MethodContext) -> dict:
+    """Train SAC + HER on the env's gymnasium goal env (training seed range), or load the cached checkpoint."""
+    from torchrl_park.baselines.sac_her import prepare
+
+    return prepare(context)
+
+
+def build_sac_her(context: MethodContext):
+    """The trained SB3 actor as a contract policy (deterministic action)."""
+    from torchrl_park.baselines.sac_her import build
+
+    return build(context)
 
 
 def build_random(context: MethodContext):
@@ -165,6 +183,9 @@ METHOD_SPECS = (
     Method("nmpc", "nonlinear MPC (CasADi/IPOPT) on the nominal kinematic bicycle, footprint circles vs "
            "obstacle boxes, 0.2 s CPU per decision, brake fallback", build=build_nmpc,
            requires=("casadi",), extra="baselines"),
+    Method("sac+her", "model-free: Stable-Baselines3 SAC + HER (highway-env's parking_her settings, 2 x 256 "
+           "nets), 50k env steps on ParkingEnv / 30k on parking-v0, deterministic actor",
+           prepare=prepare_sac_her, build=build_sac_her, requires=("stable_baselines3",), extra="dev"),
 )
 NO_COST_TO_GO = "/no-ctg"
 """Suffix of the cost-to-go ablation of a method (``cost_to_go_weight=0``)."""
