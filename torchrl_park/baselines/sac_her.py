@@ -436,9 +436,14 @@ class SACHERPolicy(TensorDictModuleBase):
 
 
 # ---- the catalogue's prepare / build ---------------------------------------------------------
+CONFIG = SACHERConfig()
+"""The hyperparameters ``sac+her`` trains with."""
+
+
 def prepare(context) -> dict:
-    """Train-or-load for a ``MethodContext``: the artifact (checkpoint bytes + training record)."""
-    config = SACHERConfig()
+    """Train-or-load for a ``MethodContext``: the artifact (checkpoint bytes + training record,
+    ``reused`` True when the cached checkpoint was loaded instead of trained)."""
+    config = CONFIG
     env = check_env(context.env_name)
     steps = default_steps(env, context.quick, config)
     path = checkpoint_path(env, context.seed, steps, config, context.device)

@@ -183,10 +183,14 @@ METHOD_SPECS = (
     Method("nmpc", "nonlinear MPC (CasADi/IPOPT) on the nominal kinematic bicycle, footprint circles vs "
            "obstacle boxes, 0.2 s CPU per decision, brake fallback", build=build_nmpc,
            requires=("casadi",), extra="baselines"),
+)
+MODEL_FREE_METHODS = (
     Method("sac+her", "model-free: Stable-Baselines3 SAC + HER (highway-env's parking_her settings, 2 x 256 "
            "nets), 50k env steps on ParkingEnv / 30k on parking-v0, deterministic actor",
            prepare=prepare_sac_her, build=build_sac_her, requires=("stable_baselines3",), extra="dev"),
 )
+"""Trained end to end on the env, no model, no planner (its artifact is an SB3 checkpoint, not
+an experiment's weights; tested in tests/test_sac_her.py)."""
 NO_COST_TO_GO = "/no-ctg"
 """Suffix of the cost-to-go ablation of a method (``cost_to_go_weight=0``)."""
 ABLATIONS = tuple(
@@ -195,5 +199,5 @@ ABLATIONS = tuple(
     for m in METHOD_SPECS if m.experiment is not None and m.experiment.cost == "ours")
 """Every method with our cost, once more with ``cost_to_go_weight=0``: what the lattice
 cost-to-go contributes (it is inside every one of their scores)."""
-for _method in (*METHOD_SPECS, *ADAPTIVE_METHODS, *ABLATIONS):
+for _method in (*METHOD_SPECS, *MODEL_FREE_METHODS, *ADAPTIVE_METHODS, *ABLATIONS):
     register_method(_method)
