@@ -60,6 +60,8 @@ def test_tiny_training_writes_a_checkpoint_that_loads_and_acts(prepared):
     metrics, rollouts = evaluate_policy(env_spec("perpendicular").factory(seed=seed, batch_size=2),
                                         policy, 2, seed, max_steps=15, progress=False)
     assert len(metrics) == 2
+    report = METHODS["sac+her"].report(MethodContext(env=ctx.env, seed=0, artifact=artifact), policy)
+    assert report == {"train_env_steps": artifact["steps"], "train_seconds": artifact["train_seconds"]}
     for rollout in rollouts:
         action = rollout.get(K.ACTION)
         assert action.shape[-1] == 2 and torch.isfinite(action).all() and action.abs().max() <= 1.0

@@ -100,6 +100,14 @@ def build_sac_her(context: MethodContext):
     return build(context)
 
 
+def report_sac_her(context: MethodContext, policy) -> dict:
+    """The training budget next to the success rate: env steps and wall time of the one training
+    run (from the checkpoint's record, also when the cached checkpoint was reused)."""
+    artifact = context.artifact or {}
+    return {"train_env_steps": float(artifact.get("steps", float("nan"))),
+            "train_seconds": float(artifact.get("train_seconds", float("nan")))}
+
+
 def build_random(context: MethodContext):
     """Uniform actions in [-1, 1] (no repeat) from a generator seeded by the training seed."""
     import torch
@@ -187,7 +195,8 @@ METHOD_SPECS = (
 MODEL_FREE_METHODS = (
     Method("sac+her", "model-free: Stable-Baselines3 SAC + HER (highway-env's parking_her settings, 2 x 256 "
            "nets), 50k env steps on ParkingEnv / 30k on parking-v0, deterministic actor",
-           prepare=prepare_sac_her, build=build_sac_her, requires=("stable_baselines3",), extra="dev"),
+           prepare=prepare_sac_her, build=build_sac_her, report=report_sac_her,
+           requires=("stable_baselines3",), extra="dev"),
 )
 """Trained end to end on the env, no model, no planner (its artifact is an SB3 checkpoint, not
 an experiment's weights; tested in tests/test_sac_her.py)."""
