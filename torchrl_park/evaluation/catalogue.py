@@ -5,6 +5,7 @@ method              model                                        planner (object
 ==================  ===========================================  ==========================
 brake / random      scripted floors                              --
 rs+tracker / nmpc   the nominal car (what users pick instead)    OMPL Reeds-Shepp + tracker / CasADi NMPC
+sac+her             none: model-free SB3 SAC + HER [4]           the trained actor (no planning)
 notebook            StructuredModel, notebook schedule           CEM, notebook settings
 residual+cem        ResidualModel                                improved CEM (nominal)
 residual+noise+cem  ResidualModel, bounded-noise training loss   improved CEM (nominal)
@@ -20,6 +21,9 @@ oracle+told         the episode's true car (privileged key)      improved CEM
 
 [3] ``evaluation.adaptive_methods``: fitted offline, re-estimated from every transition of the
     episode (robust-adaptive control, Leurent et al.); ParkingEnv only.
+
+[4] ``baselines.sac_her``: trained on the env's gymnasium goal env (50k env steps on ParkingEnv,
+    30k on parking-v0; quick: one warm-up episode + 300), checkpoint cached on disk.
 
 [1] On highway-env with highway-env's prior structure, learned values (``experiment.model_dynamics``).
 [2] ParkingEnv: KinematicBicycleModel(nominal CarDynamics); highway-env: HighwayVehicleModel
@@ -80,6 +84,28 @@ def build_nmpc(context: MethodContext):
     from torchrl_park.evaluation.experiment import exact_dynamics
 
     return NonlinearMPCPolicy(exact_dynamics(context.env), dt=context.env.dt)
+
+
+def prepare_sac_her(context: MethodContext) -> dict:
+    """Train SAC + HER on the env's gymnasium goal env (training seed range), or load the cached checkpoint."""
+    from torchrl_park.baselines.sac_her import prepare
+
+    return prepare(context)
+
+
+def build_sac_her(context: MethodContext):
+    """The trained SB3 actor as a contract policy (deterministic action)."""
+    from torchrl_park.baselines.sac_her import build
+
+    return build(context)
+
+
+def report_sac_her(context: MethodContext, policy) -> dict:
+    """The training budget next to the success rate: env steps and wall time of the one training
+    run (from the checkpoint's record, also when the cached checkpoint was reused)."""
+    artifact = context.artifact or {}
+    return {"train_env_steps": float(artifact.get("steps", float("nan"))),
+            "train_seconds": float(artifact.get("train_seconds", float("nan")))}
 
 
 def build_random(context: MethodContext):
@@ -166,6 +192,14 @@ METHOD_SPECS = (
            "obstacle boxes, 0.2 s CPU per decision, brake fallback", build=build_nmpc,
            requires=("casadi",), extra="baselines"),
 )
+MODEL_FREE_METHODS = (
+    Method("sac+her", "model-free: Stable-Baselines3 SAC + HER (highway-env's parking_her settings, 2 x 256 "
+           "nets), 50k env steps on ParkingEnv / 30k on parking-v0, deterministic actor",
+           prepare=prepare_sac_her, build=build_sac_her, report=report_sac_her,
+           requires=("stable_baselines3",), extra="dev"),
+)
+"""Trained end to end on the env, no model, no planner (its artifact is an SB3 checkpoint, not
+an experiment's weights; tested in tests/test_sac_her.py)."""
 NO_COST_TO_GO = "/no-ctg"
 """Suffix of the cost-to-go ablation of a method (``cost_to_go_weight=0``)."""
 ABLATIONS = tuple(
@@ -174,5 +208,5 @@ ABLATIONS = tuple(
     for m in METHOD_SPECS if m.experiment is not None and m.experiment.cost == "ours")
 """Every method with our cost, once more with ``cost_to_go_weight=0``: what the lattice
 cost-to-go contributes (it is inside every one of their scores)."""
-for _method in (*METHOD_SPECS, *ADAPTIVE_METHODS, *ABLATIONS):
+for _method in (*METHOD_SPECS, *MODEL_FREE_METHODS, *ADAPTIVE_METHODS, *ABLATIONS):
     register_method(_method)
