@@ -296,7 +296,7 @@ def adaptive_latency(args) -> None:
     """Robust-adaptive planner rows (see the module docstring)."""
     from torchrl_park.envs.dynamics import CarDynamics
     from torchrl_park.envs.registry import env_spec
-    from torchrl_park.evaluation.adaptive_methods import PRIOR_WEIGHT, greybox_config
+    from torchrl_park.evaluation.adaptive_methods import FILTER_STATE, ONLINE_NOISE, PRIOR_WEIGHT, greybox_config
     from torchrl_park.evaluation.episodes import TUNING_SEED_BASE, evaluate_policy
     from torchrl_park.evaluation.mismatch import unknown_car
     from torchrl_park.models.greybox import dataset_from_rollouts, fit_greybox, simulate_free_motion
@@ -318,13 +318,15 @@ def adaptive_latency(args) -> None:
     reference = CEMPlanner(make_model("residual", 5), cfg, CostConfig.for_env(spec), objective=WorstCase(),
                            fallback=fallback)
     for kind, axes in ADAPTIVE_SETS:
-        online = AdaptiveCarSet(fit, 1, prior_weight=PRIOR_WEIGHT, kind=kind, num_axes=min(axes, 7))
+        # adaptive+robust's set: noise scales estimated online, the state filter on
+        online = AdaptiveCarSet(fit, 1, prior_weight=PRIOR_WEIGHT, kind=kind, num_axes=min(axes, 7), recentre=True,
+                                online_noise=ONLINE_NOISE, filter_state=FILTER_STATE)
         for t in range(20):  # a set that has seen 2 s of data
             online.observe(obs[:1, t], actions[:1, t], obs[:1, t + 1])
         model = online.model_set()
         k = model.num_members
         rows = timed_rows({
-            "observe": lambda online=online: online.observe(obs[:1, 20], actions[:1, 20], obs[:1, 21], learn=False),
+            "observe": lambda online=online: online.observe(obs[:1, 20], actions[:1, 20], obs[:1, 21]),
             "model_set": online.model_set,
             "floor": floor_fn(model, k, n, h, iters),
         }, args.repeats)
