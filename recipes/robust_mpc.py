@@ -293,6 +293,19 @@ def signals_ignored():
             signal.signal(s, h)
 
 
+@contextlib.contextmanager
+def signals_deferred():
+    """Hold SIGINT / SIGTERM back while an episode is recorded (its row on disk and in memory
+    together): a signal arriving in between would count a row the file already holds as lost.
+    The held signal is delivered when the block ends."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
 def _b64(tensor) -> str:
     return base64.b64encode(tensor.cpu().numpy().tobytes()).decode("ascii")
 
@@ -480,10 +493,11 @@ class EpisodeLog:
             raise RuntimeError(f"episode {index} finished out of order (expected {self.done})")
         metrics = episode_metrics(rollout, self.dt)[0]
         episode = episodes_from_rollout(rollout, "first")[0]
-        self.write_row(index, metrics)
-        self.metrics.append(metrics)
-        self.write_path(index, episode)
-        self.trajectories.append(episode)
+        with signals_deferred():
+            self.write_row(index, metrics)
+            self.metrics.append(metrics)
+            self.write_path(index, episode)
+            self.trajectories.append(episode)
         if self.rerun is not None:
             try:
                 self.rerun.log_rollout(rollout, episode_index=index)
