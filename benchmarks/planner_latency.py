@@ -296,7 +296,12 @@ def adaptive_latency(args) -> None:
     """Robust-adaptive planner rows (see the module docstring)."""
     from torchrl_park.envs.dynamics import CarDynamics
     from torchrl_park.envs.registry import env_spec
-    from torchrl_park.evaluation.adaptive_methods import FILTER_STATE, ONLINE_NOISE, PRIOR_WEIGHT, greybox_config
+    from torchrl_park.evaluation.adaptive_methods import (
+        FILTER_STATE,
+        ONLINE_NOISE,
+        PRIOR_WEIGHT,
+        greybox_config,
+    )
     from torchrl_park.evaluation.episodes import TUNING_SEED_BASE, evaluate_policy
     from torchrl_park.evaluation.mismatch import unknown_car
     from torchrl_park.models.greybox import dataset_from_rollouts, fit_greybox, simulate_free_motion

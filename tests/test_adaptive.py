@@ -151,12 +151,13 @@ def test_bad_inputs_name_the_argument(offline):
         AdaptiveCarSet("fit", 2)
     with pytest.raises(ValueError, match="batch_size"):
         AdaptiveCarSet(offline, 0)
-    with pytest.raises(ValueError, match="kind"):
-        AdaptiveCarSet(offline, 1, kind="hull")
-    with pytest.raises(ValueError, match="delta"):
-        AdaptiveCarSet(offline, 1, delta=1.0)
-    with pytest.raises(ValueError, match="prior_weight"):
-        AdaptiveCarSet(offline, 1, prior_weight=2.0)
+    for error, word, options in ((ValueError, "kind", {"kind": "hull"}), (ValueError, "delta", {"delta": 1.0}),
+                                 (ValueError, "prior_weight", {"prior_weight": 2.0}),
+                                 (TypeError, "online_noise", {"online_noise": "yes"}),
+                                 (TypeError, "filter_state", {"filter_state": 1}),
+                                 (ValueError, "noise_prior_count", {"noise_prior_count": 0})):
+        with pytest.raises(error, match=word):
+            AdaptiveCarSet(offline, 1, **options)
     online = AdaptiveCarSet(offline, 2)
     with pytest.raises(ValueError, match="observation"):
         online.observe(torch.zeros(3, 6), torch.zeros(2, 2), torch.zeros(2, 6))
@@ -236,12 +237,3 @@ def test_state_filter_leaves_clean_observations_bit_for_bit(offline):
     assert (online.observation_noise() == 0).all()
     online.keep_rows(torch.tensor([1]))
     assert online.state.shape == (1, 6) and online._cross.shape == (1, 6)
-
-
-def test_noise_options_are_checked(offline):
-    with pytest.raises(TypeError, match="online_noise"):
-        AdaptiveCarSet(offline, 1, online_noise="yes")
-    with pytest.raises(TypeError, match="filter_state"):
-        AdaptiveCarSet(offline, 1, filter_state=1)
-    with pytest.raises(ValueError, match="noise_prior_count"):
-        AdaptiveCarSet(offline, 1, noise_prior_count=0)

@@ -27,6 +27,7 @@ from torchrl_park.models.greybox import (
     GreyBoxModelSet,
     episodes_from_dataset,
     filter_rate,
+    greybox_step,
     interval_rollout,
     param_boxes,
     transition_features,
@@ -222,8 +223,6 @@ class AdaptiveCarSet:
         of the calibrated one-step error squared and the innovations' variance net of ``2 r``.
         Rows without observation noise (``r = 0``) keep the observation itself, bit for bit.
         """
-        from torchrl_park.models.greybox import greybox_step
-
         theta, q_rate = self.estimator.theta, self._q
         pred_raw, _ = greybox_step(theta, obs, act, self.actuator, self.config, q_rate)
         innovation = nxt - pred_raw

@@ -5,7 +5,10 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
 1. the row's last transition (previous observation, the action actually sent, this
    observation) updates its online estimator (``AdaptiveCarSet.observe``: RLS, O(p^2)); a row
    that starts a new episode (``is_init`` / ``step_count == 0``, a new ``desired_goal``, the
-   first call after ``reset()``) restarts from the offline prior instead;
+   first call after ``reset()``) restarts from the offline prior instead; by default each
+   channel's noise scale is re-estimated from the episode's residuals (``online_noise``) and,
+   where the innovations show observation noise, the planner plans from a filtered state with
+   the footprint margin grown by ``MARGIN_SIGMAS`` of its standard deviation (``filter_state``);
 2. the planner's model becomes the current model set (``AdaptiveCarSet.model_set()``: the
    estimate first, then the set's points, each carrying the row's actuator state);
 3. CEM plans against it with ``SafeNominal`` by default: a candidate crashes when *any*
