@@ -268,29 +268,31 @@ class RecordingError(Exception):
     """The Rerun logger could not write (its file-writer thread died, the disk is full, ...)."""
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
 @contextlib.contextmanager
+def _stop_signals_handled_by(handler):
+    """SIGINT and SIGTERM go to ``handler`` while the block runs; the previous handlers after."""
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
 def signals_interrupt():
     """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread while the block runs."""
     def handler(signum, frame):
         raise Interrupted(signal.Signals(signum).name)
 
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+    return _stop_signals_handled_by(handler)
 
 
-@contextlib.contextmanager
 def signals_ignored():
     """Finish writing what was kept without a second Ctrl-C cutting it short."""
-    previous = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+    return _stop_signals_handled_by(signal.SIG_IGN)
 
 
 @contextlib.contextmanager
@@ -298,8 +300,7 @@ def signals_deferred():
     """Hold SIGINT / SIGTERM back while an episode is recorded (its row on disk and in memory
     together): a signal arriving in between would count a row the file already holds as lost.
     The held signal is delivered when the block ends."""
-    held = {signal.SIGINT, signal.SIGTERM}
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, set(STOP_SIGNALS))
     try:
         yield
     finally:
