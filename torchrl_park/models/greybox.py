@@ -32,6 +32,7 @@ saloon deliberately 15-30% away from ParkingEnv's nominal ``CarDynamics()``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -58,6 +59,7 @@ MAX_LAG_WEIGHT = 0.97
 __all__ = [
     "PARAM_NAMES", "NUM_PARAMS", "CHANNELS", "STEP_ERROR_DIMS", "GreyBoxConfig", "GenericCar", "GreyBoxFit",
     "theta_from_dynamics", "lag_weight", "lag_from_weight", "filter_rate", "clamp_theta", "physical_parameters",
+    "lattice_wheelbase",
     "transition_features", "actuator_states", "one_step_errors", "calibrate_step_error", "episodes_from_dataset", "fit_greybox",
     "greybox_step", "GreyBoxModelSet", "interval_step", "interval_rollout",
     "GreyBoxIntervalPredictor", "lpv_interval_step", "simulate_free_motion", "dataset_from_rollouts",
@@ -214,6 +216,22 @@ def physical_parameters(theta: torch.Tensor, config: GreyBoxConfig = GreyBoxConf
         "steering_gain": t[..., 6],
         "wheelbase": t[..., 6] / yaw,
     }
+
+
+def lattice_wheelbase(theta: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig(),
+                      lattice_steering: float | None = None) -> torch.Tensor:
+    """The wheelbase ``[...]`` at which a bicycle at full lock ``lattice_steering`` (default
+    ``config.max_steering``) turns as tightly as the car behind ``theta [..., 7]`` at full
+    command: the cost-to-go lattice's car (``planning.cost_to_go``) for this estimate.
+
+    The grey box's steady full-lock yaw rate per metre is ``(theta_4 + theta_5) f(1)`` (``f``
+    the yaw feature at the grey box's own steering scale); the lattice's is ``f_lattice(1) / L``.
+    """
+    t = clamp_theta(theta.to(torch.float64))
+    one = torch.ones((), dtype=torch.float64)
+    steering = config.max_steering if lattice_steering is None else float(lattice_steering)
+    lattice = _yaw_feature(one, dataclasses.replace(config, max_steering=steering))
+    return lattice / ((t[..., 4] + t[..., 5]) * _yaw_feature(one, config)).clamp(min=1e-6)
 
 
 # --------------------------------------------------------------------------------------------

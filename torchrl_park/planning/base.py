@@ -52,6 +52,11 @@ class PlannerBase(TensorDictModuleBase):
         value = self.cost_to_go.lookup(moved, speed_from_observation(moved))
         return value.movedim(0, -2)
 
+    def _lattice_wheelbase(self, obs: torch.Tensor, goal: torch.Tensor, new_episode: torch.Tensor):
+        """Per-row wheelbase ``[B]`` of the cost-to-go's lattice car, or None (its config's);
+        a planner that learns the car overrides it."""
+        return None
+
     def reset(self) -> None:
         """Forget any state carried between decisions (warm starts)."""
 
@@ -96,7 +101,8 @@ class PlannerBase(TensorDictModuleBase):
             slot = tensordict.get(K.GOAL_SLOT, None)
             slot = None if slot is None else slot.reshape(flat, K.BOX_DIM).to(self.device, obs.dtype)
             with torch.inference_mode():
-                self.cost_to_go.update(goal, obstacles, mask, slot)
+                self.cost_to_go.update(goal, obstacles, mask, slot,
+                                       wheelbase=self._lattice_wheelbase(obs, goal, new_episode))
         # inference_mode skips autograd bookkeeping on the many small ops of a decision; the
         # outputs are cloned out of it so callers may modify them in place.
         self._no_safe_plan = None

@@ -19,6 +19,7 @@ and primitives, never over cells). Destinations are interpolated bilinearly over
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -178,6 +179,7 @@ class CostToGo:
         self.feasible: torch.Tensor | None = None  # [B, H, n, n] bool
         self._key: torch.Tensor | None = None
         self._goal: torch.Tensor | None = None
+        self.wheelbase: torch.Tensor | None = None  # [B] float64: the lattice car each row's table was built for
         self.recomputed = 0  # batch elements computed so far (diagnostics / tests)
         self.last_iterations = 0
         self._primitives = motion_primitives(self.config)
@@ -199,14 +201,17 @@ class CostToGo:
     def keep_rows(self, index: torch.Tensor) -> None:
         """Keep the tables of batch rows ``index`` only (their new order), so a caller that
         stops planning for finished episodes does not trigger a recomputation."""
-        for name in ("values", "feasible", "_key", "_goal"):
+        for name in ("values", "feasible", "_key", "_goal", "wheelbase"):
             value = getattr(self, name)
             if value is not None:
                 setattr(self, name, value[index.to(value.device)])
 
     def update(self, goal: torch.Tensor, obstacles: torch.Tensor | None = None,
-               obstacles_mask: torch.Tensor | None = None, slot: torch.Tensor | None = None) -> torch.Tensor:
-        """Make the tables match ``goal [B, 6]``, ``obstacles [B, M, 6]``, ``slot [B, 6]``.
+               obstacles_mask: torch.Tensor | None = None, slot: torch.Tensor | None = None,
+               wheelbase: torch.Tensor | None = None) -> torch.Tensor:
+        """Make the tables match ``goal [B, 6]``, ``obstacles [B, M, 6]``, ``slot [B, 6]`` and
+        the lattice car: ``wheelbase [B]`` per row (None: the config's), so a planner that
+        learns the car's turning circle can have each row's arcs follow it.
 
         Returns the ``[B]`` bool of the elements that were recomputed.
         """
@@ -214,23 +219,43 @@ class CostToGo:
             raise ValueError(f"goal must be [B, 6], got {tuple(goal.shape)}")
         b = goal.shape[0]
         key = self._cache_key(goal, obstacles, obstacles_mask, slot)
+        wheelbase = self._check_wheelbase(wheelbase, b)
         if self._key is None or self._key.shape != key.shape or self.values is None:
             stale = torch.ones(b, dtype=torch.bool)
         else:
-            stale = ((self._key - key).abs().amax(-1) > 1e-6).cpu()
+            stale = ((self._key - key).abs().amax(-1) > 1e-6).cpu() | ((self.wheelbase - wheelbase).abs() > 1e-9)
         if bool(stale.any()):
-            idx = stale.nonzero().squeeze(-1).to(goal.device)
-            sub = lambda t: None if t is None else t.index_select(0, idx)  # noqa: E731
-            values, feasible = self.compute(sub(goal), sub(obstacles), sub(obstacles_mask), sub(slot))
-            if self.values is None or self.values.shape[0] != b or bool(stale.all()):
-                self.values, self.feasible = values, feasible
-            else:
+            if self.values is None or self.values.shape[0] != b:
+                self.values = torch.empty(b, 2, self.config.headings, self.config.size, self.config.size,
+                                          device=self.device, dtype=self.dtype)
+                self.feasible = torch.empty(b, self.config.headings, self.config.size, self.config.size,
+                                            device=self.device, dtype=torch.bool)
+            # Rows of one lattice car share their motion primitives: one batched solve per car.
+            for car in torch.unique(wheelbase[stale]).tolist():
+                idx = (stale & (wheelbase == car)).nonzero().squeeze(-1).to(goal.device)
+                sub = lambda t: None if t is None else t.index_select(0, idx)  # noqa: E731
+                primitives = self._primitives if car == self.config.wheelbase else motion_primitives(
+                    dataclasses.replace(self.config, wheelbase=car))
+                values, feasible = self.compute(sub(goal), sub(obstacles), sub(obstacles_mask), sub(slot),
+                                                primitives=primitives)
                 self.values[idx.to(self.device)] = values
                 self.feasible[idx.to(self.device)] = feasible
             self.recomputed += int(stale.sum())
         self._key = key
+        self.wheelbase = wheelbase
         self._goal = goal.to(self.device, self.dtype).clone()
         return stale
+
+    def _check_wheelbase(self, wheelbase, b: int) -> torch.Tensor:
+        if wheelbase is None:
+            return torch.full((b,), float(self.config.wheelbase), dtype=torch.float64)
+        if not torch.is_tensor(wheelbase) or wheelbase.shape != (b,):
+            raise ValueError(f"wheelbase must be a tensor [{b}] (one lattice car per row) or None, got "
+                             f"{type(wheelbase).__name__} {tuple(getattr(wheelbase, 'shape', ()))}")
+        wheelbase = wheelbase.detach().to("cpu", torch.float64)
+        if not (torch.isfinite(wheelbase).all() and (wheelbase > 0).all()):
+            raise ValueError(f"wheelbase must be finite and > 0, got {wheelbase.tolist()}")
+        return wheelbase
 
     # ---------------------------------------------------------------- table
 
@@ -293,9 +318,11 @@ class CostToGo:
 
     def compute(self, goal: torch.Tensor, obstacles: torch.Tensor | None = None,
                 obstacles_mask: torch.Tensor | None = None,
-                slot: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Value iteration for ``goal [B, 6]``; returns ``V [B, 2, H, n, n]`` and feasibility ``[B, H, n, n]``."""
+                slot: torch.Tensor | None = None, primitives=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Value iteration for ``goal [B, 6]``; returns ``V [B, 2, H, n, n]`` and feasibility
+        ``[B, H, n, n]``. ``primitives``: ``motion_primitives`` of another lattice car (default: the config's)."""
         cfg = self.config
+        primitives = self._primitives if primitives is None else primitives
         goal = goal.to(self.device, self.dtype)
         b, n, nh = goal.shape[0], cfg.size, cfg.headings
         local_obs = None
@@ -314,14 +341,14 @@ class CostToGo:
 
         # Per (heading, primitive): the destination heading, the four bilinear corners as
         # slices of the padded grid and their weights.
-        pad = int(math.ceil(max(math.hypot(p[2], p[3]) for p in self._primitives) / cfg.cell_size)) + 2
+        pad = int(math.ceil(max(math.hypot(p[2], p[3]) for p in primitives) / cfg.cell_size)) + 2
         free_f = free.to(self.dtype)
         free_pad = torch.nn.functional.pad(free_f, (pad, pad, pad, pad))
         moves = []
         for h in range(nh):
             th = h * 2 * math.pi / nh
             c, s = math.cos(th), math.sin(th)
-            for direction, step, px, py, length in self._primitives:
+            for direction, step, px, py, length in primitives:
                 sx = (c * px - s * py) / cfg.cell_size
                 sy = (s * px + c * py) / cfg.cell_size
                 creep = step == 0 and abs(length - cfg.cell_size) < 1e-9

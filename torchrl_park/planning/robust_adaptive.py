@@ -13,7 +13,14 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
    estimate first, then the set's points, each carrying the row's actuator state);
 3. CEM plans against it with ``SafeNominal`` by default: a candidate crashes when *any*
    member's footprint touches an obstacle, while its progress (goal reward and terminal
-   cost-to-go) is scored on the nominal member (the estimate).
+   cost-to-go) is scored on the nominal member (the estimate);
+4. with ``adapt_cost_to_go`` (default) the cost-to-go's lattice arcs follow the estimate's
+   turning circle (``greybox.lattice_wheelbase``): a row's table is rebuilt when its estimate
+   has moved more than ``LATTICE_TOLERANCE`` from the car the table was built for. Why: the
+   lattice of the nominal car sends a car that turns wider (longer wheelbase, weaker
+   steering) along arcs it cannot follow, and it shuffles at the bay's mouth until the
+   episode ends (wheelbase +25%, first 10 evaluation episodes: 5/10 parked with the nominal
+   lattice, 10/10 with the true car's).
 
 It follows ``keep_rows(index)`` (finished episodes dropped by ``evaluate_policy``) in its
 estimators and remembered transitions, and writes the set into the TensorDict for the Rerun
@@ -29,13 +36,14 @@ lag-aware car (``models.greybox.ExactCarSet``).
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 from tensordict import TensorDictBase
 
 from torchrl_park import contract as K
 from torchrl_park.envs.simulator import PARAM_NAMES as ENV_CAR_FIELDS
-from torchrl_park.models.greybox import EXACT_CAR_FIELDS, ExactCarSet, GreyBoxFit
+from torchrl_park.models.greybox import EXACT_CAR_FIELDS, ExactCarSet, GreyBoxFit, lattice_wheelbase
 from torchrl_park.planning.adaptive import AdaptiveCarSet
 from torchrl_park.planning.cem import CEMConfig, CEMPlanner
 from torchrl_park.planning.cost import CostConfig
@@ -43,11 +51,17 @@ from torchrl_park.planning.fallback import BrakePolicy
 from torchrl_park.planning.objectives import Objective, SafeNominal, WorstCase
 from torchrl_park.planning.rollout import rollout_members
 
-__all__ = ["MARGIN_SIGMAS", "RobustAdaptivePlanner", "OraclePlanner"]
+__all__ = ["LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS", "RobustAdaptivePlanner", "OraclePlanner"]
 
 MARGIN_SIGMAS = 2.0
 """``filter_state``: the footprint margin grows by this many standard deviations of the
 filtered position where the innovations show observation noise (unchanged without noise)."""
+LATTICE_TOLERANCE = 0.075
+"""``adapt_cost_to_go``: a row's lattice is rebuilt when the estimate's lattice wheelbase differs
+from the table's by more than this fraction (a rebuild costs ~0.4-0.9 s of one core)."""
+LATTICE_RANGE = (0.5, 2.0)
+"""The lattice wheelbase is kept within these multiples of the nominal lattice's (an estimate
+outside is not a car the lattice should be built for)."""
 
 
 class _TransitionMemory(CEMPlanner):
@@ -108,15 +122,20 @@ class RobustAdaptivePlanner(_TransitionMemory):
             (``AdaptiveCarSet.channel_noise``) instead of trusting the clean offline scale.
         filter_state: plan from a filtered state where the innovations show observation
             noise (``AdaptiveCarSet.filtered``; the raw observation where they do not).
+        adapt_cost_to_go: rebuild each row's cost-to-go lattice for the estimate's turning
+            circle (see the module docstring); False keeps the nominal lattice.
     """
 
     def __init__(self, prior: GreyBoxFit, config: CEMConfig | None = None, cost: CostConfig | None = None,
                  delta: float = 0.05, prior_weight: float = 0.0, kind: str = "axes", num_axes: int = 2,
                  num_samples: int = 4, objective: Objective | None = None, device="cpu",
                  fallback: BrakePolicy | None = None, write_set: bool = True, seed: int = 0,
-                 recentre: bool = True, online_noise: bool = True, filter_state: bool = True):
+                 recentre: bool = True, online_noise: bool = True, filter_state: bool = True,
+                 adapt_cost_to_go: bool = True):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
+        if not isinstance(adapt_cost_to_go, bool):
+            raise TypeError(f"adapt_cost_to_go must be a bool, got {type(adapt_cost_to_go).__name__}")
         self._set_options = dict(delta=delta, prior_weight=prior_weight, kind=kind, num_axes=num_axes,
                                  num_samples=num_samples, seed=seed, recentre=recentre,
                                  online_noise=online_noise, filter_state=filter_state)
@@ -128,6 +147,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         self.prior = prior
         self.adaptive = adaptive
         self.base_cost = self.cost
+        self.adapt_cost_to_go = adapt_cost_to_go and self.cost_to_go is not None
         self.write_set = bool(write_set)
         if self.write_set:
             self.out_keys = [*self.out_keys, K.SET_THETA, K.SET_THETA_LO, K.SET_THETA_HI, K.HULL_LO, K.HULL_HI,
@@ -140,6 +160,27 @@ class RobustAdaptivePlanner(_TransitionMemory):
         index = torch.as_tensor(index, dtype=torch.long)
         if self.adaptive.batch_size != len(index) or not torch.equal(index, torch.arange(len(index))):
             self.adaptive.keep_rows(index)
+
+    def _lattice_wheelbase(self, obs, goal, new_episode):
+        """The estimate's lattice car per row (the prior's for a row starting an episode), kept
+        at the table's while within ``LATTICE_TOLERANCE`` of it."""
+        if not self.adapt_cost_to_go:
+            return None
+        b = goal.shape[0]
+        lattice = self.cost_to_go.config
+        wheelbase = lambda theta: lattice_wheelbase(theta, self.prior.config, lattice.max_steering)  # noqa: E731
+        prior = wheelbase(self.adaptive.prior.theta.reshape(-1, self.adaptive.prior.dim)[:1]).expand(b)
+        starts = self._starts(obs, goal, new_episode)
+        if starts is None or self.adaptive.batch_size != b:
+            wanted = prior
+        else:
+            wanted = torch.where(starts.cpu(), prior, wheelbase(self.adaptive.theta))
+        wanted = wanted.clamp(LATTICE_RANGE[0] * lattice.wheelbase, LATTICE_RANGE[1] * lattice.wheelbase)
+        table = self.cost_to_go.wheelbase
+        if table is None or table.shape != wanted.shape:
+            return wanted
+        moved = (wanted / table).log().abs() > math.log1p(LATTICE_TOLERANCE)
+        return torch.where(moved, wanted, table)
 
     def interval_model(self):
         """The current parameter box as a sound interval predictor (``SafeNominal(hull_steps)``)."""
@@ -194,10 +235,13 @@ class OraclePlanner(_TransitionMemory):
     without action noise; with action noise the real actuators drift from it, as they do for
     every planner). Scored with ``WorstCase`` over its single member (= the nominal return
     along the carried actuator state; ``Nominal``'s mean rollout would restart it each step).
+    With ``adapt_cost_to_go`` (default) its cost-to-go lattice turns like the true car too.
     """
 
     def __init__(self, config: CEMConfig | None = None, cost: CostConfig | None = None, dt: float = 0.1,
-                 substeps: int = 5, device="cpu", fallback: BrakePolicy | None = None):
+                 substeps: int = 5, device="cpu", fallback: BrakePolicy | None = None, adapt_cost_to_go: bool = True):
+        if not isinstance(adapt_cost_to_go, bool):
+            raise TypeError(f"adapt_cost_to_go must be a bool, got {type(adapt_cost_to_go).__name__}")
         if tuple(ENV_CAR_FIELDS) != tuple(EXACT_CAR_FIELDS):
             raise RuntimeError("envs.simulator.PARAM_NAMES and models.greybox.EXACT_CAR_FIELDS disagree")
         nominal = {k: torch.zeros(1, dtype=torch.float64) for k in EXACT_CAR_FIELDS}
@@ -207,6 +251,22 @@ class OraclePlanner(_TransitionMemory):
         self._init_memory()
         self._actuator: torch.Tensor | None = None
         self._car: torch.Tensor | None = None
+        self.adapt_cost_to_go = adapt_cost_to_go and self.cost_to_go is not None
+
+    def _lattice_wheelbase(self, obs, goal, new_episode):
+        """The lattice car turning like each row's true car at full command."""
+        if not self.adapt_cost_to_go:
+            return None
+        params = {k: self._car[:, i] for i, k in enumerate(EXACT_CAR_FIELDS)}
+        lattice = self.cost_to_go.config
+
+        def turn(delta):  # curvature x wheelbase of the bicycle at steering delta (slip about the centre)
+            tan_d = torch.tan(torch.as_tensor(delta, dtype=torch.float64))
+            return tan_d * torch.rsqrt(1.0 + 0.25 * tan_d * tan_d)
+
+        lock = torch.minimum(params["steering_gain"], torch.ones_like(params["steering_gain"])) * params["max_steering"]
+        wanted = params["wheelbase"] * turn(lattice.max_steering) / turn(lock)
+        return wanted.clamp(LATTICE_RANGE[0] * lattice.wheelbase, LATTICE_RANGE[1] * lattice.wheelbase)
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
