@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -122,6 +123,29 @@ def test_cache_recomputes_only_on_a_new_goal_or_layout():
     assert ctg.lookup(moved[:, None])[1, 0] == pytest.approx(0.0, abs=1e-6)
     obstacles = box(5.0, 5.0, 1.0, 1.0)[None, None].expand(2, 1, 6)
     assert bool(ctg.update(moved, obstacles, torch.ones(2, 1, dtype=torch.bool)).all())
+
+
+def test_per_row_lattice_car_equals_its_own_table_and_recomputes_only_that_row():
+    # A planner that learns the car's turning circle gives each row its own lattice car: the
+    # row's table is the one of a CostToGo built for that wheelbase, and moving one row's car
+    # recomputes that row only.
+    goals = torch.stack([pose(0, 0, 0), pose(1, 1, 1.0)])
+    wall = box(-4.0, 1.0, 1.0, 12.0)[None, None].expand(2, 1, 6)
+    mask = torch.ones(2, 1, dtype=torch.bool)
+    ctg = CostToGo(SMALL)
+    cars = torch.tensor([SMALL.wheelbase, 4.0], dtype=torch.float64)
+    assert bool(ctg.update(goals, wall, mask, wheelbase=cars).all())
+    for row, car in enumerate(cars.tolist()):
+        own = CostToGo(dataclasses.replace(SMALL, wheelbase=car))
+        own.update(goals[row:row + 1], wall[row:row + 1], mask[row:row + 1])
+        assert torch.equal(ctg.values[row], own.values[0]), row
+    assert not torch.equal(ctg.values[0], ctg.values[1])  # a wider turning car: another table
+    assert not bool(ctg.update(goals, wall, mask, wheelbase=cars.clone()).any())
+    assert ctg.update(goals, wall, mask, wheelbase=torch.tensor([SMALL.wheelbase, 3.0])).tolist() == [False, True]
+    assert ctg.update(goals, wall, mask).tolist() == [False, True]  # None = the config's car
+    for bad in (torch.ones(3), torch.tensor([1.0, float("nan")]), torch.tensor([1.0, -2.0]), [2.8, 2.8]):
+        with pytest.raises(ValueError, match="wheelbase"):
+            ctg.update(goals, wall, mask, wheelbase=bad)
 
 
 def test_non_finite_states_get_the_worst_value_and_outside_grows():

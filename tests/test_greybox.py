@@ -25,6 +25,7 @@ from torchrl_park.models.greybox import (
     interval_rollout,
     lag_from_weight,
     lag_weight,
+    lattice_wheelbase,
     lpv_interval_step,
     physical_parameters,
     theta_from_dynamics,
@@ -48,6 +49,17 @@ def test_generic_prior_is_not_the_nominal_car():
         assert 0.15 <= rel <= 0.6, (name, rel)
     assert float(generic["actuation_lag"]) == pytest.approx(GenericCar().actuation_lag, rel=1e-6)
     assert float(nominal["actuation_lag"]) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_lattice_wheelbase_is_the_turning_circle_of_the_fit(lagged_fit):
+    # The lattice car of an estimate turns like the estimate at full command: the wheelbase over
+    # the steering gain for the true parameters (lag or not), and near it for a fit on the car's data.
+    for car in (CarDynamics(), CarDynamics(wheelbase=3.5), CarDynamics(steering_gain=0.7), LAGGED):
+        assert float(lattice_wheelbase(theta_from_dynamics(car))) == pytest.approx(car.wheelbase / car.steering_gain)
+    fitted = float(lattice_wheelbase(lagged_fit.estimator.theta[0]))
+    assert fitted == pytest.approx(LAGGED.wheelbase / LAGGED.steering_gain, rel=0.05)
+    # A lattice with a smaller full lock needs a shorter car to turn as tightly.
+    assert float(lattice_wheelbase(theta_from_dynamics(LAGGED), lattice_steering=0.3)) < fitted
 
 
 def test_lag_weight_inverts():

@@ -265,6 +265,10 @@ def test_unknown_scenario_and_impossible_configs_list_allowed_values():
         CarDynamics(wheelbase=-1.0)
     with pytest.raises(ValueError, match="allowed"):
         DynamicsRandomization({"mass": (1.0, 2.0)})
+    with pytest.raises(TypeError, match="scenario.*config="):  # a config passed where the name goes
+        ParkingEnv(ParkingConfig(scenario="empty"))
+    with pytest.raises(TypeError, match="config must be a ParkingConfig"):
+        ParkingEnv(config={"scenario": "empty"})
 
 
 def test_dynamics_randomisation_is_per_sub_env_and_within_range():

@@ -256,6 +256,8 @@ def test_arguments_are_checked(prior):
         _planner(prior, num_axes=0)
     with pytest.raises(ValueError, match="prior_weight"):
         _planner(prior, prior_weight=2.0)
+    with pytest.raises(TypeError, match="adapt_cost_to_go"):
+        _planner(prior, adapt_cost_to_go=1)
 
 
 def test_rerun_logger_draws_the_set(tmp_path, prior):
@@ -333,3 +335,32 @@ def test_observation_noise_grows_the_margin_and_clean_runs_keep_it(prior):
         else:
             assert margin == 0.0 and planner.cost is planner.base_cost
             assert torch.equal(planned_from, seen)
+
+
+def test_lattice_follows_the_estimated_turning_circle(prior):
+    # A car that turns wider than the nominal one (longer wheelbase, weaker steering): the
+    # planner's cost-to-go lattice moves from the prior's car toward the true one as the set
+    # learns it; a new episode starts again from the prior's; off, the lattice stays nominal.
+    from torchrl_park.models.greybox import lattice_wheelbase
+
+    wide = CarDynamics(wheelbase=3.4, steering_gain=0.8)  # turns like a 4.25 m bicycle at full lock
+    spec = env_spec("perpendicular")
+    config = dataclasses.replace(spec.config, dynamics=wide)
+    cost = CostConfig.for_env(spec, cost_to_go=dataclasses.replace(CostConfig().cost_to_go, extent=10.0))
+    lattices = {}
+    for adapt in (True, False):
+        planner = RobustAdaptivePlanner(prior, SMALL_CEM, cost, adapt_cost_to_go=adapt)
+        env = ParkingEnv(batch_size=(2,), seed=5, config=config)
+        td = env.reset()
+        for _ in range(25):
+            td = env.step(planner(td))["next"].clone()
+        lattices[adapt] = planner.cost_to_go.wheelbase.clone()
+        if adapt:
+            start = float(lattice_wheelbase(planner.adaptive.prior.theta[:1], prior.config)[0])
+            td[K.DESIRED_GOAL][1] += 1.0  # row 1 starts another episode
+            planner(td)
+            assert planner.cost_to_go.wheelbase[1] == pytest.approx(start)
+    nominal = CostConfig().cost_to_go.wheelbase
+    truth = 3.4 / 0.8
+    assert torch.equal(lattices[False], torch.full((2,), nominal, dtype=torch.float64))
+    assert ((lattices[True] - truth).abs() < 0.5 * abs(truth - nominal)).all(), lattices[True]

@@ -69,6 +69,11 @@ class ParkingEnv(EnvBase):
     def __init__(self, scenario: str | None = None, batch_size=(), seed: int | None = None,
                  device="cpu", config: ParkingConfig | None = None, **overrides):
         seed = _check_seed(seed)
+        if scenario is not None and not isinstance(scenario, str):
+            hint = " (pass a ParkingConfig as config=...)" if isinstance(scenario, ParkingConfig) else ""
+            raise TypeError(f"scenario must be a scenario name (str) or None, got {type(scenario).__name__}{hint}")
+        if config is not None and not isinstance(config, ParkingConfig):
+            raise TypeError(f"config must be a ParkingConfig or None, got {type(config).__name__}")
         config = config or ParkingConfig()
         if scenario is not None:
             overrides["scenario"] = scenario

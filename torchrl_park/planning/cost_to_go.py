@@ -223,7 +223,7 @@ class CostToGo:
         if self._key is None or self._key.shape != key.shape or self.values is None:
             stale = torch.ones(b, dtype=torch.bool)
         else:
-            stale = ((self._key - key).abs().amax(-1) > 1e-6).cpu() | ((self.wheelbase - wheelbase).abs() > 1e-9)
+            stale = ((self._key - key).abs().amax(-1) > 1e-6).cpu() | ((self.wheelbase - wheelbase).abs() > 1e-6)
         if bool(stale.any()):
             if self.values is None or self.values.shape[0] != b:
                 self.values = torch.empty(b, 2, self.config.headings, self.config.size, self.config.size,
@@ -234,7 +234,7 @@ class CostToGo:
             for car in torch.unique(wheelbase[stale]).tolist():
                 idx = (stale & (wheelbase == car)).nonzero().squeeze(-1).to(goal.device)
                 sub = lambda t: None if t is None else t.index_select(0, idx)  # noqa: E731
-                primitives = self._primitives if car == self.config.wheelbase else motion_primitives(
+                primitives = self._primitives if abs(car - self.config.wheelbase) <= 1e-6 else motion_primitives(
                     dataclasses.replace(self.config, wheelbase=car))
                 values, feasible = self.compute(sub(goal), sub(obstacles), sub(obstacles_mask), sub(slot),
                                                 primitives=primitives)
