@@ -59,7 +59,7 @@ MAX_LAG_WEIGHT = 0.97
 __all__ = [
     "PARAM_NAMES", "NUM_PARAMS", "CHANNELS", "STEP_ERROR_DIMS", "GreyBoxConfig", "GenericCar", "GreyBoxFit",
     "theta_from_dynamics", "lag_weight", "lag_from_weight", "filter_rate", "clamp_theta", "physical_parameters",
-    "lattice_wheelbase",
+    "lattice_wheelbase", "physical_theta",
     "transition_features", "actuator_states", "one_step_errors", "calibrate_step_error", "episodes_from_dataset", "fit_greybox",
     "greybox_step", "GreyBoxModelSet", "interval_step", "interval_rollout",
     "GreyBoxIntervalPredictor", "lpv_interval_step", "simulate_free_motion", "dataset_from_rollouts",
@@ -189,6 +189,22 @@ def clamp_theta(theta: torch.Tensor) -> torch.Tensor:
     """The physical lower bounds ``PARAM_MIN`` (a monotone map: boxes stay boxes)."""
     low = torch.tensor(PARAM_MIN, dtype=theta.dtype, device=theta.device)
     return torch.maximum(theta, low)
+
+
+def physical_theta(theta: torch.Tensor) -> torch.Tensor:
+    """The physical car nearest ``theta [..., 7]`` in the yaw split: ``clamp_theta``, then the
+    yaw gain ``theta_4 + theta_5`` (>= 0) split as ``k (1 - w), k w`` by the lag weight ``w`` of
+    the speed channel (the simulator has one actuator lag for both actuators).
+
+    Why: the command/actuator split of the yaw gain is the direction slow or noisy data pin
+    down last (the two features differ only while the steering moves), so an ellipsoid's
+    longest axes put members at e.g. ``(+4.7, -4.5)``: a yaw rate that flips with every
+    steering change, which no car has; a planner checking such members refuses every manoeuvre.
+    """
+    t = clamp_theta(theta)
+    w = (t[..., 1] / (t[..., 0] + t[..., 1])).clamp(0.0, MAX_LAG_WEIGHT)
+    k = (t[..., 4] + t[..., 5]).clamp(min=0.0)
+    return torch.stack([t[..., 0], t[..., 1], t[..., 2], t[..., 3], k * (1 - w), k * w, t[..., 6]], -1)
 
 
 def _weight_of_theta(theta: torch.Tensor) -> torch.Tensor:

@@ -30,6 +30,7 @@ from torchrl_park.models.greybox import (
     greybox_step,
     interval_rollout,
     param_boxes,
+    physical_theta,
     transition_features,
 )
 
@@ -78,7 +79,7 @@ class AdaptiveCarSet:
     def __init__(self, prior: GreyBoxFit, batch_size: int, delta: float = 0.05, prior_weight: float = 1.0,
                  kind: str = "vertices", num_samples: int = 16, seed: int = 0, num_axes: int = 2,
                  recentre: bool = False, online_noise: bool = False, noise_prior_count: float = 10.0,
-                 filter_state: bool = False):
+                 filter_state: bool = False, physical_members: bool = False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (fit_greybox), got {type(prior).__name__}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
@@ -89,7 +90,8 @@ class AdaptiveCarSet:
             raise ValueError(f"num_samples must be an int >= 1, got {num_samples!r}")
         if isinstance(num_axes, bool) or not isinstance(num_axes, int) or not 1 <= num_axes <= prior.estimator.dim:
             raise ValueError(f"num_axes must be an int in [1, {prior.estimator.dim}], got {num_axes!r}")
-        for name, value in (("online_noise", online_noise), ("filter_state", filter_state)):
+        for name, value in (("online_noise", online_noise), ("filter_state", filter_state),
+                            ("physical_members", physical_members)):
             if not isinstance(value, bool):
                 raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
         if isinstance(noise_prior_count, bool) or not isinstance(noise_prior_count, (int, float)) \
@@ -98,6 +100,7 @@ class AdaptiveCarSet:
         self.num_axes = num_axes
         self.online_noise, self.noise_prior_count = online_noise, float(noise_prior_count)
         self.filter_state = filter_state
+        self.physical_members = physical_members
         self.delta = _check_delta(delta)
         self.fit = prior
         self.config = prior.config
@@ -362,6 +365,8 @@ class AdaptiveCarSet:
             points = torch.cat([est.theta[:, None], est.samples(delta, self.num_samples, self.generator)], 1)
         else:
             points = est.theta[:, None]
+        if self.physical_members:
+            points = physical_theta(points)
         return points.transpose(0, 1).contiguous()
 
     def model_set(self, delta: float | None = None) -> GreyBoxModelSet:

@@ -16,7 +16,8 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
    cost-to-go) is scored on the nominal member (the estimate);
 4. with ``adapt_cost_to_go`` (default) the cost-to-go's lattice arcs follow the estimate's
    turning circle (``greybox.lattice_wheelbase``): a row's table is rebuilt when its estimate
-   has moved more than ``LATTICE_TOLERANCE`` from the car the table was built for. Why: the
+   is identified (``LATTICE_IDENTIFIED``) and has moved more than ``LATTICE_TOLERANCE`` from
+   the car the table was built for. Why: the
    lattice of the nominal car sends a car that turns wider (longer wheelbase, weaker
    steering) along arcs it cannot follow, and it shuffles at the bay's mouth until the
    episode ends (wheelbase +25%, first 10 evaluation episodes: 5/10 parked with the nominal
@@ -51,7 +52,7 @@ from torchrl_park.planning.fallback import BrakePolicy
 from torchrl_park.planning.objectives import Objective, SafeNominal, WorstCase
 from torchrl_park.planning.rollout import rollout_members
 
-__all__ = ["LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS", "RobustAdaptivePlanner", "OraclePlanner"]
+__all__ = ["LATTICE_IDENTIFIED", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS", "RobustAdaptivePlanner", "OraclePlanner"]
 
 MARGIN_SIGMAS = 2.0
 """``filter_state``: the footprint margin grows by this many standard deviations of the
@@ -59,6 +60,10 @@ filtered position where the innovations show observation noise (unchanged withou
 LATTICE_TOLERANCE = 0.075
 """``adapt_cost_to_go``: a row's lattice is rebuilt when the estimate's lattice wheelbase differs
 from the table's by more than this fraction (a rebuild costs ~0.4-0.9 s of one core)."""
+LATTICE_IDENTIFIED = 0.1
+"""``adapt_cost_to_go``: the lattice follows the estimate only once the set's half-width of the
+yaw gain is below this fraction of it (on clean data within ~2 s; never at observation noise
+0.15, where single-step yaw rows are biased and uninformative and the lattice stays the prior's)."""
 LATTICE_RANGE = (0.5, 2.0)
 """The lattice wheelbase is kept within these multiples of the nominal lattice's (an estimate
 outside is not a car the lattice should be built for)."""
@@ -131,14 +136,15 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  num_samples: int = 4, objective: Objective | None = None, device="cpu",
                  fallback: BrakePolicy | None = None, write_set: bool = True, seed: int = 0,
                  recentre: bool = True, online_noise: bool = True, filter_state: bool = True,
-                 adapt_cost_to_go: bool = True):
+                 adapt_cost_to_go: bool = True, physical_members: bool = True):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
             raise TypeError(f"adapt_cost_to_go must be a bool, got {type(adapt_cost_to_go).__name__}")
         self._set_options = dict(delta=delta, prior_weight=prior_weight, kind=kind, num_axes=num_axes,
                                  num_samples=num_samples, seed=seed, recentre=recentre,
-                                 online_noise=online_noise, filter_state=filter_state)
+                                 online_noise=online_noise, filter_state=filter_state,
+                                 physical_members=physical_members)
         adaptive = AdaptiveCarSet(prior, 1, **self._set_options)  # validates the options
         super().__init__(adaptive.model_set(), config, cost, objective=objective or SafeNominal(),
                          device=device, fallback=fallback)
@@ -162,25 +168,28 @@ class RobustAdaptivePlanner(_TransitionMemory):
             self.adaptive.keep_rows(index)
 
     def _lattice_wheelbase(self, obs, goal, new_episode):
-        """The estimate's lattice car per row (the prior's for a row starting an episode), kept
-        at the table's while within ``LATTICE_TOLERANCE`` of it."""
+        """The estimate's lattice car per row once the set pins its yaw gain down to
+        ``LATTICE_IDENTIFIED`` (the prior's for a row starting an episode), kept at the table's
+        while within ``LATTICE_TOLERANCE`` of it or while not identified."""
         if not self.adapt_cost_to_go:
             return None
         b = goal.shape[0]
         lattice = self.cost_to_go.config
         wheelbase = lambda theta: lattice_wheelbase(theta, self.prior.config, lattice.max_steering)  # noqa: E731
         prior = wheelbase(self.adaptive.prior.theta.reshape(-1, self.adaptive.prior.dim)[:1]).expand(b)
-        starts = self._starts(obs, goal, new_episode)
-        if starts is None or self.adaptive.batch_size != b:
-            wanted = prior
-        else:
-            wanted = torch.where(starts.cpu(), prior, wheelbase(self.adaptive.theta))
-        wanted = wanted.clamp(LATTICE_RANGE[0] * lattice.wheelbase, LATTICE_RANGE[1] * lattice.wheelbase)
         table = self.cost_to_go.wheelbase
-        if table is None or table.shape != wanted.shape:
-            return wanted
-        moved = (wanted / table).log().abs() > math.log1p(LATTICE_TOLERANCE)
-        return torch.where(moved, wanted, table)
+        starts = self._starts(obs, goal, new_episode)
+        if starts is None or self.adaptive.batch_size != b or table is None or table.shape != (b,):
+            return prior.clamp(LATTICE_RANGE[0] * lattice.wheelbase, LATTICE_RANGE[1] * lattice.wheelbase)
+        est = self.adaptive.estimator
+        yaw = torch.zeros(b, 1, est.dim, dtype=est.dtype)
+        yaw[..., 4:6] = 1.0  # the yaw gain theta_4 + theta_5 sets the turning circle
+        gain = (est.theta[:, 4] + est.theta[:, 5]).abs()
+        identified = est.prediction_width(yaw, self.adaptive.delta).reshape(b) <= LATTICE_IDENTIFIED * gain
+        wanted = wheelbase(est.theta).clamp(LATTICE_RANGE[0] * lattice.wheelbase, LATTICE_RANGE[1] * lattice.wheelbase)
+        moved = identified & ((wanted / table).log().abs() > math.log1p(LATTICE_TOLERANCE))
+        prior = prior.clamp(LATTICE_RANGE[0] * lattice.wheelbase, LATTICE_RANGE[1] * lattice.wheelbase)
+        return torch.where(starts.cpu(), prior, torch.where(moved, wanted, table))
 
     def interval_model(self):
         """The current parameter box as a sound interval predictor (``SafeNominal(hull_steps)``)."""
