@@ -155,6 +155,7 @@ def test_bad_inputs_name_the_argument(offline):
                                  (ValueError, "prior_weight", {"prior_weight": 2.0}),
                                  (TypeError, "online_noise", {"online_noise": "yes"}),
                                  (TypeError, "filter_state", {"filter_state": 1}),
+                                 (TypeError, "physical_members", {"physical_members": None}),
                                  (ValueError, "noise_prior_count", {"noise_prior_count": 0})):
         with pytest.raises(error, match=word):
             AdaptiveCarSet(offline, 1, **options)
@@ -190,6 +191,23 @@ def test_online_noise_scale_keeps_the_set_honest_under_observation_noise(offline
     assert online.estimator.contains(truth, 0.05).double().mean() >= 0.95
     assert (online.channel_noise > 5 * offline.noise_scale).all()  # the noise was noticed
     assert torch.equal(fixed.channel_noise, offline.noise_scale.expand(16, -1))
+
+
+def test_physical_members_are_cars_with_one_lag_and_the_same_estimate_gains(offline):
+    # Noisy data leave the yaw gain's command/actuator split unknown: the raw axis ends are
+    # unphysical (a negative gain on one of them); projected, every member has one lag weight
+    # for both actuators and the yaw gain of its ellipsoid point.
+    obs, actions = drive(CAR, 4, 40, seed=21)
+    noisy = _noisy(obs, 0.15, seed=22)
+    raw = _run(offline, noisy, actions, online_noise=True).member_parameters()
+    projected = _run(offline, noisy, actions, online_noise=True, physical_members=True).member_parameters()
+    assert bool((raw[..., 4:6] < 0).any())
+    assert bool((projected[..., 4:6] >= 0).all())
+    w_speed = projected[..., 1] / (projected[..., 0] + projected[..., 1])
+    w_yaw = projected[..., 5] / (projected[..., 4] + projected[..., 5]).clamp(min=1e-12)
+    positive = (projected[..., 4] + projected[..., 5]) > 0
+    assert torch.allclose(w_yaw[positive], w_speed[positive].clamp(max=0.97))
+    assert torch.allclose(projected[..., 4] + projected[..., 5], (raw[..., 4] + raw[..., 5]).clamp(min=0.0))
 
 
 def test_online_noise_rss_from_the_sums_equals_the_direct_residuals(offline):

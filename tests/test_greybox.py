@@ -28,6 +28,7 @@ from torchrl_park.models.greybox import (
     lattice_wheelbase,
     lpv_interval_step,
     physical_parameters,
+    physical_theta,
     theta_from_dynamics,
 )
 
@@ -60,6 +61,20 @@ def test_lattice_wheelbase_is_the_turning_circle_of_the_fit(lagged_fit):
     assert fitted == pytest.approx(LAGGED.wheelbase / LAGGED.steering_gain, rel=0.05)
     # A lattice with a smaller full lock needs a shorter car to turn as tightly.
     assert float(lattice_wheelbase(theta_from_dynamics(LAGGED), lattice_steering=0.3)) < fitted
+
+
+def test_physical_theta_keeps_real_cars_and_resplits_the_yaw_gain():
+    for car in (CarDynamics(), LAGGED):
+        truth = theta_from_dynamics(car)
+        assert torch.allclose(physical_theta(truth), truth, atol=1e-12)
+    # An ellipsoid point along the command/actuator split: its yaw gain is kept, split by the
+    # speed channel's lag weight; a negative yaw gain becomes 0; the speed channel is clamped.
+    point = torch.tensor([[1.8, 0.2, 0.1, 0.0, 4.7, -4.5, 1.0], [-1.0, 0.5, -0.2, 0.0, -0.3, 0.1, 0.9]],
+                         dtype=torch.float64)
+    fixed = physical_theta(point)
+    assert fixed[0, 4:6].tolist() == pytest.approx([0.2 * 0.9, 0.2 * 0.1])
+    assert fixed[1, 4:6].tolist() == [0.0, 0.0]
+    assert fixed[1, 0] == pytest.approx(0.05) and fixed[1, 2] == 0.0
 
 
 def test_lag_weight_inverts():
