@@ -231,6 +231,10 @@ def test_methods_prepare_build_and_pickle():
     assert all(np.isfinite(v) for v in artifact["physical"].values())
     planner = am.build_adaptive(dataclasses.replace(ctx, artifact=again))
     assert isinstance(planner, RobustAdaptivePlanner) and planner.adaptive.num_axes == am.NUM_AXES
+    assert planner.adapt_cost_to_go and planner.adaptive.physical_members
+    for build in (am.build_adaptive_nominal_lattice, am.build_adaptive_fixed_noise):  # 0.2's versions, kept
+        old = build(dataclasses.replace(ctx, artifact=artifact))
+        assert not old.adapt_cost_to_go and not old.adaptive.physical_members
     hull = am.build_adaptive_hull(dataclasses.replace(ctx, artifact=artifact))
     assert isinstance(hull.objective, SafeNominal) and hull.objective.hull_steps == am.HULL_STEPS
     assert isinstance(am.build_told(ctx), OraclePlanner)

@@ -5,10 +5,13 @@ method                       model                                              
 ===========================  =================================================  ========================
 adaptive+robust              grey-box car, offline prior + online confidence    CEM, ``SafeNominal``
                              set at delta=0.05 (RLS per episode), 2 longest     (crash: any member;
-                             axes + estimate; noise scales from the episode's   progress: estimate)
-                             residuals; state filtered under observation noise
-adaptive+robust/fixed-noise  the same with the offline noise scales and raw     the same, plain margin
-                             observations (the first version; for the record)
+                             axes + estimate projected to physical cars; noise  progress: estimate);
+                             scales from the episode's residuals; state         cost-to-go lattice
+                             filtered under observation noise                   of the estimated car
+adaptive+robust/nominal-     the same with the nominal car's cost-to-go         the same, nominal
+lattice                      lattice and unprojected members (0.2's version)    lattice
+adaptive+robust/fixed-noise  0.2's version with the offline noise scales and    the same, plain margin
+                             raw observations (the first version; for the record)
 adaptive+robust+hull         adaptive+robust/fixed-noise, and the first 0.5 s   CEM, ``SafeNominal
                              of each candidate checked on the sound box of the  (hull_steps=5)``
                              whole parameter set
@@ -41,6 +44,16 @@ filtered state and grows the footprint margin by two standard deviations of it. 
 data at observation noise 0.15 the set then holds the true car, but it is wide (parameter
 intervals ~10x the values after 15 s): single-step differences carry little information at
 that noise, which is where the method still stalls.
+
+The estimated car's lattice (``ADAPT_COST_TO_GO``) and physical members (``PHYSICAL_MEMBERS``):
+the cost-to-go's arcs were the nominal car's, so a car turning wider (wheelbase +25%) shuffled
+at the bay's mouth until the episode ended (first 10 evaluation episodes: 5/10 parked with the
+nominal lattice, 10/10 when the lattice was the true car's); the lattice now follows the
+estimate's turning circle once the set pins the yaw gain down. And where the data leave the
+yaw gain's command/actuator split unknown (noise, slow steering), the set's longest axes put
+members at unphysical splits, a yaw rate that flips with each steering change; the members
+are projected to the physical car with the same yaw gain and one lag for both actuators.
+``adaptive+robust/nominal-lattice`` keeps 0.2's version (both off) for the comparison.
 
 ``adaptive+robust+hull`` is a variant added after the first unknown-car results (collisions
 while entering the bay): on the first 10 unknown-car evaluation episodes it did worse (4/10
@@ -75,6 +88,9 @@ ONLINE_NOISE, FILTER_STATE = True, True
 """Noise-robust estimation (see the module docstring): each channel's noise scale from the
 episode's own residuals, and the planned-from state filtered (with the footprint margin grown by
 its uncertainty) where the innovations show observation noise."""
+ADAPT_COST_TO_GO, PHYSICAL_MEMBERS = True, True
+"""The cost-to-go lattice of the estimated car, members projected to physical cars (see the
+module docstring)."""
 SET_KIND, NUM_AXES = "axes", 2
 """Members: the estimate and both ends of the 2 longest semi-axes (5 members; see the report
 for the latency that sets this)."""
@@ -137,9 +153,11 @@ def _fallback(ctx: MethodContext):
     return BrakePolicy.to_stop(ctx.env.dynamics.max_acceleration, ctx.dt)
 
 
-def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter_state: bool = FILTER_STATE):
-    """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 members,
-    noise scales estimated online, the state filtered under observation noise)."""
+def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter_state: bool = FILTER_STATE,
+                   adapt_cost_to_go: bool = ADAPT_COST_TO_GO, physical_members: bool = PHYSICAL_MEMBERS):
+    """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
+    members, noise scales estimated online, the state filtered under observation noise, the
+    lattice of the estimated car)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
@@ -149,12 +167,18 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     return RobustAdaptivePlanner(fit_from_dict(ctx.artifact["fit"]), _cem(ctx), CostConfig.for_env(ctx.env),
                                  delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND, num_axes=NUM_AXES,
                                  device=ctx.device, fallback=_fallback(ctx), seed=ctx.seed,
-                                 online_noise=online_noise, filter_state=filter_state)
+                                 online_noise=online_noise, filter_state=filter_state,
+                                 adapt_cost_to_go=adapt_cost_to_go, physical_members=physical_members)
+
+
+def build_adaptive_nominal_lattice(ctx: MethodContext):
+    """``build_adaptive`` as in 0.2: the nominal car's lattice, unprojected members."""
+    return build_adaptive(ctx, adapt_cost_to_go=False, physical_members=False)
 
 
 def build_adaptive_fixed_noise(ctx: MethodContext):
-    """``build_adaptive`` as first built: the offline noise scales, raw observations."""
-    return build_adaptive(ctx, online_noise=False, filter_state=False)
+    """``build_adaptive`` as first built: the offline noise scales, raw observations (0.2's lattice and members)."""
+    return build_adaptive(ctx, online_noise=False, filter_state=False, adapt_cost_to_go=False, physical_members=False)
 
 
 HULL_STEPS = 5
@@ -214,8 +238,12 @@ def run_told_job(job):
 ADAPTIVE_METHODS = (
     Method("adaptive+robust", "grey-box car, online confidence set (delta 0.05, RLS per episode from a wide "
            "offline prior; noise scales estimated online, state filtered under observation noise) + CEM: "
-           "crash if any of 5 members touches, progress on the estimate",
+           "crash if any of 5 physical members touches, progress on the estimate, cost-to-go lattice of the "
+           "estimated car",
            build=build_adaptive, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/nominal-lattice", "adaptive+robust as in 0.2: the nominal car's cost-to-go lattice, "
+           "members not projected to physical cars",
+           build=build_adaptive_nominal_lattice, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/fixed-noise", "adaptive+robust as first built: the offline (clean-data) noise scales, "
            "raw observations, the plain margin",
            build=build_adaptive_fixed_noise, prepare=prepare_adaptive, env_kinds=("parking",)),
