@@ -25,7 +25,9 @@ the online update alone (``observe``), building the model set, the model floor (
 H chained grey-box calls on [K, N, 6]) and the whole decision (update + planning with the
 ``SafeNominal`` objective): the episode's ``planning_ms`` after 5 warm-up decisions, and the
 same decision timed interleaved with the main job's planner (``ensemble+robust``'s K=5 worst
-case CEM) on the same lot state, whose ratio survives a loaded machine.
+case CEM) on the same lot state, whose ratio survives a loaded machine; and the cost of one
+cost-to-go rebuild for a learned turning circle (``adapt_cost_to_go``), which the decision
+that rebuilds pays on top (the episode's max).
 """
 
 from __future__ import annotations
@@ -299,6 +301,7 @@ def adaptive_latency(args) -> None:
     from torchrl_park.evaluation.adaptive_methods import (
         FILTER_STATE,
         ONLINE_NOISE,
+        PHYSICAL_MEMBERS,
         PRIOR_WEIGHT,
         greybox_config,
     )
@@ -325,7 +328,8 @@ def adaptive_latency(args) -> None:
     for kind, axes in ADAPTIVE_SETS:
         # adaptive+robust's set: noise scales estimated online, the state filter on
         online = AdaptiveCarSet(fit, 1, prior_weight=PRIOR_WEIGHT, kind=kind, num_axes=min(axes, 7), recentre=True,
-                                online_noise=ONLINE_NOISE, filter_state=FILTER_STATE)
+                                online_noise=ONLINE_NOISE, filter_state=FILTER_STATE,
+                                physical_members=PHYSICAL_MEMBERS)
         for t in range(20):  # a set that has seen 2 s of data
             online.observe(obs[:1, t], actions[:1, t], obs[:1, t + 1])
         model = online.model_set()
@@ -347,11 +351,37 @@ def adaptive_latency(args) -> None:
         planner(state.clone())
         pair = timed_rows({"adaptive": lambda p=planner, s=state: p(s.clone()),
                            "main job": lambda s=state: reference(s.clone())}, args.repeats)
+        rebuild = lattice_rebuild_fn(planner, state)
         print(f"  K={k:2d} ({kind}{'' if kind != 'axes' else f' x{axes}'}): observe {rows['observe'][0]:.2f} ms, "
               f"model_set {rows['model_set'][0]:.2f} ms, floor {rows['floor'][0]:.1f} ms, "
-              f"decision (update + plan) in the episode min {decision[0]:.1f} / median {decision[1]:.1f} ms "
-              f"over {len(ms)} decisions; interleaved: {pair['adaptive'][0]:.1f} ms vs main job "
-              f"{pair['main job'][0]:.1f} ms (ratio {pair['adaptive'][0] / pair['main job'][0]:.2f}; target <= 100 ms)")
+              f"decision (update + plan) in the episode min {decision[0]:.1f} / median {decision[1]:.1f} / "
+              f"max {max(ms) if ms else float('nan'):.1f} ms over {len(ms)} decisions "
+              f"({planner.cost_to_go.recomputed} lattice builds in the episode, the first included); interleaved: "
+              f"{pair['adaptive'][0]:.1f} ms vs main job {pair['main job'][0]:.1f} ms "
+              f"(ratio {pair['adaptive'][0] / pair['main job'][0]:.2f}; target <= 100 ms)")
+        if rebuild is not None:
+            built = timed_rows({"lattice": rebuild}, max(1, args.repeats // 3))
+            print(f"    one lattice rebuild for a learned turning circle (one row, adapt_cost_to_go): "
+                  f"{built['lattice'][0]:.0f} ms (a decision that rebuilds pays it on top)")
+
+
+def lattice_rebuild_fn(planner, state):
+    """A callable rebuilding the lot's cost-to-go table for another lattice car on every call
+    (what ``adapt_cost_to_go`` does when the estimate's turning circle moves), or None."""
+    from torchrl_park import contract as K
+
+    ctg = planner.cost_to_go
+    if ctg is None or ctg.wheelbase is None:
+        return None
+    goal, obstacles = state[K.DESIRED_GOAL].reshape(1, 6).double(), state[K.OBSTACLES].reshape(1, -1, 6).double()
+    mask, slot = state[K.OBSTACLES_MASK].reshape(1, -1), state.get(K.GOAL_SLOT).reshape(1, 6).double()
+    cars = [ctg.wheelbase.clone() * 1.1, ctg.wheelbase.clone()]
+
+    def run():
+        cars.reverse()
+        ctg.update(goal.to(ctg.dtype), obstacles.to(ctg.dtype), mask, slot.to(ctg.dtype), wheelbase=cars[0])
+
+    return run
 
 
 def main() -> None:

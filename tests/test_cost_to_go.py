@@ -143,6 +143,9 @@ def test_per_row_lattice_car_equals_its_own_table_and_recomputes_only_that_row()
     assert not bool(ctg.update(goals, wall, mask, wheelbase=cars.clone()).any())
     assert ctg.update(goals, wall, mask, wheelbase=torch.tensor([SMALL.wheelbase, 3.0])).tolist() == [False, True]
     assert ctg.update(goals, wall, mask).tolist() == [False, True]  # None = the config's car
+    with torch.inference_mode():  # planners update their tables in inference mode ...
+        ctg.update(goals, wall, mask, wheelbase=cars)
+    assert ctg.update(goals, wall, mask).tolist() == [False, True]  # ... and a caller may outside it
     for bad in (torch.ones(3), torch.tensor([1.0, float("nan")]), torch.tensor([1.0, -2.0]), [2.8, 2.8]):
         with pytest.raises(ValueError, match="wheelbase"):
             ctg.update(goals, wall, mask, wheelbase=bad)

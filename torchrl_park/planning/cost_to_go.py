@@ -230,6 +230,9 @@ class CostToGo:
                                           device=self.device, dtype=self.dtype)
                 self.feasible = torch.empty(b, self.config.headings, self.config.size, self.config.size,
                                             device=self.device, dtype=torch.bool)
+            elif self.values.is_inference() and not torch.is_inference_mode_enabled():
+                # tables built under a planner's inference_mode, updated outside it: a normal copy
+                self.values, self.feasible = self.values.clone(), self.feasible.clone()
             # Rows of one lattice car share their motion primitives: one batched solve per car.
             for car in torch.unique(wheelbase[stale]).tolist():
                 idx = (stale & (wheelbase == car)).nonzero().squeeze(-1).to(goal.device)
