@@ -11,9 +11,9 @@ or evaluation episode uses. Each episode runs through its own online set, update
 transition as during an episode; at every step the set predicts the next ``h`` states from the
 true state along the true actions. Reported: the fraction of next states and of whole h-step
 trajectories inside the prediction, for the sound interval predictor of the parameter box
-(``interval``) and for the hull of the planner's finite members (``members``), with the
-episode's noise scale fixed at the offline one or estimated online (``adaptive+robust``'s
-default), beside the target ``1 - delta``.
+(``interval``) and for the hull of the planner's finite members (``members``, projected to
+physical cars as the planner's are), with the episode's noise scale fixed at the offline one or
+estimated online (``adaptive+robust``'s default), beside the target ``1 - delta``.
 """
 
 from __future__ import annotations
@@ -68,6 +68,7 @@ def main(argv: list[str] | None = None) -> dict:
     from torchrl_park.envs.registry import env_spec
     from torchrl_park.evaluation.adaptive_methods import (
         DELTA,
+        PHYSICAL_MEMBERS,
         PRIOR_WEIGHT,
         SET_KIND,
         prepare_adaptive,
@@ -97,7 +98,7 @@ def main(argv: list[str] | None = None) -> dict:
             for h in options.horizon_list():
                 result = coverage(prior, data, horizon=h, delta=options.delta, mode=mode, online=True,
                                   prior_weight=PRIOR_WEIGHT, kind=SET_KIND, recentre=True,
-                                  online_noise=online_noise)
+                                  online_noise=online_noise, physical_members=PHYSICAL_MEMBERS)
                 rows.append({"noise_scale": "online" if online_noise else "offline", "mode": mode, "horizon": h,
                              **result})
     print(f"Coverage at delta = {options.delta} (target >= {1 - options.delta:.2f}), {options.env}, "
