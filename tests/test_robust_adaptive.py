@@ -232,6 +232,8 @@ def test_methods_prepare_build_and_pickle():
     planner = am.build_adaptive(dataclasses.replace(ctx, artifact=again))
     assert isinstance(planner, RobustAdaptivePlanner) and planner.adaptive.num_axes == am.NUM_AXES
     assert planner.adapt_cost_to_go and planner.adaptive.physical_members
+    raw = am.build_adaptive_raw_members(dataclasses.replace(ctx, artifact=artifact))
+    assert raw.adapt_cost_to_go and not raw.adaptive.physical_members
     for build in (am.build_adaptive_nominal_lattice, am.build_adaptive_fixed_noise):  # 0.2's versions, kept
         old = build(dataclasses.replace(ctx, artifact=artifact))
         assert not old.adapt_cost_to_go and not old.adaptive.physical_members

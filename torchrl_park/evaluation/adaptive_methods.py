@@ -10,6 +10,8 @@ adaptive+robust              grey-box car, offline prior + online confidence    
                              filtered under observation noise                   of the estimated car
 adaptive+robust/nominal-     the same with the nominal car's cost-to-go         the same, nominal
 lattice                      lattice and unprojected members (0.2's version)    lattice
+adaptive+robust/raw-members  adaptive+robust without the members' projection     the same
+                             (its ablation)
 adaptive+robust/fixed-noise  0.2's version with the offline noise scales and    the same, plain margin
                              raw observations (the first version; for the record)
 adaptive+robust+hull         adaptive+robust/fixed-noise, and the first 0.5 s   CEM, ``SafeNominal
@@ -176,6 +178,11 @@ def build_adaptive_nominal_lattice(ctx: MethodContext):
     return build_adaptive(ctx, adapt_cost_to_go=False, physical_members=False)
 
 
+def build_adaptive_raw_members(ctx: MethodContext):
+    """``build_adaptive`` without the members' physical projection (the ablation of it)."""
+    return build_adaptive(ctx, physical_members=False)
+
+
 def build_adaptive_fixed_noise(ctx: MethodContext):
     """``build_adaptive`` as first built: the offline noise scales, raw observations (0.2's lattice and members)."""
     return build_adaptive(ctx, online_noise=False, filter_state=False, adapt_cost_to_go=False, physical_members=False)
@@ -244,6 +251,9 @@ ADAPTIVE_METHODS = (
     Method("adaptive+robust/nominal-lattice", "adaptive+robust as in 0.2: the nominal car's cost-to-go lattice, "
            "members not projected to physical cars",
            build=build_adaptive_nominal_lattice, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/raw-members", "adaptive+robust without projecting the members to physical cars "
+           "(the ablation of the projection)",
+           build=build_adaptive_raw_members, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/fixed-noise", "adaptive+robust as first built: the offline (clean-data) noise scales, "
            "raw observations, the plain margin",
            build=build_adaptive_fixed_noise, prepare=prepare_adaptive, env_kinds=("parking",)),
