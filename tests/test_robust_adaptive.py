@@ -192,6 +192,8 @@ def test_told_oracle_needs_the_key():
     env = ParkingEnv("perpendicular", seed=0)
     with pytest.raises(ValueError, match=K.CAR_PARAMS):
         planner(env.reset())
+    with pytest.raises(TypeError, match="adapt_cost_to_go"):
+        OraclePlanner(SMALL_CEM, adapt_cost_to_go="yes")
 
 
 def test_vectorised_greybox_step_equals_the_sub_step_loop():

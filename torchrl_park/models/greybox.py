@@ -199,7 +199,7 @@ def physical_theta(theta: torch.Tensor) -> torch.Tensor:
     Why: the command/actuator split of the yaw gain is the direction slow or noisy data pin
     down last (the two features differ only while the steering moves), so an ellipsoid's
     longest axes put members at e.g. ``(+4.7, -4.5)``: a yaw rate that flips with every
-    steering change, which no car has; a planner checking such members refuses every manoeuvre.
+    steering change, which no car has; a planner checking such members sees crashes no car makes.
     """
     t = clamp_theta(theta)
     w = (t[..., 1] / (t[..., 0] + t[..., 1])).clamp(0.0, MAX_LAG_WEIGHT)

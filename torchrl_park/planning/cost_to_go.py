@@ -236,7 +236,7 @@ class CostToGo:
             # Rows of one lattice car share their motion primitives: one batched solve per car.
             for car in torch.unique(wheelbase[stale]).tolist():
                 idx = (stale & (wheelbase == car)).nonzero().squeeze(-1).to(goal.device)
-                sub = lambda t: None if t is None else t.index_select(0, idx)  # noqa: E731
+                sub = lambda t, idx=idx: None if t is None else t.index_select(0, idx)  # noqa: E731
                 primitives = self._primitives if abs(car - self.config.wheelbase) <= 1e-6 else motion_primitives(
                     dataclasses.replace(self.config, wheelbase=car))
                 values, feasible = self.compute(sub(goal), sub(obstacles), sub(obstacles_mask), sub(slot),

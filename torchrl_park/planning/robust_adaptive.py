@@ -17,11 +17,11 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
 4. with ``adapt_cost_to_go`` (default) the cost-to-go's lattice arcs follow the estimate's
    turning circle (``greybox.lattice_wheelbase``): a row's table is rebuilt when its estimate
    is identified (``LATTICE_IDENTIFIED``) and has moved more than ``LATTICE_TOLERANCE`` from
-   the car the table was built for. Why: the
-   lattice of the nominal car sends a car that turns wider (longer wheelbase, weaker
-   steering) along arcs it cannot follow, and it shuffles at the bay's mouth until the
-   episode ends (wheelbase +25%, first 10 evaluation episodes: 5/10 parked with the nominal
-   lattice, 10/10 with the true car's).
+   the car the table was built for. Why: the lattice of the nominal car sends a car that
+   turns wider (longer wheelbase, weaker steering) along arcs it cannot follow, and it
+   shuffles at the bay's mouth until the episode ends (wheelbase +25%, first 10 evaluation
+   episodes: 5/10 parked with the nominal lattice, 9/10 with the learned one, 10/10 with the
+   true car's).
 
 It follows ``keep_rows(index)`` (finished episodes dropped by ``evaluate_policy``) in its
 estimators and remembered transitions, and writes the set into the TensorDict for the Rerun
@@ -52,7 +52,8 @@ from torchrl_park.planning.fallback import BrakePolicy
 from torchrl_park.planning.objectives import Objective, SafeNominal, WorstCase
 from torchrl_park.planning.rollout import rollout_members
 
-__all__ = ["LATTICE_IDENTIFIED", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS", "RobustAdaptivePlanner", "OraclePlanner"]
+__all__ = ["LATTICE_IDENTIFIED", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS", "RobustAdaptivePlanner",
+           "OraclePlanner"]
 
 MARGIN_SIGMAS = 2.0
 """``filter_state``: the footprint margin grows by this many standard deviations of the
@@ -67,6 +68,11 @@ yaw gain is below this fraction of it (on clean data within ~2 s; never at obser
 LATTICE_RANGE = (0.5, 2.0)
 """The lattice wheelbase is kept within these multiples of the nominal lattice's (an estimate
 outside is not a car the lattice should be built for)."""
+
+
+
+def _in_lattice_range(wheelbase: torch.Tensor, nominal: float) -> torch.Tensor:
+    return wheelbase.clamp(LATTICE_RANGE[0] * nominal, LATTICE_RANGE[1] * nominal)
 
 
 class _TransitionMemory(CEMPlanner):
@@ -129,6 +135,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
             noise (``AdaptiveCarSet.filtered``; the raw observation where they do not).
         adapt_cost_to_go: rebuild each row's cost-to-go lattice for the estimate's turning
             circle (see the module docstring); False keeps the nominal lattice.
+        physical_members: project the members to physical cars (``greybox.physical_theta``:
+            one lag for both actuators, yaw gain >= 0).
     """
 
     def __init__(self, prior: GreyBoxFit, config: CEMConfig | None = None, cost: CostConfig | None = None,
@@ -179,16 +187,16 @@ class RobustAdaptivePlanner(_TransitionMemory):
         prior = wheelbase(self.adaptive.prior.theta.reshape(-1, self.adaptive.prior.dim)[:1]).expand(b)
         table = self.cost_to_go.wheelbase
         starts = self._starts(obs, goal, new_episode)
+        prior = _in_lattice_range(prior, lattice.wheelbase)
         if starts is None or self.adaptive.batch_size != b or table is None or table.shape != (b,):
-            return prior.clamp(LATTICE_RANGE[0] * lattice.wheelbase, LATTICE_RANGE[1] * lattice.wheelbase)
+            return prior
         est = self.adaptive.estimator
         yaw = torch.zeros(b, 1, est.dim, dtype=est.dtype)
         yaw[..., 4:6] = 1.0  # the yaw gain theta_4 + theta_5 sets the turning circle
         gain = (est.theta[:, 4] + est.theta[:, 5]).abs()
         identified = est.prediction_width(yaw, self.adaptive.delta).reshape(b) <= LATTICE_IDENTIFIED * gain
-        wanted = wheelbase(est.theta).clamp(LATTICE_RANGE[0] * lattice.wheelbase, LATTICE_RANGE[1] * lattice.wheelbase)
+        wanted = _in_lattice_range(wheelbase(est.theta), lattice.wheelbase)
         moved = identified & ((wanted / table).log().abs() > math.log1p(LATTICE_TOLERANCE))
-        prior = prior.clamp(LATTICE_RANGE[0] * lattice.wheelbase, LATTICE_RANGE[1] * lattice.wheelbase)
         return torch.where(starts.cpu(), prior, torch.where(moved, wanted, table))
 
     def interval_model(self):
@@ -274,8 +282,7 @@ class OraclePlanner(_TransitionMemory):
             return tan_d * torch.rsqrt(1.0 + 0.25 * tan_d * tan_d)
 
         lock = torch.minimum(params["steering_gain"], torch.ones_like(params["steering_gain"])) * params["max_steering"]
-        wanted = params["wheelbase"] * turn(lattice.max_steering) / turn(lock)
-        return wanted.clamp(LATTICE_RANGE[0] * lattice.wheelbase, LATTICE_RANGE[1] * lattice.wheelbase)
+        return _in_lattice_range(params["wheelbase"] * turn(lattice.max_steering) / turn(lock), lattice.wheelbase)
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
