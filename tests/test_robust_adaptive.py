@@ -372,3 +372,14 @@ def test_lattice_follows_the_estimated_turning_circle(prior):
     truth = 3.4 / 0.8
     assert torch.equal(lattices[False], torch.full((2,), nominal, dtype=torch.float64))
     assert ((lattices[True] - truth).abs() < 0.5 * abs(truth - nominal)).all(), lattices[True]
+    # Under the suite's observation noise the yaw gain is never identified: the lattice stays the
+    # prior's (without the gate the wandering estimate rebuilt it almost every decision).
+    from torchrl_park.evaluation.mismatch import default_suite, select
+
+    planner = RobustAdaptivePlanner(prior, SMALL_CEM, cost)
+    env = spec.factory(select(default_suite(), "obs_noise_severe")[0], seed=TUNING_SEED_BASE + 3, batch_size=2)()
+    td = env.reset()
+    for _ in range(25):
+        td = env.step(planner(td))["next"].clone()
+    assert planner.cost_to_go.recomputed == 2
+    assert torch.allclose(planner.cost_to_go.wheelbase, torch.full((2,), start, dtype=torch.float64))
