@@ -32,7 +32,6 @@ saloon deliberately 15-30% away from ParkingEnv's nominal ``CarDynamics()``.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -59,7 +58,7 @@ MAX_LAG_WEIGHT = 0.97
 __all__ = [
     "PARAM_NAMES", "NUM_PARAMS", "CHANNELS", "STEP_ERROR_DIMS", "GreyBoxConfig", "GenericCar", "GreyBoxFit",
     "theta_from_dynamics", "lag_weight", "lag_from_weight", "filter_rate", "clamp_theta", "physical_parameters",
-    "lattice_wheelbase", "physical_theta",
+    "bicycle_turn", "lattice_wheelbase", "physical_theta",
     "transition_features", "actuator_states", "one_step_errors", "calibrate_step_error", "episodes_from_dataset", "fit_greybox",
     "greybox_step", "GreyBoxModelSet", "interval_step", "interval_rollout",
     "GreyBoxIntervalPredictor", "lpv_interval_step", "simulate_free_motion", "dataset_from_rollouts",
@@ -244,18 +243,22 @@ def lattice_wheelbase(theta: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig
     the yaw feature at the grey box's own steering scale); the lattice's is ``f_lattice(1) / L``.
     """
     t = clamp_theta(theta.to(torch.float64))
-    one = torch.ones((), dtype=torch.float64)
     steering = config.max_steering if lattice_steering is None else float(lattice_steering)
-    lattice = _yaw_feature(one, dataclasses.replace(config, max_steering=steering))
-    return lattice / ((t[..., 4] + t[..., 5]) * _yaw_feature(one, config)).clamp(min=1e-6)
+    return bicycle_turn(steering) / ((t[..., 4] + t[..., 5]) * bicycle_turn(config.max_steering)).clamp(min=1e-6)
 
 
 # --------------------------------------------------------------------------------------------
 # Features (estimation) and the point model (prediction)
 # --------------------------------------------------------------------------------------------
-def _yaw_feature(u: torch.Tensor, config: GreyBoxConfig) -> torch.Tensor:
-    tan_d = torch.tan(config.max_steering * u.clamp(-1.0, 1.0))
+def bicycle_turn(delta) -> torch.Tensor:
+    """Yaw per metre driven times the wheelbase of the bicycle at steering ``delta`` (rad), slip
+    about the footprint centre: ``tan(delta) cos(atan(tan(delta) / 2))``."""
+    tan_d = torch.tan(torch.as_tensor(delta, dtype=torch.float64) if not torch.is_tensor(delta) else delta)
     return tan_d * torch.rsqrt(1.0 + 0.25 * tan_d * tan_d)
+
+
+def _yaw_feature(u: torch.Tensor, config: GreyBoxConfig) -> torch.Tensor:
+    return bicycle_turn(config.max_steering * u.clamp(-1.0, 1.0))
 
 
 def _slip_feature(u: torch.Tensor, config: GreyBoxConfig) -> torch.Tensor:

@@ -44,7 +44,13 @@ from tensordict import TensorDictBase
 
 from torchrl_park import contract as K
 from torchrl_park.envs.simulator import PARAM_NAMES as ENV_CAR_FIELDS
-from torchrl_park.models.greybox import EXACT_CAR_FIELDS, ExactCarSet, GreyBoxFit, lattice_wheelbase
+from torchrl_park.models.greybox import (
+    EXACT_CAR_FIELDS,
+    ExactCarSet,
+    GreyBoxFit,
+    bicycle_turn,
+    lattice_wheelbase,
+)
 from torchrl_park.planning.adaptive import AdaptiveCarSet
 from torchrl_park.planning.cem import CEMConfig, CEMPlanner
 from torchrl_park.planning.cost import CostConfig
@@ -276,13 +282,9 @@ class OraclePlanner(_TransitionMemory):
             return None
         params = {k: self._car[:, i] for i, k in enumerate(EXACT_CAR_FIELDS)}
         lattice = self.cost_to_go.config
-
-        def turn(delta):  # curvature x wheelbase of the bicycle at steering delta (slip about the centre)
-            tan_d = torch.tan(torch.as_tensor(delta, dtype=torch.float64))
-            return tan_d * torch.rsqrt(1.0 + 0.25 * tan_d * tan_d)
-
         lock = torch.minimum(params["steering_gain"], torch.ones_like(params["steering_gain"])) * params["max_steering"]
-        return _in_lattice_range(params["wheelbase"] * turn(lattice.max_steering) / turn(lock), lattice.wheelbase)
+        wanted = params["wheelbase"] * bicycle_turn(lattice.max_steering) / bicycle_turn(lock)
+        return _in_lattice_range(wanted, lattice.wheelbase)
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
