@@ -18,6 +18,7 @@ improved CEM on fixed ParkingEnv episodes (oracle bicycle model).
     python benchmarks/planner_latency.py                    # issue settings: K5 N400 H25 I5
     python benchmarks/planner_latency.py --quality --episodes 20
     python benchmarks/planner_latency.py --adaptive-only --threads 1   # robust-adaptive rows
+    python benchmarks/planner_latency.py --compile --threads 1         # eager vs torch.compile
 
 ``--adaptive`` adds the robust-adaptive planner (issue 13) on one ParkingEnv lot at the main
 job's CEM settings (``CEMConfig.improved()``): per model-set size K (``AdaptiveCarSet`` kinds),
@@ -28,6 +29,12 @@ same decision timed interleaved with the main job's planner (``ensemble+robust``
 case CEM) on the same lot state, whose ratio survives a loaded machine; and the cost of one
 cost-to-go rebuild for a learned turning circle (``adapt_cost_to_go``), which the decision
 that rebuilds pays on top (the episode's max).
+
+``--compile`` times each planner (nominal CEM, the main job's worst case, DROP, the
+robust-adaptive planner with its online update) eager and with compiled rollouts
+(``planning.compiled``) interleaved on the same real lots, for one lot and 10 side by side,
+beside the eager and compiled model floors; the first compiled call's time (the compile) is
+reported apart.
 """
 
 from __future__ import annotations
@@ -365,6 +372,84 @@ def adaptive_latency(args) -> None:
                   f"{built['lattice'][0]:.0f} ms (a decision that rebuilds pays it on top)")
 
 
+def compiled_latency(args) -> None:
+    """Eager vs compiled rollouts (``planning.compiled``), per planner, on real ParkingEnv lots."""
+    from torchrl_park.envs.dynamics import CarDynamics
+    from torchrl_park.envs.registry import NOMINAL, env_spec
+    from torchrl_park.evaluation.adaptive_methods import PRIOR_WEIGHT, greybox_config
+    from torchrl_park.evaluation.episodes import TUNING_SEED_BASE
+    from torchrl_park.models.ensemble import make_ensemble
+    from torchrl_park.models.greybox import dataset_from_rollouts, fit_greybox, simulate_free_motion
+    from torchrl_park.models.world_models import PriorResidualModel
+    from torchrl_park.planning.compiled import step_function
+    from torchrl_park.planning.factory import default_cem, default_drop, make_planner
+    from torchrl_park.planning.fallback import BrakePolicy
+    from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
+
+    spec = env_spec(args.scenario)
+    cost, fallback = CostConfig.for_env(spec), BrakePolicy.to_stop(spec.dynamics.max_acceleration, spec.dt)
+    gen = torch.Generator().manual_seed(0)
+    actions = (torch.rand(40, 17, 2, generator=gen, dtype=torch.float64) * 2 - 1).repeat_interleave(3, 1)[:, :50]
+    obs = simulate_free_motion(CarDynamics(), torch.zeros(40, 3, dtype=torch.float64), actions)
+    fit = fit_greybox(dataset_from_rollouts(obs, actions), greybox_config(spec))
+
+    def ensemble(k):  # the main job's model kind (untrained: latency does not depend on the weights)
+        return make_ensemble(PriorResidualModel, k, dt=spec.dt, substeps=int(spec.config.physics_substeps)).eval()
+
+    planners = {  # name -> factory(compile)
+        "cem (nominal, K=1)": lambda c: make_planner("cem", ensemble(1).member(0), cem=default_cem("cem", dt=spec.dt),
+                                                     cost=cost, fallback=fallback, compile=c),
+        "robust (main job, K=5)": lambda c: make_planner("robust", ensemble(5), cem=default_cem("robust", dt=spec.dt),
+                                                         cost=cost, fallback=fallback, compile=c),
+        "drop (K=5)": lambda c: make_planner("drop", ensemble(5), drop=default_drop(spec.dt), cost=cost,
+                                             fallback=fallback, compile=c),
+        "robust-adaptive (K=5, update incl.)": lambda c: RobustAdaptivePlanner(
+            fit, CEMConfig.improved(), cost, prior_weight=PRIOR_WEIGHT, fallback=fallback, compile=c),
+    }
+    cfg = CEMConfig.improved()
+    print(f"compiled vs eager rollouts on {args.scenario} lots (N={cfg.population} H={cfg.horizon} "
+          f"I={cfg.iterations}), threads={torch.get_num_threads()}, {args.repeats} interleaved repeats; "
+          f"interval: not compiled (its boxes stay eager)")
+    model = ensemble(5)
+    floors = {"eager": floor_fn(model, 5, cfg.population, cfg.horizon, cfg.iterations),
+              "compiled": compiled_floor_fn(model, step_function(True), cfg.population, cfg.horizon,
+                                            cfg.iterations)}
+    start = time.perf_counter()
+    floors["compiled"]()
+    print(f"  model floor (K=5 main-job ensemble, one lot): compile {time.perf_counter() - start:.1f} s")
+    rows = timed_rows(floors, args.repeats)
+    print(f"    eager {rows['eager'][0]:.1f} ms, compiled {rows['compiled'][0]:.1f} ms "
+          f"(x{rows['eager'][0] / rows['compiled'][0]:.2f})")
+    for lots in args.lots:
+        state = spec.factory(NOMINAL, seed=TUNING_SEED_BASE, batch_size=lots if lots > 1 else 0)().reset()
+        for name, make in planners.items():
+            eager, compiled = make(False), make(True)
+            eager(state.clone())
+            start = time.perf_counter()
+            compiled(state.clone())  # the first call compiles (once per model class and process)
+            first = time.perf_counter() - start
+            pair = timed_rows({"eager": lambda p=eager, s=state: p(s.clone()),
+                               "compiled": lambda p=compiled, s=state: p(s.clone())}, args.repeats)
+            print(f"  {lots:2d} lot(s) {name:36s} eager {pair['eager'][0]:7.1f} ms  compiled "
+                  f"{pair['compiled'][0]:7.1f} ms  (x{pair['eager'][0] / pair['compiled'][0]:.2f}; "
+                  f"first compiled call {first:.1f} s)")
+
+
+def compiled_floor_fn(model, step, n, h, iters):
+    """``floor_fn`` through a compiled step function."""
+    start = torch.zeros(n, 6)
+    start[..., 4] = 1.0
+    actions = torch.rand(h, n, 2) * 2 - 1
+
+    def run():
+        with torch.inference_mode():
+            for _ in range(iters):
+                state = start
+                for t in range(h):
+                    state = step(model, state, actions[t])
+    return run
+
+
 def lattice_rebuild_fn(planner, state):
     """A callable rebuilding the lot's cost-to-go table for another lattice car on every call
     (what ``adapt_cost_to_go`` does when the estimate's turning circle moves), or None."""
@@ -403,9 +488,15 @@ def main() -> None:
     parser.add_argument("--adaptive", action="store_true", help="also run the robust-adaptive planner rows")
     parser.add_argument("--adaptive-only", action="store_true", help="only the robust-adaptive planner rows")
     parser.add_argument("--adaptive-decisions", type=int, default=30, help="decisions timed per set size")
+    parser.add_argument("--compile", action="store_true",
+                        help="only the eager vs compiled rows (planning.compiled), per planner")
+    parser.add_argument("--lots", type=int, nargs="+", default=[1, 10], help="lots side by side (--compile)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.compile:
+        compiled_latency(args)
+        return
     if args.adaptive_only:
         adaptive_latency(args)
         return

@@ -107,6 +107,9 @@ class BenchmarkOptions:
     method_modules: str | None = field(default=None, metadata={
         "help": "extra comma-separated modules to import that register methods"})
     progress: bool = field(default=True, metadata={"help": "tqdm bars"})
+    compile: bool = field(default=False, metadata={
+        "help": "planners' rollouts through torch.compile (each worker compiles once; results agree "
+                "with eager to float rounding, not bit for bit)"})
 
     def resolved(self) -> BenchmarkOptions:
         """Fill the mode-dependent defaults (quick vs full)."""
@@ -267,7 +270,8 @@ def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -
         f"episodes cut at {options.max_seconds:g} s of simulated time" if options.max_seconds else
         "episodes run to the env's own limit",
         f"; {options.episodes_per_batch} episodes per batch (planning ms is then the time of one "
-        "batched call for the episodes still running).", "",
+        "batched call for the episodes still running); rollouts "
+        f"{'compiled (torch.compile)' if options.compile else 'eager'}.", "",
         f"Envs: {options.envs}. Conditions: {', '.join(sorted({r.job.perturbation.name for r in results}))}.", "",
         "Rates: percentage [95% Wilson interval]; times and errors: median [IQR]. `strict` is "
         "ParkingEnv's strict test (on highway-env: `is_success_strict`); smoothness in normalised "
@@ -338,7 +342,7 @@ def build_jobs(options: BenchmarkOptions) -> list:
     seeds = list(range(options.first_seed, options.first_seed + options.seeds))
     envs = _names(options.envs)
     jobs = make_grid(methods, envs, seeds, suite, num_episodes=options.episodes, quick=options.quick,
-                     episodes_per_batch=options.episodes_per_batch)
+                     episodes_per_batch=options.episodes_per_batch, compile=options.compile)
     if not jobs:
         raise ValueError("the grid is empty: no method supports the chosen envs")
     suite_envs = set(_names(options.suite_envs) or envs)

@@ -108,6 +108,10 @@ class Options:
     loaded 2-core machine the main job's decision took 11x longer with 2 threads than with 1
     (their teams spin against the other load); on an idle one 2 threads were 8% slower
     (benchmarks/threads.py; the README's threads rows)."""
+    compile: bool = False
+    """Run the planner's rollouts through ``torch.compile`` (``planning.compiled``): ~3x faster
+    decisions for one lot after a one-off compile of ~30-50 s; off by default, since the main
+    job plans 10 lots side by side, where it measured no faster (the README's latency rows)."""
     rerun: bool = True
     """Log every evaluation episode to rollouts.rrd (headless)."""
     progress: bool = True
@@ -617,7 +621,7 @@ def _run(options: Options, experiment: ExperimentSpec, state: dict) -> None:
     state.update(method=method, env=env)
     job = Job(method, options.env, options.seed, NOMINAL, num_episodes=options.episodes,
               eval_seed=eval_seed(options.seed), max_steps=options.max_steps,
-              episodes_per_batch=options.batch_episodes, device=options.device)
+              episodes_per_batch=options.batch_episodes, device=options.device, compile=options.compile)
     batch = min(options.batch_episodes, options.episodes)
     try:
         first, saved = load_resume_point(out, batch) if options.resume else (0, None)

@@ -170,7 +170,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND, num_axes=NUM_AXES,
                                  device=ctx.device, fallback=_fallback(ctx), seed=ctx.seed,
                                  online_noise=online_noise, filter_state=filter_state,
-                                 adapt_cost_to_go=adapt_cost_to_go, physical_members=physical_members)
+                                 adapt_cost_to_go=adapt_cost_to_go, physical_members=physical_members,
+                                 compile=ctx.compile)
 
 
 def build_adaptive_nominal_lattice(ctx: MethodContext):

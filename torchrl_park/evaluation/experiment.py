@@ -285,8 +285,9 @@ def load_model(spec: ExperimentSpec, env: EnvSpec, seed: int, artifact: dict | N
 
 
 def build_policy(spec: ExperimentSpec, env: EnvSpec, seed: int, artifact: dict | None = None,
-                 quick: bool = False, device: str = "cpu"):
-    """The planner of ``spec`` on its (fitted) model, with the env's cost and brake fallback."""
+                 quick: bool = False, device: str = "cpu", compile: bool = False):
+    """The planner of ``spec`` on its (fitted) model, with the env's cost and brake fallback;
+    ``compile``: its rollouts through ``torch.compile`` (``planning.compiled``)."""
     from torchrl_park.planning.cem import CEMConfig
     from torchrl_park.planning.factory import default_cem, default_drop, make_planner
     from torchrl_park.planning.fallback import BrakePolicy
@@ -310,7 +311,8 @@ def build_policy(spec: ExperimentSpec, env: EnvSpec, seed: int, artifact: dict |
     max_acceleration = (env.dynamics.max_acceleration if env.dynamics is not None
                         else exact_dynamics(env).max_acceleration)
     return make_planner(spec.planner, model, cem=cem, cost=planning_cost(spec, env, model), interval=interval,
-                        drop=drop, device=device, fallback=BrakePolicy.to_stop(max_acceleration, env.dt))
+                        drop=drop, device=device, fallback=BrakePolicy.to_stop(max_acceleration, env.dt),
+                        compile=compile)
 
 
 def turning_geometry(model, env: EnvSpec) -> tuple[float, float]:
@@ -357,4 +359,4 @@ def prepare_method(ctx: MethodContext) -> dict:
 
 
 def build_method(ctx: MethodContext):
-    return build_policy(ctx.experiment, ctx.env, ctx.seed, ctx.artifact, ctx.quick, ctx.device)
+    return build_policy(ctx.experiment, ctx.env, ctx.seed, ctx.artifact, ctx.quick, ctx.device, ctx.compile)

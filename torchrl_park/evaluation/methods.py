@@ -46,6 +46,8 @@ class MethodContext:
     """Quick benchmark mode: methods should shrink their budgets (data, epochs, samples)."""
     device: str = "cpu"
     """Where models and planners run."""
+    compile: bool = False
+    """Run the planner's rollouts through ``torch.compile`` (``planning.compiled``)."""
     artifact: Any = None
     """What ``prepare`` returned for this (method, env, seed); None without ``prepare``."""
     eval_env_factory: EnvFactory | None = None

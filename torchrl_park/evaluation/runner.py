@@ -71,6 +71,9 @@ class Job:
     still running. Lots do not depend on it; a policy's random draws do."""
     device: str = "cpu"
     """Where the method's models and planners run."""
+    compile: bool = False
+    """Run the planner's rollouts through ``torch.compile`` (``planning.compiled``; methods
+    without a model rollout ignore it)."""
     artifact: Any = field(default=None, compare=False, repr=False)
     """Filled by the prepare phase of ``run_jobs``."""
 
@@ -87,6 +90,8 @@ class Job:
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
                 raise ValueError(f"Job.{name} must be an int >= {least}, got {value!r}")
 
+        if not isinstance(self.compile, bool):
+            raise TypeError(f"Job.compile must be a bool, got {type(self.compile).__name__}")
         if self.max_steps is not None and (isinstance(self.max_steps, bool)
                                            or not isinstance(self.max_steps, int) or self.max_steps < 1):
             raise ValueError(f"Job.max_steps must be None or an int >= 1, got {self.max_steps!r}")
@@ -103,7 +108,7 @@ class Job:
         spec = env_spec(self.env, self.max_steps)
         return MethodContext(
             env=spec, seed=self.seed, experiment=self.method.experiment, quick=self.quick,
-            device=self.device, artifact=artifact,
+            device=self.device, compile=self.compile, artifact=artifact,
             eval_env_factory=spec.factory(self.perturbation) if with_eval_env else None)
 
     def eval_env_factory(self) -> EnvFactory:

@@ -685,10 +685,11 @@ class GreyBoxModelSet(nn.Module):
         return what[:, :, None].expand(what.shape[0], self.batch_size, rep, *what.shape[2:]).reshape(
             what.shape[0], n, *what.shape[2:])
 
-    def step(self, state: torch.Tensor, action: torch.Tensor, actuator: torch.Tensor
+    def step(self, state: torch.Tensor, action: torch.Tensor, actuator: torch.Tensor, kernel=None
              ) -> tuple[torch.Tensor, torch.Tensor]:
         """``state [N, 6] | [K, N, 6]``, ``action [N, 2]``, ``actuator [N, 2] | [K, N, 2]`` ->
-        ``([K, N, 6], [K, N, 2])``."""
+        ``([K, N, 6], [K, N, 2])``; ``kernel``: the step function (``greybox_step``, or its
+        compiled form)."""
         if state.shape[-1] != 6 or state.dim() not in (2, 3):
             raise ValueError(f"state must be [N, 6] or [K, N, 6], got {tuple(state.shape)}")
         if state.dim() == 3 and state.shape[0] != self.num_members:
@@ -703,15 +704,21 @@ class GreyBoxModelSet(nn.Module):
         k = self.num_members
         state = state.expand(k, n, 6)
         actuator = actuator.to(state.dtype).expand(k, n, 2)
-        return greybox_step(None, state, action.expand(k, n, 2), actuator, self.config,
-                            coefficients=self._coefficients[1])
+        return (kernel or greybox_step)(None, state, action.expand(k, n, 2), actuator, self.config,
+                                        coefficients=self._coefficients[1])
 
-    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def forward(self, state: torch.Tensor, action: torch.Tensor, kernel=None) -> torch.Tensor:
         n = state.shape[-2]
         fresh = state.dim() == 2 or self._memory is None or self._memory.shape[1] != n
         memory = self._rows(n, self.actuator[None])[0] if fresh else self._memory
-        out, self._memory = self.step(state, action, memory)
+        out, self._memory = self.step(state, action, memory, kernel)
         return out
+
+    def compiled_forward(self, state: torch.Tensor, action: torch.Tensor, compile_fn) -> torch.Tensor:
+        """``forward`` with only the pure step kernel compiled (``compile_fn(greybox_step)``):
+        the actuator state the set carries between calls and its per-row coefficients stay
+        eager, so one graph serves every set and batch size (``planning.compiled``)."""
+        return self.forward(state, action, kernel=compile_fn(greybox_step))
 
 
 # --------------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ from torch import nn
 
 from torchrl_park import contract as K
 from torchrl_park.models.bicycle import speed_from_observation
+from torchrl_park.planning.compiled import compile_backend, step_function
 from torchrl_park.planning.cost import CostConfig
 from torchrl_park.planning.cost_to_go import CostToGo
 from torchrl_park.planning.fallback import PARKING_ENV_STOP_GAIN, BrakePolicy
@@ -29,8 +30,13 @@ class PlannerBase(TensorDictModuleBase):
     """Key handling, batch flattening, timing, the cost-to-go tables and the fallback shared by
     every planner; a subclass implements ``_plan``."""
 
-    def __init__(self, model: nn.Module, cost: CostConfig | None, device, fallback: BrakePolicy | None):
+    def __init__(self, model: nn.Module, cost: CostConfig | None, device, fallback: BrakePolicy | None,
+                 compile=False):
         super().__init__()
+        self.rollout_compile = compile_backend(compile)
+        """``torch.compile`` backend of the rollouts' per-step model call, None = eager (see
+        ``planning.compiled``; not ``compile``, which is ``nn.Module``'s method)."""
+        self.model_step = step_function(self.rollout_compile)
         self.in_keys = [K.OBSERVATION, K.DESIRED_GOAL, K.OBSTACLES, K.OBSTACLES_MASK]
         self.out_keys = [K.ACTION, K.PLAN, K.PLANNING_MS, K.PLANNER_FALLBACK, K.PLANNER_NO_SAFE_PLAN]
         self._no_safe_plan: torch.Tensor | None = None  # [B] set by ``_plan`` where it can tell

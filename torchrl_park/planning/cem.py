@@ -145,15 +145,19 @@ class CEMPlanner(PlannerBase):
             ``Nominal()``: a model set is then planned on by its mean model, not its worst case.
         device: where planning runs.
         fallback: the action when no candidate is finite (default: ParkingEnv's brake-to-stop).
+        compile: run the rollouts' per-step model call through ``torch.compile`` (True or a
+            backend of ``planning.compiled.COMPILE_BACKENDS``; False: eager). The interval
+            objective's boxes stay eager.
     """
 
     def __init__(self, model: nn.Module, config: CEMConfig | None = None, cost: CostConfig | None = None,
-                 objective: Objective | None = None, device="cpu", fallback: BrakePolicy | None = None):
+                 objective: Objective | None = None, device="cpu", fallback: BrakePolicy | None = None,
+                 compile=False):
         objective = objective or Nominal()
         if not isinstance(objective, Objective):
             raise TypeError(f"objective must be an Objective, got {type(objective).__name__}")
         objective.check_model(model)
-        super().__init__(model, cost, device, fallback)
+        super().__init__(model, cost, device, fallback, compile=compile)
         self.objective = objective
         self.config = config or CEMConfig.improved()
         self._generator = torch.Generator(device=self.device)

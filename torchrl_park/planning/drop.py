@@ -73,12 +73,13 @@ class DROPPlanner(PlannerBase):
     ``b^r = u^r + gamma^d / (1 - gamma)`` an optimistic bound on any continuation. Each round
     expands the ``leaves_per_call`` leaves of largest ``b^r`` in one model call; after
     ``budget`` expansions the first action of the node with the best ``u^r`` (deepest on ties)
-    is taken. Candidates with non-finite predictions get ``u = -inf``.
+    is taken. Candidates with non-finite predictions get ``u = -inf``. ``compile``: the model
+    call of each expansion through ``torch.compile`` (``planning.compiled``).
     """
 
     def __init__(self, model_set: nn.Module, config: DROPConfig | None = None, cost: CostConfig | None = None,
-                 device="cpu", fallback: BrakePolicy | None = None):
-        super().__init__(model_set, cost, device, fallback)
+                 device="cpu", fallback: BrakePolicy | None = None, compile=False):
+        super().__init__(model_set, cost, device, fallback, compile=compile)
         self.config = config or DROPConfig()
         grid = torch.cartesian_prod(torch.tensor(self.config.accelerations, dtype=torch.float32),
                                     torch.tensor(self.config.steerings, dtype=torch.float32))
@@ -153,7 +154,8 @@ class DROPPlanner(PlannerBase):
             crash = parent_crash[:, :, None].expand(b, leaves, n_actions, kk).permute(3, 0, 1, 2)
             crash = crash.reshape(kk, b, leaves * n_actions)
             for _ in range(cfg.action_repeat):
-                child = self.model(child, act) if members else self.model(child[0], act)[None]
+                child = (self.model_step(self.model, child, act) if members
+                         else self.model_step(self.model, child[0], act)[None])
                 view = child.view(kk, b, leaves * n_actions, K.STATE_DIM)
                 r, r_plain, c = self._step_reward(view, goal, obstacles, mask)
                 crash = crash | c

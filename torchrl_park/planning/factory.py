@@ -70,15 +70,17 @@ def default_drop(dt: float = 0.1, **overrides) -> DROPConfig:
 
 def make_planner(kind: str, model: nn.Module, *, cem: CEMConfig | None = None,
                  cost: CostConfig | None = None, interval: IntervalConfig | None = None,
-                 drop: DROPConfig | None = None, device="cpu", fallback: BrakePolicy | None = None):
-    """The planner ``kind`` over ``model`` (a single model or a model set); see the table above."""
+                 drop: DROPConfig | None = None, device="cpu", fallback: BrakePolicy | None = None,
+                 compile=False):
+    """The planner ``kind`` over ``model`` (a single model or a model set); see the table above.
+    ``compile``: the rollouts' model call through ``torch.compile`` (``planning.compiled``)."""
     from torchrl_park.planning.cem import CEMPlanner
     from torchrl_park.planning.drop import DROPPlanner
     from torchrl_park.planning.objectives import IntervalLowerBound, Nominal, WorstCase
 
     check_choice("planner", kind, PLANNER_KINDS)
     if kind == "drop":
-        return DROPPlanner(model, drop, cost, device=device, fallback=fallback)
+        return DROPPlanner(model, drop, cost, device=device, fallback=fallback, compile=compile)
     objective = {"cem": Nominal, "robust": WorstCase}.get(kind)
     objective = objective() if objective is not None else IntervalLowerBound(interval)
-    return CEMPlanner(model, cem, cost, objective=objective, device=device, fallback=fallback)
+    return CEMPlanner(model, cem, cost, objective=objective, device=device, fallback=fallback, compile=compile)

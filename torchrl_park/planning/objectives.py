@@ -80,7 +80,7 @@ class Nominal(Objective):
     name = "nominal"
 
     def score(self, planner, obs, goal, obstacles, mask, actions):
-        states = rollout_mean(planner.model, obs, actions)  # [1, B, N, H, 6]
+        states = rollout_mean(planner.model, obs, actions, planner.model_step)  # [1, B, N, H, 6]
         return _trajectory_scores(planner, states, goal, obstacles, mask)[0]
 
 
@@ -95,7 +95,7 @@ class WorstCase(Objective):
                             f"got {type(model).__name__}")
 
     def score(self, planner, obs, goal, obstacles, mask, actions):
-        states = rollout_members(planner.model, obs, actions)  # [K, B, N, H, 6]
+        states = rollout_members(planner.model, obs, actions, planner.model_step)  # [K, B, N, H, 6]
         return _trajectory_scores(planner, states, goal, obstacles, mask).amin(dim=0)
 
 
@@ -167,7 +167,7 @@ class SafeNominal(Objective):
                             f"nominal), got {type(model).__name__}")
 
     def score(self, planner, obs, goal, obstacles, mask, actions):
-        states = rollout_members(planner.model, obs, actions)  # [K, B, N, H, 6]
+        states = rollout_members(planner.model, obs, actions, planner.model_step)  # [K, B, N, H, 6]
         hull_crash = None
         if self.hull_steps and obstacles is not None and planner.cost.collision:
             hull_crash = _hull_crashes(planner, obs, actions, obstacles, mask, self.hull_steps)

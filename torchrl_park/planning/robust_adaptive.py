@@ -143,6 +143,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
             circle (see the module docstring); False keeps the nominal lattice.
         physical_members: project the members to physical cars (``greybox.physical_theta``:
             one lag for both actuators, yaw gain >= 0).
+        compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
+            one graph serves the model set of every decision).
     """
 
     def __init__(self, prior: GreyBoxFit, config: CEMConfig | None = None, cost: CostConfig | None = None,
@@ -150,7 +152,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  num_samples: int = 4, objective: Objective | None = None, device="cpu",
                  fallback: BrakePolicy | None = None, write_set: bool = True, seed: int = 0,
                  recentre: bool = True, online_noise: bool = True, filter_state: bool = True,
-                 adapt_cost_to_go: bool = True, physical_members: bool = True):
+                 adapt_cost_to_go: bool = True, physical_members: bool = True, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -161,7 +163,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                                  physical_members=physical_members)
         adaptive = AdaptiveCarSet(prior, 1, **self._set_options)  # validates the options
         super().__init__(adaptive.model_set(), config, cost, objective=objective or SafeNominal(),
-                         device=device, fallback=fallback)
+                         device=device, fallback=fallback, compile=compile)
         if str(self.device) != "cpu":
             raise ValueError(f"device must be 'cpu' (the online estimator runs there), got {device!r}")
         self.prior = prior

@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from torchrl_park import contract as K
+from torchrl_park.planning.compiled import eager_step
 
 
 @dataclass(frozen=True)
@@ -43,11 +44,13 @@ def num_members(model: nn.Module) -> int:
     return int(getattr(model, "num_members", 0) or 0)
 
 
-def rollout_members(model: nn.Module, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+def rollout_members(model: nn.Module, observation: torch.Tensor, actions: torch.Tensor,
+                    step=eager_step) -> torch.Tensor:
     """Predicted states ``[K', B, N, H, 6]`` of ``actions [B, N, H, 2]`` from ``observation [B, 6]``.
 
     ``K' = num_members`` for a model set (each member rolls out its own trajectory for the
-    whole horizon), 1 for a single model. One model call per step on ``[K, B*N, 6]``.
+    whole horizon), 1 for a single model. One model call per step on ``[K, B*N, 6]``, made by
+    ``step(model, state, action)`` (``planning.compiled``: eager, or the compiled forward).
     """
     b, n, h, _ = actions.shape
     flat_actions = actions.permute(2, 0, 1, 3).reshape(h, b * n, actions.shape[-1])
@@ -56,7 +59,7 @@ def rollout_members(model: nn.Module, observation: torch.Tensor, actions: torch.
     state = observation[:, None, :].expand(b, n, observation.shape[-1]).reshape(b * n, -1)
     steps = []
     for action_t in flat_actions.unbind(0):
-        state = model(state, action_t)
+        state = step(model, state, action_t)
         steps.append(state)
     out = torch.stack(steps)  # one copy kernel instead of H indexed writes
     if out.dim() == 3:
@@ -65,18 +68,19 @@ def rollout_members(model: nn.Module, observation: torch.Tensor, actions: torch.
     return out.view(h, kk, b, n, -1).permute(1, 2, 3, 0, 4)
 
 
-def rollout_mean(model: nn.Module, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+def rollout_mean(model: nn.Module, observation: torch.Tensor, actions: torch.Tensor,
+                 step=eager_step) -> torch.Tensor:
     """Predicted states ``[1, B, N, H, 6]`` of the *mean model*: for a model set, every step
     feeds the mean of the members' next states back to all of them (one trajectory, the set's
     nominal prediction); a single model rolls out as in ``rollout_members``."""
     if not num_members(model):
-        return rollout_members(model, observation, actions)
+        return rollout_members(model, observation, actions, step)
     b, n, h, _ = actions.shape
     flat_actions = actions.permute(2, 0, 1, 3).reshape(h, b * n, actions.shape[-1])
     state = observation[:, None, :].expand(b, n, observation.shape[-1]).reshape(b * n, -1)
     steps = []
     for action_t in flat_actions.unbind(0):
-        state = model(state, action_t).mean(0)
+        state = step(model, state, action_t).mean(0)
         steps.append(state)
     return torch.stack(steps).view(h, 1, b, n, -1).permute(1, 2, 3, 0, 4)
 

@@ -1,0 +1,115 @@
+"""The compiled hot loop (``planning.compiled``): same predictions and plans as eager, one graph
+per model class and rollout layout, and a clear error for a bad ``compile`` option."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_park.envs.dynamics import CarDynamics
+from torchrl_park.models.ensemble import make_ensemble
+from torchrl_park.models.greybox import GreyBoxConfig, GreyBoxModelSet, theta_from_dynamics
+from torchrl_park.models.world_models import PriorResidualModel
+from torchrl_park.planning.cem import CEMConfig, CEMPlanner
+from torchrl_park.planning.compiled import compile_backend, step_function
+from torchrl_park.planning.objectives import SafeNominal, WorstCase
+from torchrl_park.planning.rollout import rollout_mean, rollout_members
+
+
+def _start(b: int, seed: int = 0) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    obs = torch.randn(b, 6, generator=gen)
+    obs[:, 4:] = torch.nn.functional.normalize(obs[:, 4:], dim=-1)
+    return obs
+
+
+def _actions(b: int, n: int, h: int, seed: int = 1) -> torch.Tensor:
+    return torch.rand(b, n, h, 2, generator=torch.Generator().manual_seed(seed)) * 2 - 1
+
+
+def _ensemble(seed: int):
+    model = make_ensemble(PriorResidualModel, 3, seed=seed, hidden_size=8)
+    with torch.no_grad():  # a residual that is not zero, so the network is part of the graph
+        model.stacked.fc3.weight.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(seed))
+    return model.eval()
+
+
+def _greybox_set(b: int, scale: float) -> GreyBoxModelSet:
+    theta = theta_from_dynamics(CarDynamics(), GreyBoxConfig())[None, None].expand(3, b, -1).clone()
+    theta[1] *= scale
+    theta[2] /= scale
+    return GreyBoxModelSet(theta, GreyBoxConfig(), actuator=torch.full((b, 2), 0.3, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("value, backend", [(False, None), (None, None), (True, "inductor"),
+                                            ("inductor", "inductor"), ("aot_eager", "aot_eager")])
+def test_compile_option_names_a_backend(value, backend):
+    assert compile_backend(value) == backend
+
+
+@pytest.mark.parametrize("value", ["cuda", "yes", 1])
+def test_bad_compile_option_names_the_allowed_values(value):
+    with pytest.raises(ValueError, match="compile must be a bool or one of"):
+        compile_backend(value)
+    with pytest.raises(ValueError, match="inductor"):
+        CEMPlanner(_ensemble(0), objective=WorstCase(), compile=value)
+
+
+def test_traced_rollouts_match_eager_and_reuse_one_graph_per_layout():
+    """``aot_eager`` traces exactly what inductor compiles (no code generation): the traced
+    rollouts of an ensemble (members and mean) and of the robust-adaptive planner's grey-box
+    set equal the eager ones. The graphs stop growing: once two instances and batch sizes have
+    run (a shared-state and a per-member layout each, and the stride patterns of a rollout's
+    first and later steps), a third instance with a third batch size compiles nothing new."""
+    from torch._dynamo.utils import counters
+
+    step = step_function("aot_eager")
+    torch._dynamo.reset()
+    with torch.inference_mode():
+        for seed, b in ((0, 2), (1, 3), (2, 5)):
+            model, obs, actions = _ensemble(seed), _start(b), _actions(b, 5, 4)
+            torch.testing.assert_close(rollout_members(model, obs, actions, step), rollout_members(model, obs, actions))
+            torch.testing.assert_close(rollout_mean(model, obs, actions, step), rollout_mean(model, obs, actions))
+            eager, traced = _greybox_set(b, 1.0 + 0.1 * b), _greybox_set(b, 1.0 + 0.1 * b)
+            torch.testing.assert_close(rollout_members(traced, obs, actions, step), rollout_members(eager, obs, actions))
+            if seed == 1:
+                graphs = counters["stats"]["unique_graphs"]
+    assert graphs >= 4  # ensemble and grey-box set, each a shared-state and a per-member graph
+    assert counters["stats"]["unique_graphs"] == graphs
+
+
+@pytest.mark.skipif(not (shutil.which("c++") or shutil.which("g++")),
+                    reason="inductor generates C++: no compiler on this machine")
+def test_inductor_plans_match_eager_to_float_tolerance():
+    """The fast path itself (fused C++ loops): a worst-case CEM and the safe-nominal objective
+    over a grey-box set plan the same actions as eager from the same state and seed."""
+    b, cfg = 2, CEMConfig.improved(horizon=8, population=24, top_k=4, iterations=2, action_repeat=2)
+    state = TensorDict({"observation": _start(b, seed=3), "desired_goal": torch.zeros(b, 6)}, [b])
+    state["desired_goal"][:, 4] = 1.0
+    for make in (lambda: _ensemble(0), lambda: _greybox_set(b, 1.2)):
+        objective = WorstCase() if make().__class__.__name__ == "Ensemble" else SafeNominal()
+        plans = [CEMPlanner(make(), cfg, objective=objective, compile=compile)(state.clone())["plan"]
+                 for compile in (False, True)]
+        torch.testing.assert_close(plans[1], plans[0], atol=1e-4, rtol=1e-4)
+
+
+def test_compile_reaches_the_planner_from_a_job():
+    """``--compile`` of the recipes travels Job -> MethodContext -> the built planner."""
+    from torchrl_park.envs.registry import env_spec
+    from torchrl_park.evaluation.experiment import ExperimentSpec, build_policy
+    from torchrl_park.evaluation.methods import get_methods
+    from torchrl_park.evaluation.runner import Job
+
+    spec = env_spec("perpendicular")
+    for compile, backend in ((True, "inductor"), (False, None)):
+        planner = build_policy(ExperimentSpec(model="oracle", planner="robust"), spec, 0, compile=compile)
+        assert planner.rollout_compile == backend
+    import torchrl_park.evaluation.catalogue  # noqa: F401  (registers the methods)
+
+    job = Job(get_methods(["oracle+cem"])[0], "perpendicular", 0, compile=True)
+    assert job.context().compile is True
+    with pytest.raises(TypeError, match="Job.compile must be a bool"):
+        Job(get_methods(["oracle+cem"])[0], "perpendicular", 0, compile="inductor")

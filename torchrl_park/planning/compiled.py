@@ -1,0 +1,77 @@
+"""The compiled hot loop: ``torch.compile`` of the one model call a rollout makes per predicted step.
+
+A decision of the main job's planner is ~120 model calls (40 predicted steps x 3 CEM
+iterations), each a few dozen small elementwise kernels in eager mode (~10,000 dispatches per
+decision, most of its time on a CPU). Compiled, one model call is a handful of fused loops.
+
+What is compiled is the model class's own ``forward`` as a free function of ``(model, state,
+action)``: one graph serves every instance of a class (the robust-adaptive planner builds a new
+model set every decision) and, with dynamic shapes, every batch size (``evaluate_policy`` hands
+the planner only the episodes still running). A class gets two graphs, one for a rollout's
+shared start state ``[N, 6]`` and one for per-member states ``[K, N, 6]``. The first decision
+pays the compile (tens of seconds on 2 cores; Inductor's on-disk cache shortens later runs);
+``benchmarks/planner_latency.py --compile`` reports it apart from the per-decision time.
+
+Off by default in the library (``compile=False`` on every planner): compiled and eager
+predictions agree to float rounding, not bit for bit, so a run's episodes can differ; the
+recipes say where it is on.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+from torch import nn
+
+COMPILE_BACKENDS = ("inductor", "aot_eager")
+"""``inductor``: fused C++ loops (the fast path; needs a C++ compiler). ``aot_eager``: the same
+tracing without code generation (checks that a model compiles, in seconds; no speed-up)."""
+
+
+def compile_backend(compile) -> str | None:
+    """The backend a planner's ``compile`` option names: False / None -> None (eager),
+    True -> ``"inductor"``, or one of ``COMPILE_BACKENDS``."""
+    if compile is None or compile is False:
+        return None
+    if compile is True:
+        return "inductor"
+    if isinstance(compile, str) and compile in COMPILE_BACKENDS:
+        return compile
+    raise ValueError(f"compile must be a bool or one of {list(COMPILE_BACKENDS)}, got {compile!r}")
+
+
+def eager_step(model: nn.Module, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """One predicted step, eager: ``model(state, action)``."""
+    return model(state, action)
+
+
+@functools.cache
+def compiled_function(fn, backend: str):
+    """``torch.compile(fn)`` with dynamic shapes (the candidate-row count changes with the
+    running episodes), made once per function and backend. A function (or a class's
+    ``forward``) has its own code object, hence its own graph cache and recompile budget."""
+    return torch.compile(fn, dynamic=True, backend=backend)
+
+
+def compiled_step(backend: str):
+    """A step function ``(model, state, action) -> next state`` running ``type(model).forward``
+    compiled with ``backend``, or, for a model that carries state between calls (a
+    ``compiled_forward(state, action, compile_fn)`` method, as ``GreyBoxModelSet``), its own
+    pure kernel compiled."""
+    compile_backend(backend)
+    compile_fn = functools.partial(compiled_function, backend=backend)
+
+    def step(model: nn.Module, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        own = getattr(model, "compiled_forward", None)
+        if own is not None:
+            return own(state, action, compile_fn)
+        return compiled_function(type(model).forward, backend)(model, state, action)
+
+    return step
+
+
+def step_function(compile):
+    """The per-step model call of a planner's rollouts for its ``compile`` option."""
+    backend = compile_backend(compile)
+    return eager_step if backend is None else compiled_step(backend)
