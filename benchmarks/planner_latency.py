@@ -31,7 +31,8 @@ cost-to-go rebuild for a learned turning circle (``adapt_cost_to_go``), which th
 that rebuilds pays on top (the episode's max).
 
 ``--compile`` times each planner (nominal CEM, the main job's worst case, DROP, the
-robust-adaptive planner with its online update) eager and with compiled rollouts
+robust-adaptive planner with its online update, the interval planner, whose boxes are not
+compiled) eager and with compiled rollouts
 (``planning.compiled``) interleaved on the same real lots, for one lot and 10 side by side,
 beside the eager and compiled model floors; the first compiled call's time (the compile) is
 reported apart.
@@ -385,6 +386,7 @@ def compiled_latency(args) -> None:
     from torchrl_park.planning.factory import default_cem, default_drop, make_planner
     from torchrl_park.planning.fallback import BrakePolicy
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
+    from torchrl_park.planning.rollout import IntervalConfig
 
     spec = env_spec(args.scenario)
     cost, fallback = CostConfig.for_env(spec), BrakePolicy.to_stop(spec.dynamics.max_acceleration, spec.dt)
@@ -406,21 +408,23 @@ def compiled_latency(args) -> None:
         "robust-adaptive (K=5, update incl.)": lambda c: RobustAdaptivePlanner(
             fit, CEMConfig.improved(), cost, prior_weight=PRIOR_WEIGHT, fallback=fallback, compile=c),
     }
+    planners["interval (K=5; boxes not compiled)"] = lambda c: make_planner(
+        "interval", ensemble(5), cem=default_cem("interval", dt=spec.dt), cost=cost,
+        interval=IntervalConfig(state_epsilon=0.01), fallback=fallback, compile=c)
     cfg = CEMConfig.improved()
     print(f"compiled vs eager rollouts on {args.scenario} lots (N={cfg.population} H={cfg.horizon} "
-          f"I={cfg.iterations}), threads={torch.get_num_threads()}, {args.repeats} interleaved repeats; "
-          f"interval: not compiled (its boxes stay eager)")
+          f"I={cfg.iterations}), threads={torch.get_num_threads()}, {args.repeats} interleaved repeats")
     model = ensemble(5)
-    floors = {"eager": floor_fn(model, 5, cfg.population, cfg.horizon, cfg.iterations),
-              "compiled": compiled_floor_fn(model, step_function(True), cfg.population, cfg.horizon,
-                                            cfg.iterations)}
-    start = time.perf_counter()
-    floors["compiled"]()
-    print(f"  model floor (K=5 main-job ensemble, one lot): compile {time.perf_counter() - start:.1f} s")
-    rows = timed_rows(floors, args.repeats)
-    print(f"    eager {rows['eager'][0]:.1f} ms, compiled {rows['compiled'][0]:.1f} ms "
-          f"(x{rows['eager'][0] / rows['compiled'][0]:.2f})")
     for lots in args.lots:
+        n = lots * cfg.population
+        floors = {"eager": floor_fn(model, 5, n, cfg.horizon, cfg.iterations),
+                  "compiled": compiled_floor_fn(model, step_function(True), n, cfg.horizon, cfg.iterations)}
+        start = time.perf_counter()
+        floors["compiled"]()
+        compile_s = time.perf_counter() - start
+        rows = timed_rows(floors, args.repeats)
+        print(f"  {lots:2d} lot(s) model floor (K=5 main-job ensemble)   eager {rows['eager'][0]:7.1f} ms  compiled "
+              f"{rows['compiled'][0]:7.1f} ms  (x{rows['eager'][0] / rows['compiled'][0]:.2f}; first call {compile_s:.1f} s)")
         state = spec.factory(NOMINAL, seed=TUNING_SEED_BASE, batch_size=lots if lots > 1 else 0)().reset()
         for name, make in planners.items():
             eager, compiled = make(False), make(True)
