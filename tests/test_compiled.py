@@ -58,6 +58,44 @@ def test_bad_compile_option_names_the_allowed_values(value):
         CEMPlanner(_ensemble(0), objective=WorstCase(), compile=value)
 
 
+def _lot(b: int, m: int = 3, seed: int = 4):
+    """Obstacle boxes ``[B, M, 6]`` scattered where the test rollouts drive, and a mask with one
+    padded row."""
+    gen = torch.Generator().manual_seed(seed)
+    obstacles = torch.rand(b, m, 6, generator=gen) * 4 - 2
+    obstacles[..., 2:4] = obstacles[..., 2:4].abs() + 0.3
+    obstacles[..., 4:] = torch.nn.functional.normalize(obstacles[..., 4:], dim=-1)
+    mask = torch.ones(b, m, dtype=torch.bool)
+    mask[:, -1] = False
+    return obstacles, mask
+
+
+def test_branch_free_scores_equal_the_eager_scores():
+    """The compiled path scores with the branch-free forms (every state-obstacle pair through
+    the exact test, the crash mask always applied): the same returns as the eager forms, on
+    trajectories that do and do not touch obstacles, for the point and safe-nominal scores."""
+    from torchrl_park.planning.cost import CostConfig, trajectory_return, trajectory_return_dense
+    from torchrl_park.planning.objectives import safe_nominal_return, safe_nominal_return_dense
+
+    cost = CostConfig(cost_to_go_weight=1.5)
+    b = 3
+    states = rollout_members(_ensemble(0), _start(b), _actions(b, 6, 5) * 3)  # [K, B, N, H, 6]
+    states[..., :2] *= 2.0
+    goal, (obstacles, mask) = torch.zeros(b, 6), _lot(b)
+    goal[:, 4] = 1.0
+    terminal = torch.rand(states.shape[:3])
+    args = (states, goal[:, None, :], obstacles[:, None], mask[:, None], cost)
+    eager = trajectory_return(*args, terminal_cost=terminal)
+    assert torch.isfinite(eager).all() and (eager < cost.crash_threshold(5)).any()  # some crash, some not
+    assert (eager > cost.crash_threshold(5)).any()
+    torch.testing.assert_close(trajectory_return_dense(*args, terminal_cost=terminal), eager)
+    hull = torch.zeros(b, 6, 2, dtype=torch.bool)
+    hull[0, :2, 1] = True
+    for extra in ((), (terminal[0], hull)):
+        torch.testing.assert_close(safe_nominal_return_dense(states, goal, obstacles, mask, cost, *extra),
+                                   safe_nominal_return(states, goal, obstacles, mask, cost, *extra))
+
+
 def test_traced_rollouts_match_eager_and_reuse_one_graph_per_layout():
     """``aot_eager`` traces exactly what inductor compiles (no code generation): the traced
     rollouts of an ensemble (members and mean) and of the robust-adaptive planner's grey-box
@@ -81,19 +119,40 @@ def test_traced_rollouts_match_eager_and_reuse_one_graph_per_layout():
     assert counters["stats"]["unique_graphs"] == graphs
 
 
+def _lot_state(b: int) -> TensorDict:
+    obstacles, mask = _lot(b)
+    state = TensorDict({"observation": _start(b, seed=3), "desired_goal": torch.zeros(b, 6),
+                        "obstacles": obstacles, "obstacles_mask": mask}, [b])
+    state["desired_goal"][:, 4] = 1.0
+    return state
+
+
+PLAN_CONFIG = CEMConfig.improved(horizon=8, population=24, top_k=4, iterations=2, action_repeat=2)
+
+
+def test_traced_planners_plan_as_eager():
+    """Through the tracer (``aot_eager``), the robust-adaptive planner's objective over a
+    grey-box set and the worst case over an ensemble plan the same actions as eager, in a lot
+    with obstacles (compiled rollouts and scores, eager culling and cost-to-go lookup)."""
+    b = 2
+    state = _lot_state(b)
+    for make, objective in ((lambda: _greybox_set(b, 1.2), SafeNominal()), (lambda: _ensemble(0), WorstCase())):
+        plans = [CEMPlanner(make(), PLAN_CONFIG, objective=objective, compile=compile)(state.clone())["plan"]
+                 for compile in (False, "aot_eager")]
+        torch.testing.assert_close(plans[1], plans[0], atol=1e-5, rtol=1e-5)
+
+
 @pytest.mark.skipif(not (shutil.which("c++") or shutil.which("g++")),
                     reason="inductor generates C++: no compiler on this machine")
 def test_inductor_plans_match_eager_to_float_tolerance():
-    """The fast path itself (fused C++ loops): a worst-case CEM and the safe-nominal objective
-    over a grey-box set plan the same actions as eager from the same state and seed."""
-    b, cfg = 2, CEMConfig.improved(horizon=8, population=24, top_k=4, iterations=2, action_repeat=2)
-    state = TensorDict({"observation": _start(b, seed=3), "desired_goal": torch.zeros(b, 6)}, [b])
-    state["desired_goal"][:, 4] = 1.0
-    for make in (lambda: _ensemble(0), lambda: _greybox_set(b, 1.2)):
-        objective = WorstCase() if make().__class__.__name__ == "Ensemble" else SafeNominal()
-        plans = [CEMPlanner(make(), cfg, objective=objective, compile=compile)(state.clone())["plan"]
-                 for compile in (False, True)]
-        torch.testing.assert_close(plans[1], plans[0], atol=1e-4, rtol=1e-4)
+    """The fast path itself (fused C++ loops for the rollouts and the scores): the main job's
+    planner kind, a worst-case CEM over an ensemble, plans the same actions as eager from the
+    same lot state and seed, to float tolerance."""
+    b = 2
+    state = _lot_state(b)
+    plans = [CEMPlanner(_ensemble(0), PLAN_CONFIG, objective=WorstCase(), compile=compile)(state.clone())["plan"]
+             for compile in (False, True)]
+    torch.testing.assert_close(plans[1], plans[0], atol=1e-4, rtol=1e-4)
 
 
 def test_compile_reaches_the_planner_from_a_job():

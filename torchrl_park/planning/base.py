@@ -20,7 +20,7 @@ from torch import nn
 
 from torchrl_park import contract as K
 from torchrl_park.models.bicycle import speed_from_observation
-from torchrl_park.planning.compiled import compile_backend, step_function
+from torchrl_park.planning.compiled import compile_backend, score_functions, step_function
 from torchrl_park.planning.cost import CostConfig
 from torchrl_park.planning.cost_to_go import CostToGo
 from torchrl_park.planning.fallback import PARKING_ENV_STOP_GAIN, BrakePolicy
@@ -37,6 +37,8 @@ class PlannerBase(TensorDictModuleBase):
         """``torch.compile`` backend of the rollouts' per-step model call, None = eager (see
         ``planning.compiled``; not ``compile``, which is ``nn.Module``'s method)."""
         self.model_step = step_function(self.rollout_compile)
+        for name, fn in score_functions(self.rollout_compile).items():  # trajectory_score, safe_nominal_score
+            setattr(self, name, fn)
         self.in_keys = [K.OBSERVATION, K.DESIRED_GOAL, K.OBSTACLES, K.OBSTACLES_MASK]
         self.out_keys = [K.ACTION, K.PLAN, K.PLANNING_MS, K.PLANNER_FALLBACK, K.PLANNER_NO_SAFE_PLAN]
         self._no_safe_plan: torch.Tensor | None = None  # [B] set by ``_plan`` where it can tell

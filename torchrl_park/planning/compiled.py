@@ -1,4 +1,5 @@
-"""The compiled hot loop: ``torch.compile`` of the one model call a rollout makes per predicted step.
+"""The compiled hot loop: ``torch.compile`` of the one model call a rollout makes per predicted
+step, and of the scoring of the predicted trajectories.
 
 A decision of the main job's planner is ~120 model calls (40 predicted steps x 3 CEM
 iterations), each a few dozen small elementwise kernels in eager mode (~10,000 dispatches per
@@ -75,3 +76,19 @@ def step_function(compile):
     """The per-step model call of a planner's rollouts for its ``compile`` option."""
     backend = compile_backend(compile)
     return eager_step if backend is None else compiled_step(backend)
+
+
+def score_functions(compile) -> dict:
+    """The scoring of point rollouts for a planner's ``compile`` option: ``trajectory_score``
+    (``Nominal`` / ``WorstCase``) and ``safe_nominal_score`` (``SafeNominal``). Compiled, they
+    are the branch-free forms (every state-obstacle pair through the exact overlap test: the
+    same values, one fused graph); the obstacle culling and the cost-to-go lookup before them
+    stay eager."""
+    from torchrl_park.planning.cost import trajectory_return, trajectory_return_dense
+    from torchrl_park.planning.objectives import safe_nominal_return, safe_nominal_return_dense
+
+    backend = compile_backend(compile)
+    if backend is None:
+        return {"trajectory_score": trajectory_return, "safe_nominal_score": safe_nominal_return}
+    return {"trajectory_score": compiled_function(trajectory_return_dense, backend),
+            "safe_nominal_score": compiled_function(safe_nominal_return_dense, backend)}

@@ -24,7 +24,12 @@ import torch
 
 from torchrl_park.envs.dynamics import CarDynamics
 from torchrl_park.planning.cost_to_go import CostToGoConfig
-from torchrl_park.planning.geometry import boxes_overlap, ego_boxes, footprint_hull_of_state_box
+from torchrl_park.planning.geometry import (
+    boxes_overlap,
+    ego_boxes,
+    footprint_hull_of_state_box,
+    pairwise_overlap,
+)
 
 # highway-env parking-v0 weights [1, .3, 0, 0, .02, .02] act on [x/100, y/100, vx/5, vy/5, cos,
 # sin]; on our metre / m/s observation the same reward needs these weights.
@@ -195,7 +200,7 @@ def collides_box(lo: torch.Tensor, hi: torch.Tensor, obstacles: torch.Tensor | N
 
 
 def discounted_return(rewards: torch.Tensor, crashed: torch.Tensor | None, config: CostConfig,
-                      terminal_cost: torch.Tensor | None = None) -> torch.Tensor:
+                      terminal_cost: torch.Tensor | None = None, branch_free: bool = False) -> torch.Tensor:
     """``sum_t gamma^t r_t`` over the last dim, with every step from the first crash on set to the crash reward.
 
     Any non-finite reward (a model that blew up), even after a crash, gives ``-inf`` so that
@@ -203,6 +208,8 @@ def discounted_return(rewards: torch.Tensor, crashed: torch.Tensor | None, confi
     cost-to-go of the last state) adds ``-cost_to_go_weight * gamma^H * min(V, V_max)``; a
     crashed trajectory gets the worst value ``V_max``, so crashes still lose to any non-crash
     (both sides carry the same worst-case terminal term in the crash-reward bound).
+    ``branch_free``: apply the crash mask even when nothing crashed (the same values, no
+    data-dependent branch: the form ``torch.compile`` keeps in one graph).
     """
     horizon = rewards.shape[-1]
     discount = config.gamma ** torch.arange(horizon, dtype=rewards.dtype, device=rewards.device)
@@ -214,7 +221,7 @@ def discounted_return(rewards: torch.Tensor, crashed: torch.Tensor | None, confi
         if crashed is not None:
             terminal = torch.where(crashed.any(-1), torch.full_like(terminal, worst), terminal)
         terminal = terminal * (-config.cost_to_go_weight * config.gamma ** horizon)
-    if crashed is not None and bool(crashed.any()):
+    if crashed is not None and (branch_free or bool(crashed.any())):
         absorbed = crashed.to(torch.bool).cummax(dim=-1).values
         nan_seen = torch.isnan(rewards) | (rewards == -math.inf)
         rewards = rewards.masked_fill(absorbed, config.crash_reward(horizon))
@@ -244,6 +251,24 @@ def trajectory_return(states: torch.Tensor, goal: torch.Tensor, obstacles: torch
         obstacles, obstacles_mask = _over_time(obstacles, obstacles_mask)
         crashed = collides(states, obstacles, obstacles_mask, config)
     return discounted_return(rewards, crashed, config, terminal_cost)
+
+
+def trajectory_return_dense(states: torch.Tensor, goal: torch.Tensor, obstacles: torch.Tensor | None = None,
+                            obstacles_mask: torch.Tensor | None = None, config: CostConfig | None = None,
+                            terminal_cost: torch.Tensor | None = None) -> torch.Tensor:
+    """:func:`trajectory_return` without data-dependent steps: every (state, obstacle) pair
+    goes through the exact separating-axis test (no broad phase picking the near pairs) and the
+    crash mask is always applied. The same values; the form ``torch.compile`` fuses into one
+    graph (``planning.compiled``), where testing every pair costs less than finding the near ones."""
+    config = config or CostConfig()
+    rewards = goal_reward(states, goal.unsqueeze(-2), config)
+    crashed = None
+    if obstacles is not None and config.collision:
+        obstacles, obstacles_mask = _over_time(obstacles, obstacles_mask)
+        boxes = ego_boxes(states, length=config.car_length + 2 * config.safety_margin,
+                          width=config.car_width + 2 * config.safety_margin)
+        crashed = pairwise_overlap(boxes, obstacles, obstacles_mask).any(-1)
+    return discounted_return(rewards, crashed, config, terminal_cost, branch_free=True)
 
 
 def interval_trajectory_return(lo: torch.Tensor, hi: torch.Tensor, goal: torch.Tensor,

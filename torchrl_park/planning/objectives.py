@@ -33,6 +33,7 @@ from torchrl_park.planning.cost import (
     interval_trajectory_return,
     trajectory_return,
 )
+from torchrl_park.planning.geometry import ego_boxes, pairwise_overlap
 from torchrl_park.planning.rollout import (
     IntervalConfig,
     centre_region,
@@ -70,8 +71,8 @@ def _trajectory_scores(planner, states, goal, obstacles, mask) -> torch.Tensor:
         obstacles, mask = cull_obstacles(*centre_region(states[..., :2], (0, 2, 3)),
                                          footprint_reach(cost), obstacles, mask)
     terminal = planner._terminal_cost(states[..., -1, :])  # [K', B, N]
-    return trajectory_return(states, goal[:, None, :], _unsq(obstacles), _unsq(mask), cost,
-                             terminal_cost=terminal)
+    score = getattr(planner, "trajectory_score", trajectory_return)  # eager, or compiled (planning.compiled)
+    return score(states, goal[:, None, :], _unsq(obstacles), _unsq(mask), cost, terminal_cost=terminal)
 
 
 class Nominal(Objective):
@@ -196,22 +197,42 @@ def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None)
     cost-to-go of member 0, a crash wherever any member collides (see ``SafeNominal``), or
     where ``hull_crash [B, N, m]`` says the first m steps' box may."""
     cost = planner.cost
+    if obstacles is not None and cost.collision:
+        obstacles, mask = cull_obstacles(*centre_region(states[..., :2], (0, 2, 3)),
+                                         footprint_reach(cost), obstacles, mask)
+    terminal = planner._terminal_cost(states[0, ..., -1, :])  # [B, N]
+    score = getattr(planner, "safe_nominal_score", safe_nominal_return)  # eager, or compiled
+    return score(states, goal, obstacles, mask, cost, terminal, hull_crash)
+
+
+def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None,
+                        dense: bool = False) -> torch.Tensor:
+    """The arithmetic of :func:`safe_nominal_scores` on already culled ``obstacles`` and the
+    nominal member's cost-to-go ``terminal [B, N]``; ``dense``: every pair through the exact
+    overlap test and no data-dependent branch (the form ``torch.compile`` fuses)."""
     nominal = states[0]  # [B, N, H, 6]
     rewards = goal_reward(nominal, goal[:, None, None, :], cost)  # [B, N, H]
     crashed = None
     if obstacles is not None and cost.collision:
-        obstacles, mask = cull_obstacles(*centre_region(states[..., :2], (0, 2, 3)),
-                                         footprint_reach(cost), obstacles, mask)
-        if obstacles is not None:
-            hit = collides(states, obstacles[:, None, None], None if mask is None else mask[:, None, None], cost)
-            crashed = hit.any(0)  # [B, N, H]: any member touching is a crash
+        obstacles, mask = obstacles[:, None, None], None if mask is None else mask[:, None, None]
+        if dense:
+            boxes = ego_boxes(states, length=cost.car_length + 2 * cost.safety_margin,
+                              width=cost.car_width + 2 * cost.safety_margin)
+            hit = pairwise_overlap(boxes, obstacles, mask).any(-1)
+        else:
+            hit = collides(states, obstacles, mask, cost)
+        crashed = hit.any(0)  # [B, N, H]: any member touching is a crash
     if hull_crash is not None:
         m = hull_crash.shape[-1]
         if crashed is None:
             crashed = torch.zeros(rewards.shape, dtype=torch.bool, device=rewards.device)
         crashed = torch.cat([crashed[..., :m] | hull_crash, crashed[..., m:]], -1)
-    terminal = planner._terminal_cost(nominal[..., -1, :])  # [B, N]
-    return discounted_return(rewards, crashed, cost, terminal_cost=terminal)
+    return discounted_return(rewards, crashed, cost, terminal_cost=terminal, branch_free=dense)
+
+
+def safe_nominal_return_dense(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None):
+    """``safe_nominal_return(..., dense=True)``: what the compiled path compiles."""
+    return safe_nominal_return(states, goal, obstacles, mask, cost, terminal, hull_crash, dense=True)
 
 
 OBJECTIVES["safe_nominal"] = SafeNominal
