@@ -128,18 +128,20 @@ def timed_rows(fns: dict, repeats: int) -> dict[str, tuple[float, float]]:
     return {name: (min(v), statistics.median(v)) for name, v in samples.items()}
 
 
-def floor_fn(model, members, n, h, iters):
-    """The model work alone: I rollouts of H chained forwards, shared start then [K, N, 6] states."""
+def floor_fn(model, members, n, h, iters, step=None):
+    """The model work alone: I rollouts of H chained forwards, shared start then [K, N, 6] states;
+    ``step(model, state, action)``: how each forward is made (default: eager)."""
     start = torch.zeros(n, 6)
     start[..., 4] = 1.0
     actions = torch.rand(h, n, 2) * 2 - 1
+    step = step or (lambda m, s, a: m(s, a))
 
     def run():
         with torch.inference_mode():
             for _ in range(iters):
                 state = start
                 for t in range(h):
-                    state = model(state, actions[t])
+                    state = step(model, state, actions[t])
     return run
 
 
@@ -418,7 +420,7 @@ def compiled_latency(args) -> None:
     for lots in args.lots:
         n = lots * cfg.population
         floors = {"eager": floor_fn(model, 5, n, cfg.horizon, cfg.iterations),
-                  "compiled": compiled_floor_fn(model, step_function(True), n, cfg.horizon, cfg.iterations)}
+                  "compiled": floor_fn(model, 5, n, cfg.horizon, cfg.iterations, step=step_function(True))}
         start = time.perf_counter()
         floors["compiled"]()
         compile_s = time.perf_counter() - start
@@ -437,21 +439,6 @@ def compiled_latency(args) -> None:
             print(f"  {lots:2d} lot(s) {name:36s} eager {pair['eager'][0]:7.1f} ms  compiled "
                   f"{pair['compiled'][0]:7.1f} ms  (x{pair['eager'][0] / pair['compiled'][0]:.2f}; "
                   f"first compiled call {first:.1f} s)")
-
-
-def compiled_floor_fn(model, step, n, h, iters):
-    """``floor_fn`` through a compiled step function."""
-    start = torch.zeros(n, 6)
-    start[..., 4] = 1.0
-    actions = torch.rand(h, n, 2) * 2 - 1
-
-    def run():
-        with torch.inference_mode():
-            for _ in range(iters):
-                state = start
-                for t in range(h):
-                    state = step(model, state, actions[t])
-    return run
 
 
 def lattice_rebuild_fn(planner, state):
