@@ -109,9 +109,10 @@ class Options:
     (their teams spin against the other load); on an idle one 2 threads were 8% slower
     (benchmarks/threads.py; the README's threads rows)."""
     compile: bool = False
-    """Run the planner's rollouts through ``torch.compile`` (``planning.compiled``): ~3x faster
-    decisions for one lot after a one-off compile of ~30-50 s; off by default, since the main
-    job plans 10 lots side by side, where it measured no faster (the README's latency rows)."""
+    """Run the planner's rollouts and scores through ``torch.compile`` (``planning.compiled``):
+    ~2.6x faster decisions for one lot, ~1.6x for 10 side by side, after a one-off compile of
+    ~15-50 s. Off by default: on the main job's 10 batched episodes the compile is not paid
+    back (157 s vs 147 s, the same episodes step for step; the README's latency rows)."""
     rerun: bool = True
     """Log every evaluation episode to rollouts.rrd (headless)."""
     progress: bool = True

@@ -13,9 +13,12 @@ shared start state ``[N, 6]`` and one for per-member states ``[K, N, 6]``. The f
 pays the compile (tens of seconds on 2 cores; Inductor's on-disk cache shortens later runs);
 ``benchmarks/planner_latency.py --compile`` reports it apart from the per-decision time.
 
-Off by default in the library (``compile=False`` on every planner): compiled and eager
-predictions agree to float rounding, not bit for bit, so a run's episodes can differ; the
-recipes say where it is on.
+The scores of point rollouts are compiled in branch-free forms (``score_functions``); the
+obstacle culling, the cost-to-go lookup and the interval objective's boxes stay eager.
+
+Off by default (``compile=False`` on every planner, ``--compile`` in the recipes): compiled
+and eager predictions agree to float rounding, not bit for bit, so a run's episodes can
+differ from the eager run's that the README quotes.
 """
 
 from __future__ import annotations
