@@ -32,8 +32,8 @@ that rebuilds pays on top (the episode's max).
 
 ``--compile`` times each planner (nominal CEM, the main job's worst case, DROP, the
 robust-adaptive planner with its online update, the interval planner, whose boxes are not
-compiled) eager and with compiled rollouts
-(``planning.compiled``) interleaved on the same real lots, for one lot and 10 side by side,
+compiled) eager and compiled (``planning.compiled``: rollouts and scores), interleaved on the
+same real lots, for one lot and 10 side by side,
 beside the eager and compiled model floors; the first compiled call's time (the compile) is
 reported apart.
 """
@@ -409,10 +409,10 @@ def compiled_latency(args) -> None:
                                              fallback=fallback, compile=c),
         "robust-adaptive (K=5, update incl.)": lambda c: RobustAdaptivePlanner(
             fit, CEMConfig.improved(), cost, prior_weight=PRIOR_WEIGHT, fallback=fallback, compile=c),
+        "interval (K=5; boxes not compiled)": lambda c: make_planner(
+            "interval", ensemble(5), cem=default_cem("interval", dt=spec.dt), cost=cost,
+            interval=IntervalConfig(state_epsilon=0.01), fallback=fallback, compile=c),
     }
-    planners["interval (K=5; boxes not compiled)"] = lambda c: make_planner(
-        "interval", ensemble(5), cem=default_cem("interval", dt=spec.dt), cost=cost,
-        interval=IntervalConfig(state_epsilon=0.01), fallback=fallback, compile=c)
     cfg = CEMConfig.improved()
     print(f"compiled vs eager rollouts on {args.scenario} lots (N={cfg.population} H={cfg.horizon} "
           f"I={cfg.iterations}), threads={torch.get_num_threads()}, {args.repeats} interleaved repeats")
