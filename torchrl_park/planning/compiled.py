@@ -50,12 +50,33 @@ def eager_step(model: nn.Module, state: torch.Tensor, action: torch.Tensor) -> t
     return model(state, action)
 
 
+RECOMPILE_LIMIT = 64
+"""Graphs dynamo keeps per compiled function before it falls back to eager (its default, 8, is
+reached in one benchmark worker: a model class meets several layouts, stride patterns and
+cars over the jobs of a grid). Raised, never lowered, when a compiled function is made."""
+
+
 @functools.cache
 def compiled_function(fn, backend: str):
     """``torch.compile(fn)`` with dynamic shapes (the candidate-row count changes with the
     running episodes), made once per function and backend. A function (or a class's
     ``forward``) has its own code object, hence its own graph cache and recompile budget."""
+    config = torch._dynamo.config
+    config.recompile_limit = max(config.recompile_limit, RECOMPILE_LIMIT)
     return torch.compile(fn, dynamic=True, backend=backend)
+
+
+def _at_least_two(obstacles, mask):
+    """Pad culled obstacles ``[B, (1,) M', 6]`` to M' >= 2 with masked-out rows: a compiled
+    graph specialises on a size of 1, and M' = 1 is common (one obstacle in reach)."""
+    if obstacles is None or obstacles.shape[-2] >= 2:
+        return obstacles, mask
+    if mask is None:
+        mask = torch.ones(obstacles.shape[:-1], dtype=torch.bool, device=obstacles.device)
+    pad = 2 - obstacles.shape[-2]
+    obstacles = torch.cat([obstacles, obstacles.new_zeros(*obstacles.shape[:-2], pad, obstacles.shape[-1])], -2)
+    mask = torch.cat([mask, mask.new_zeros(*mask.shape[:-1], pad)], -1)
+    return obstacles, mask
 
 
 def compiled_step(backend: str):
@@ -87,11 +108,22 @@ def score_functions(compile) -> dict:
     are the branch-free forms (every state-obstacle pair through the exact overlap test: the
     same values, one fused graph); the obstacle culling and the cost-to-go lookup before them
     stay eager."""
-    from torchrl_park.planning.cost import trajectory_return, trajectory_return_dense
+    from torchrl_park.planning.cost import footprint, trajectory_return, trajectory_return_dense
     from torchrl_park.planning.objectives import safe_nominal_return, safe_nominal_return_dense
 
     backend = compile_backend(compile)
     if backend is None:
         return {"trajectory_score": trajectory_return, "safe_nominal_score": safe_nominal_return}
-    return {"trajectory_score": compiled_function(trajectory_return_dense, backend),
-            "safe_nominal_score": compiled_function(safe_nominal_return_dense, backend)}
+    point, safe = compiled_function(trajectory_return_dense, backend), compiled_function(safe_nominal_return_dense, backend)
+
+    # The footprint goes in as tensors and the obstacles padded to >= 2 rows: no recompile when
+    # a planner grows its margin or one obstacle is in reach.
+    def trajectory_score(states, goal, obstacles, mask, config, terminal_cost=None):
+        obstacles, mask = _at_least_two(obstacles, mask)
+        return point(states, goal, obstacles, mask, config, terminal_cost, size=footprint(config, states))
+
+    def safe_nominal_score(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None):
+        obstacles, mask = _at_least_two(obstacles, mask)
+        return safe(states, goal, obstacles, mask, cost, terminal, hull_crash, size=footprint(cost, states))
+
+    return {"trajectory_score": trajectory_score, "safe_nominal_score": safe_nominal_score}

@@ -253,20 +253,31 @@ def trajectory_return(states: torch.Tensor, goal: torch.Tensor, obstacles: torch
     return discounted_return(rewards, crashed, config, terminal_cost)
 
 
+def footprint(config: CostConfig, like: torch.Tensor | None = None):
+    """(length, width) of the margin-grown footprint the collision test uses: floats, or 0-dim
+    tensors like ``like`` (what the compiled scores take, so a planner that grows its margin
+    every decision does not recompile)."""
+    length, width = config.car_length + 2 * config.safety_margin, config.car_width + 2 * config.safety_margin
+    if like is None:
+        return length, width
+    return like.new_tensor(length), like.new_tensor(width)
+
+
 def trajectory_return_dense(states: torch.Tensor, goal: torch.Tensor, obstacles: torch.Tensor | None = None,
                             obstacles_mask: torch.Tensor | None = None, config: CostConfig | None = None,
-                            terminal_cost: torch.Tensor | None = None) -> torch.Tensor:
+                            terminal_cost: torch.Tensor | None = None, size=None) -> torch.Tensor:
     """:func:`trajectory_return` without data-dependent steps: every (state, obstacle) pair
     goes through the exact separating-axis test (no broad phase picking the near pairs) and the
     crash mask is always applied. The same values; the form ``torch.compile`` fuses into one
-    graph (``planning.compiled``), where testing every pair costs less than finding the near ones."""
+    graph (``planning.compiled``), where testing every pair costs less than finding the near ones.
+    ``size``: the footprint's (length, width) (default :func:`footprint` of ``config``)."""
     config = config or CostConfig()
     rewards = goal_reward(states, goal.unsqueeze(-2), config)
     crashed = None
     if obstacles is not None and config.collision:
         obstacles, obstacles_mask = _over_time(obstacles, obstacles_mask)
-        boxes = ego_boxes(states, length=config.car_length + 2 * config.safety_margin,
-                          width=config.car_width + 2 * config.safety_margin)
+        length, width = size if size is not None else footprint(config)
+        boxes = ego_boxes(states, length=length, width=width)
         crashed = pairwise_overlap(boxes, obstacles, obstacles_mask).any(-1)
     return discounted_return(rewards, crashed, config, terminal_cost, branch_free=True)
 

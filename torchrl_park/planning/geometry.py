@@ -40,8 +40,9 @@ def ego_boxes(states: torch.Tensor, dynamics: CarDynamics | None = None,
     width = dynamics.width if width is None else width
     c, s = states[..., 4], states[..., 5]
     norm = torch.sqrt(c * c + s * s).clamp_min(1e-6)
-    hl = torch.full_like(c, 0.5 * length)
-    hw = torch.full_like(c, 0.5 * width)
+    # a tensor length / width (the compiled scores pass them so) is an input, not a constant
+    hl = (0.5 * length).expand_as(c) if torch.is_tensor(length) else torch.full_like(c, 0.5 * length)
+    hw = (0.5 * width).expand_as(c) if torch.is_tensor(width) else torch.full_like(c, 0.5 * width)
     return torch.stack([states[..., 0], states[..., 1], hl, hw, c / norm, s / norm], dim=-1)
 
 

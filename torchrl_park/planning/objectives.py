@@ -28,6 +28,7 @@ from torchrl_park.planning.cost import (
     collides_box,
     cull_obstacles,
     discounted_return,
+    footprint,
     footprint_reach,
     goal_reward,
     interval_trajectory_return,
@@ -206,19 +207,19 @@ def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None)
 
 
 def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None,
-                        dense: bool = False) -> torch.Tensor:
+                        dense: bool = False, size=None) -> torch.Tensor:
     """The arithmetic of :func:`safe_nominal_scores` on already culled ``obstacles`` and the
     nominal member's cost-to-go ``terminal [B, N]``; ``dense``: every pair through the exact
-    overlap test and no data-dependent branch (the form ``torch.compile`` fuses)."""
+    overlap test and no data-dependent branch (the form ``torch.compile`` fuses), with the
+    footprint ``size`` (length, width; default ``cost.footprint``)."""
     nominal = states[0]  # [B, N, H, 6]
     rewards = goal_reward(nominal, goal[:, None, None, :], cost)  # [B, N, H]
     crashed = None
     if obstacles is not None and cost.collision:
         obstacles, mask = obstacles[:, None, None], None if mask is None else mask[:, None, None]
         if dense:
-            boxes = ego_boxes(states, length=cost.car_length + 2 * cost.safety_margin,
-                              width=cost.car_width + 2 * cost.safety_margin)
-            hit = pairwise_overlap(boxes, obstacles, mask).any(-1)
+            length, width = size if size is not None else footprint(cost)
+            hit = pairwise_overlap(ego_boxes(states, length=length, width=width), obstacles, mask).any(-1)
         else:
             hit = collides(states, obstacles, mask, cost)
         crashed = hit.any(0)  # [B, N, H]: any member touching is a crash
@@ -230,9 +231,9 @@ def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull
     return discounted_return(rewards, crashed, cost, terminal_cost=terminal, branch_free=dense)
 
 
-def safe_nominal_return_dense(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None):
+def safe_nominal_return_dense(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None, size=None):
     """``safe_nominal_return(..., dense=True)``: what the compiled path compiles."""
-    return safe_nominal_return(states, goal, obstacles, mask, cost, terminal, hull_crash, dense=True)
+    return safe_nominal_return(states, goal, obstacles, mask, cost, terminal, hull_crash, dense=True, size=size)
 
 
 OBJECTIVES["safe_nominal"] = SafeNominal

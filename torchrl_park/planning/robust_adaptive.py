@@ -237,7 +237,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
         plan, ok = super()._plan(obs, goal, obstacles, mask, new_episode)
         if self.write_set:
             lo, hi = self.adaptive.parameter_box()
-            states = rollout_members(self.model, obs, plan[:, None], self.model_step)[:, :, 0]  # [K, B, H, 6]
+            # eager: one candidate per row, and a compiled graph would specialise on a single row
+            states = rollout_members(self.model, obs, plan[:, None])[:, :, 0]  # [K, B, H, 6]
             self._written = {K.SET_THETA: self.adaptive.theta, K.SET_THETA_LO: lo, K.SET_THETA_HI: hi,
                              K.HULL_LO: states.amin(0), K.HULL_HI: states.amax(0), K.PLAN_STATES: states[0]}
         return plan, ok
