@@ -49,6 +49,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from torchrl_park.planning.cem import CEMConfig, CEMPlanner
+from torchrl_park.planning.compiled import eager_step
 from torchrl_park.planning.cost import CostConfig, goal_reward
 from torchrl_park.planning.objectives import Nominal, WorstCase
 
@@ -134,7 +135,7 @@ def floor_fn(model, members, n, h, iters, step=None):
     start = torch.zeros(n, 6)
     start[..., 4] = 1.0
     actions = torch.rand(h, n, 2) * 2 - 1
-    step = step or (lambda m, s, a: m(s, a))
+    step = step or eager_step
 
     def run():
         with torch.inference_mode():

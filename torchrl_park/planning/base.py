@@ -37,8 +37,8 @@ class PlannerBase(TensorDictModuleBase):
         """``torch.compile`` backend of the rollouts' per-step model call, None = eager (see
         ``planning.compiled``; not ``compile``, which is ``nn.Module``'s method)."""
         self.model_step = step_function(self.rollout_compile)
-        for name, fn in score_functions(self.rollout_compile).items():  # trajectory_score, safe_nominal_score
-            setattr(self, name, fn)
+        scores = score_functions(self.rollout_compile)  # the objectives score through these
+        self.trajectory_score, self.safe_nominal_score = scores["trajectory_score"], scores["safe_nominal_score"]
         self.in_keys = [K.OBSERVATION, K.DESIRED_GOAL, K.OBSTACLES, K.OBSTACLES_MASK]
         self.out_keys = [K.ACTION, K.PLAN, K.PLANNING_MS, K.PLANNER_FALLBACK, K.PLANNER_NO_SAFE_PLAN]
         self._no_safe_plan: torch.Tensor | None = None  # [B] set by ``_plan`` where it can tell

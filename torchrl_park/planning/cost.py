@@ -179,13 +179,31 @@ def goal_reward_lower_bound(lo: torch.Tensor, hi: torch.Tensor, goal: torch.Tens
     return _power_reward(far @ _weights(config, lo), config)
 
 
+def footprint(config: CostConfig, like: torch.Tensor | None = None):
+    """(length, width) of the margin-grown footprint the collision test uses: floats, or 0-dim
+    tensors like ``like`` (what the compiled scores take, so a planner that grows its margin
+    every decision does not recompile)."""
+    length, width = config.car_length + 2 * config.safety_margin, config.car_width + 2 * config.safety_margin
+    if like is None:
+        return length, width
+    return like.new_tensor(length), like.new_tensor(width)
+
+
 def collides(states: torch.Tensor, obstacles: torch.Tensor | None, obstacles_mask: torch.Tensor | None,
-             config: CostConfig) -> torch.Tensor:
-    """Footprint at each state ``[..., 6]`` overlaps a real obstacle; obstacles broadcast as ``[..., M, 6]``."""
+             config: CostConfig, dense: bool = False, size=None) -> torch.Tensor:
+    """Footprint at each state ``[..., 6]`` overlaps a real obstacle; obstacles broadcast as ``[..., M, 6]``.
+
+    ``dense``: every (state, obstacle) pair through the exact separating-axis test, no broad
+    phase picking the near pairs first (the same answer without data-dependent shapes: the form
+    ``torch.compile`` fuses). ``size``: the footprint's (length, width), default
+    :func:`footprint` of ``config``.
+    """
     if obstacles is None or not config.collision or obstacles.shape[-2] == 0:
         return torch.zeros(states.shape[:-1], dtype=torch.bool, device=states.device)
-    boxes = ego_boxes(states, length=config.car_length + 2 * config.safety_margin,
-                      width=config.car_width + 2 * config.safety_margin)
+    length, width = size if size is not None else footprint(config)
+    boxes = ego_boxes(states, length=length, width=width)
+    if dense:
+        return pairwise_overlap(boxes, obstacles, obstacles_mask).any(-1)
     return boxes_overlap(boxes, obstacles, obstacles_mask)
 
 
@@ -194,8 +212,8 @@ def collides_box(lo: torch.Tensor, hi: torch.Tensor, obstacles: torch.Tensor | N
     """Some state of the box ``[lo, hi]`` may put the footprint on an obstacle (sound, conservative)."""
     if obstacles is None or not config.collision or obstacles.shape[-2] == 0:
         return torch.zeros(lo.shape[:-1], dtype=torch.bool, device=lo.device)
-    hull = footprint_hull_of_state_box(lo, hi, length=config.car_length + 2 * config.safety_margin,
-                                       width=config.car_width + 2 * config.safety_margin)
+    length, width = footprint(config)
+    hull = footprint_hull_of_state_box(lo, hi, length=length, width=width)
     return boxes_overlap(hull, obstacles, obstacles_mask)
 
 
@@ -236,50 +254,30 @@ def discounted_return(rewards: torch.Tensor, crashed: torch.Tensor | None, confi
 def trajectory_return(states: torch.Tensor, goal: torch.Tensor, obstacles: torch.Tensor | None = None,
                       obstacles_mask: torch.Tensor | None = None,
                       config: CostConfig | None = None,
-                      terminal_cost: torch.Tensor | None = None) -> torch.Tensor:
+                      terminal_cost: torch.Tensor | None = None, dense: bool = False, size=None) -> torch.Tensor:
     """Score of predicted trajectories ``states [..., H, 6]`` (the states *after* each action).
 
     ``goal`` broadcasts against ``states[..., 0, :]`` (it is unsqueezed over H here);
     ``obstacles [..., M, 6]`` / ``obstacles_mask [..., M]`` broadcast against ``states[..., 0, :]``
     in the same way. ``terminal_cost [...]``: optional cost-to-go of ``states[..., -1, :]``
-    (see :func:`discounted_return`). Returns ``[...]``.
+    (see :func:`discounted_return`). ``dense``: the collision test of every pair and no
+    data-dependent branch (the same values; see :func:`collides`), with footprint ``size``.
+    Returns ``[...]``.
     """
     config = config or CostConfig()
     rewards = goal_reward(states, goal.unsqueeze(-2), config)
     crashed = None
     if obstacles is not None and config.collision:
         obstacles, obstacles_mask = _over_time(obstacles, obstacles_mask)
-        crashed = collides(states, obstacles, obstacles_mask, config)
-    return discounted_return(rewards, crashed, config, terminal_cost)
+        crashed = collides(states, obstacles, obstacles_mask, config, dense=dense, size=size)
+    return discounted_return(rewards, crashed, config, terminal_cost, branch_free=dense)
 
 
-def footprint(config: CostConfig, like: torch.Tensor | None = None):
-    """(length, width) of the margin-grown footprint the collision test uses: floats, or 0-dim
-    tensors like ``like`` (what the compiled scores take, so a planner that grows its margin
-    every decision does not recompile)."""
-    length, width = config.car_length + 2 * config.safety_margin, config.car_width + 2 * config.safety_margin
-    if like is None:
-        return length, width
-    return like.new_tensor(length), like.new_tensor(width)
-
-
-def trajectory_return_dense(states: torch.Tensor, goal: torch.Tensor, obstacles: torch.Tensor | None = None,
-                            obstacles_mask: torch.Tensor | None = None, config: CostConfig | None = None,
-                            terminal_cost: torch.Tensor | None = None, size=None) -> torch.Tensor:
-    """:func:`trajectory_return` without data-dependent steps: every (state, obstacle) pair
-    goes through the exact separating-axis test (no broad phase picking the near pairs) and the
-    crash mask is always applied. The same values; the form ``torch.compile`` fuses into one
-    graph (``planning.compiled``), where testing every pair costs less than finding the near ones.
-    ``size``: the footprint's (length, width) (default :func:`footprint` of ``config``)."""
-    config = config or CostConfig()
-    rewards = goal_reward(states, goal.unsqueeze(-2), config)
-    crashed = None
-    if obstacles is not None and config.collision:
-        obstacles, obstacles_mask = _over_time(obstacles, obstacles_mask)
-        length, width = size if size is not None else footprint(config)
-        boxes = ego_boxes(states, length=length, width=width)
-        crashed = pairwise_overlap(boxes, obstacles, obstacles_mask).any(-1)
-    return discounted_return(rewards, crashed, config, terminal_cost, branch_free=True)
+def trajectory_return_dense(states, goal, obstacles=None, obstacles_mask=None, config=None,
+                            terminal_cost=None, size=None) -> torch.Tensor:
+    """``trajectory_return(..., dense=True)``: what the compiled path compiles (its own
+    function, so its own graph cache)."""
+    return trajectory_return(states, goal, obstacles, obstacles_mask, config, terminal_cost, dense=True, size=size)
 
 
 def interval_trajectory_return(lo: torch.Tensor, hi: torch.Tensor, goal: torch.Tensor,

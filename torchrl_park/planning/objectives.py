@@ -28,13 +28,11 @@ from torchrl_park.planning.cost import (
     collides_box,
     cull_obstacles,
     discounted_return,
-    footprint,
     footprint_reach,
     goal_reward,
     interval_trajectory_return,
     trajectory_return,
 )
-from torchrl_park.planning.geometry import ego_boxes, pairwise_overlap
 from torchrl_park.planning.rollout import (
     IntervalConfig,
     centre_region,
@@ -72,7 +70,7 @@ def _trajectory_scores(planner, states, goal, obstacles, mask) -> torch.Tensor:
         obstacles, mask = cull_obstacles(*centre_region(states[..., :2], (0, 2, 3)),
                                          footprint_reach(cost), obstacles, mask)
     terminal = planner._terminal_cost(states[..., -1, :])  # [K', B, N]
-    score = getattr(planner, "trajectory_score", trajectory_return)  # eager, or compiled (planning.compiled)
+    score = getattr(planner, "trajectory_score", trajectory_return)  # a PlannerBase's, eager or compiled
     return score(states, goal[:, None, :], _unsq(obstacles), _unsq(mask), cost, terminal_cost=terminal)
 
 
@@ -202,7 +200,7 @@ def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None)
         obstacles, mask = cull_obstacles(*centre_region(states[..., :2], (0, 2, 3)),
                                          footprint_reach(cost), obstacles, mask)
     terminal = planner._terminal_cost(states[0, ..., -1, :])  # [B, N]
-    score = getattr(planner, "safe_nominal_score", safe_nominal_return)  # eager, or compiled
+    score = getattr(planner, "safe_nominal_score", safe_nominal_return)  # a PlannerBase's, eager or compiled
     return score(states, goal, obstacles, mask, cost, terminal, hull_crash)
 
 
@@ -211,17 +209,13 @@ def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull
     """The arithmetic of :func:`safe_nominal_scores` on already culled ``obstacles`` and the
     nominal member's cost-to-go ``terminal [B, N]``; ``dense``: every pair through the exact
     overlap test and no data-dependent branch (the form ``torch.compile`` fuses), with the
-    footprint ``size`` (length, width; default ``cost.footprint``)."""
+    footprint ``size`` (length, width; default ``cost.footprint(cost)``)."""
     nominal = states[0]  # [B, N, H, 6]
     rewards = goal_reward(nominal, goal[:, None, None, :], cost)  # [B, N, H]
     crashed = None
     if obstacles is not None and cost.collision:
-        obstacles, mask = obstacles[:, None, None], None if mask is None else mask[:, None, None]
-        if dense:
-            length, width = size if size is not None else footprint(cost)
-            hit = pairwise_overlap(ego_boxes(states, length=length, width=width), obstacles, mask).any(-1)
-        else:
-            hit = collides(states, obstacles, mask, cost)
+        hit = collides(states, obstacles[:, None, None], None if mask is None else mask[:, None, None], cost,
+                       dense=dense, size=size)
         crashed = hit.any(0)  # [B, N, H]: any member touching is a crash
     if hull_crash is not None:
         m = hull_crash.shape[-1]

@@ -76,7 +76,6 @@ LATTICE_RANGE = (0.5, 2.0)
 outside is not a car the lattice should be built for)."""
 
 
-
 def _in_lattice_range(wheelbase: torch.Tensor, nominal: float) -> torch.Tensor:
     return wheelbase.clamp(LATTICE_RANGE[0] * nominal, LATTICE_RANGE[1] * nominal)
 
