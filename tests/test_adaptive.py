@@ -3,6 +3,8 @@ per-row restarts, and the coverage helper on held-out car data."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from greybox_data import drive
@@ -230,20 +232,38 @@ def test_online_noise_rss_from_the_sums_equals_the_direct_residuals(offline):
     assert torch.equal(online.channel_noise[0], base) and not torch.equal(online.channel_noise[1], base)
 
 
+def _heading_error(a, b):
+    return torch.remainder(torch.atan2(a[:, 5], a[:, 4]) - torch.atan2(b[:, 5], b[:, 4]) + math.pi,
+                           2 * math.pi).sub(math.pi).abs()
+
+
 def test_state_filter_estimates_the_noise_and_beats_the_raw_observation(offline):
+    # The extended Kalman filter of the estimated car: it finds the noise level, its position
+    # error is under half the raw observation's (the per-coordinate smoother it replaced
+    # reached 0.53-0.82 of it on these drives), its heading is better than the observed one, and
+    # the position uncertainty it reports (which sets the planner's margin) is the error it makes.
     obs, actions = drive(CAR, 16, 120, seed=14)
     sigma = 0.15
     noisy = _noisy(obs, sigma, seed=15)
     online = AdaptiveCarSet(offline, 16, prior_weight=0.0, recentre=True, online_noise=True, filter_state=True)
-    raw, filtered = [], []
+    raw, filtered, heading_raw, heading, std = [], [], [], [], []
     for t in range(120):
         online.observe(noisy[:, t], actions[:, t], noisy[:, t + 1])
         if t >= 20:
+            estimate = online.filtered(noisy[:, t + 1])
             raw.append((noisy[:, t + 1, :2] - obs[:, t + 1, :2]).norm(dim=-1))
-            filtered.append((online.filtered(noisy[:, t + 1])[:, :2] - obs[:, t + 1, :2]).norm(dim=-1))
+            filtered.append((estimate[:, :2] - obs[:, t + 1, :2]).norm(dim=-1))
+            heading_raw.append(_heading_error(noisy[:, t + 1], obs[:, t + 1]))
+            heading.append(_heading_error(estimate, obs[:, t + 1]))
+            std.append(online.position_std())
     r_position = online.observation_noise()[:, :2].mean()
     assert 0.7 * sigma ** 2 < r_position < 1.3 * sigma ** 2
-    assert torch.stack(filtered).mean() < 0.8 * torch.stack(raw).mean()
+    filtered = torch.stack(filtered)
+    assert filtered.mean() < 0.45 * torch.stack(raw).mean()
+    assert torch.stack(heading).mean() < 0.6 * torch.stack(heading_raw).mean()
+    per_axis_rms = filtered.pow(2).mean().sqrt() / math.sqrt(2)
+    assert 0.7 < per_axis_rms / torch.stack(std).mean() < 1.5
+    assert (online.filtered(noisy[:, -1])[:, 4:].norm(dim=-1) - 1).abs().max() < 1e-9  # a unit heading
 
 
 def test_state_filter_leaves_clean_observations_bit_for_bit(offline):

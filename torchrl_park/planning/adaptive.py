@@ -33,6 +33,7 @@ from torchrl_park.models.greybox import (
     physical_theta,
     transition_features,
 )
+from torchrl_park.planning import state_filter as sf
 
 SET_KINDS = ("vertices", "axes", "polytope", "samples", "centre")
 
@@ -125,6 +126,11 @@ class AdaptiveCarSet:
         self._square = torch.zeros(batch_size, 6, dtype=torch.float64)
         self._pairs = torch.zeros(batch_size, dtype=torch.float64)
         self._singles = torch.zeros(batch_size, dtype=torch.float64)
+        self._ekf_state = torch.zeros(batch_size, sf.STATE_DIM, dtype=torch.float64)
+        self._ekf_cov = torch.zeros(batch_size, sf.STATE_DIM, sf.STATE_DIM, dtype=torch.float64)
+        self._ekf_on = torch.zeros(batch_size, dtype=torch.bool)
+        self._ekf_nis = torch.ones(batch_size, dtype=torch.float64)
+        self._ekf_scale = torch.ones(batch_size, dtype=torch.float64)
 
     # --- online noise scales ---------------------------------------------------------------
     _CHANNEL_STATS = ("_chan_gram", "_chan_moment", "_chan_rss0", "_chan_count")
@@ -182,14 +188,27 @@ class AdaptiveCarSet:
         self.estimator.count = self.estimator.count + ok.sum(-1)
 
     # --- the state filter -------------------------------------------------------------------
-    _FILTER_STATS = ("_innovation", "_innovation_ok", "_cross", "_square", "_pairs", "_singles", "state_variance")
+    _FILTER_STATS = ("_innovation", "_innovation_ok", "_cross", "_square", "_pairs", "_singles", "state_variance",
+                     "_ekf_state", "_ekf_cov", "_ekf_on", "_ekf_nis", "_ekf_scale")
     MIN_FILTER_PAIRS = 5
     """Innovation pairs a row needs before its observation-noise estimate is used."""
     NOISE_CORRELATION = 0.2
     """A lag-1 position-innovation correlation below ``-NOISE_CORRELATION`` means observation
     noise (measured on free-motion data: -0.58..-0.43 with noise of 0.02-0.15, +0.1..+0.95 clean)."""
-    _STEP_ERROR_OF_DIM = (0, 1, 4, 5, 2, 2)
-    """``STEP_ERROR_DIMS`` index of each observation dim (x, y, vx, vy, cos, sin -> heading)."""
+    _STATE_ERROR_OF_DIM = (0, 1, 2, 3)
+    """``STEP_ERROR_DIMS`` index of each filter state dim (x, y, heading, speed)."""
+    NIS_AVERAGING = 0.1
+    """Weight of the newest normalised innovation squared in the filter's running mean of it."""
+    PROCESS_RATE = 0.05
+    """Exponent of the per-step process-covariance update ``scale *= mean_nis ** PROCESS_RATE``
+    (chosen on tuning-seed episodes under observation noise and the combined condition among
+    0, 0.02, 0.05, 0.1: position error 0.19/0.10/0.08/0.08 m rms; 0 (no adaptation) lets a wrong
+    estimate drag a row's filter off by up to 0.7 m)."""
+    MAX_PROCESS_SCALE = 1e4
+    """Most the filter's process covariance may grow by (a bound, not a tuned value)."""
+    MIN_NOISE_VARIANCE = 1e-8
+    """Floor of the observation-noise variance in the filter's update (a coordinate whose noise
+    is estimated at 0 is trusted almost fully, and the innovation covariance stays invertible)."""
 
     def _reset_filter(self, rows: torch.Tensor) -> None:
         for name in self._FILTER_STATS:
@@ -218,12 +237,15 @@ class AdaptiveCarSet:
         return torch.where((self._pairs >= self.MIN_FILTER_PAIRS)[:, None], r, torch.zeros_like(r))
 
     def _filter(self, obs: torch.Tensor, act: torch.Tensor, nxt: torch.Tensor, valid) -> None:
-        """One predict/correct step per row (a steady-state Kalman gain per dim).
+        """One predict/correct step per row of the extended Kalman filter (``state_filter``).
 
-        Prediction: the current estimate's car from the last filtered state (the actuators it
-        tracks). Gain ``K = P / (P + r)`` with ``P = (q + sqrt(q^2 + 4 q r)) / 2`` (the steady
-        state of a random walk with step variance ``q`` seen through noise ``r``), ``q`` the larger
-        of the calibrated one-step error squared and the innovations' variance net of ``2 r``.
+        The parameters are the set's: each step starts from its estimate with covariance
+        ``G^-1`` and no correlation with the pose (a "consider" filter: their doubt widens the
+        prediction, the filter does not re-estimate them). Process noise of the pose: the
+        calibrated one-step error of an identified car, scaled up while the innovations are
+        larger than the filter expects (the parameters' share included). A row's filter starts,
+        from the observation itself with the noise as its covariance, at a transition where
+        observation noise is seen, and restarts so after one that is not learned from (contact).
         Rows without observation noise (``r = 0``) keep the observation itself, bit for bit.
         """
         theta, q_rate = self.estimator.theta, self._q
@@ -240,23 +262,58 @@ class AdaptiveCarSet:
         self._innovation = torch.where(ok[:, None], innovation, self._innovation)
         self._innovation_ok = ok
         r = self.observation_noise()
-        step = self.fit.step_error
-        floor = (step[list(self._STEP_ERROR_OF_DIM)] ** 2).expand_as(r) if step is not None else torch.zeros_like(r)
-        q = torch.maximum(floor, self._square / self._singles.clamp(min=1.0)[:, None] - 2.0 * r)
-        if self.state is None:
-            self.state = torch.full_like(nxt, float("nan"))
-        start = ~torch.isfinite(self.state).all(-1) | ~ok
-        prior_state = torch.where(start[:, None], obs, self.state)
-        pred, _ = greybox_step(theta, prior_state, act, self.actuator, self.config, q_rate)
-        p = 0.5 * (q + torch.sqrt(q * q + 4.0 * q * r))
-        gain = p / (p + r).clamp(min=1e-300)
-        corrected = pred + gain * (nxt - pred)
-        heading = corrected[:, 4:6] / corrected[:, 4:6].norm(dim=-1, keepdim=True).clamp(min=1e-9)
-        corrected = torch.cat([corrected[:, :4], heading], -1)
-        use = (r > 0).any(-1) & ~start & torch.isfinite(corrected).all(-1)
-        self.state = torch.where(use[:, None], corrected, nxt)
-        posterior = torch.where(use[:, None], p * (1.0 - gain), torch.where(r > 0, r, torch.zeros_like(r)))
-        self.state_variance = torch.where(torch.isfinite(posterior), posterior, r)
+        noisy = (r > 0).any(-1) & ok
+        running = self._ekf_on & noisy
+        # A coordinate whose noise the lag-1 test cannot separate from model error (r = 0 in a
+        # noisy row) gets the most its innovations allow, half their variance: trusting it as
+        # exact would let e.g. a slow car's noisy velocity turn the heading around.
+        half_var = 0.5 * self._square / self._singles.clamp(min=1.0)[:, None]
+        r_floor = torch.where(r > 0, r, half_var).clamp(min=self.MIN_NOISE_VARIANCE)
+        d, p = sf.STATE_DIM, self.estimator.dim
+        state, cov = self._ekf_state, self._ekf_cov
+        if bool(running.any()):
+            step = self.fit.step_error
+            process = (step[list(self._STATE_ERROR_OF_DIM)] ** 2) if step is not None \
+                else torch.zeros(d, dtype=torch.float64)
+            joint = torch.cat([state, theta], -1)
+            joint_cov = torch.zeros(self.batch_size, d + p, d + p, dtype=torch.float64)
+            joint_cov[:, :d, :d] = cov
+            # The innovation test's scale applies to the parameters' share of the doubt too.
+            joint_cov[:, d:, d:] = self.estimator.gram_inv * self._ekf_scale[:, None, None]
+            pred, pred_cov, actuator_next = sf.predict(joint, joint_cov, act, self.actuator, process,
+                                                       torch.zeros(p, dtype=torch.float64), self.config, q_rate,
+                                                       self._ekf_scale)
+            upd, upd_cov, nis = sf.correct(pred, pred_cov, nxt, r_floor, actuator_next, self.config)
+            upd, upd_cov = upd[:, :d], upd_cov[:, :d, :d]
+            good = running & torch.isfinite(upd).all(-1) & torch.isfinite(upd_cov).flatten(1).all(-1) \
+                & torch.isfinite(nis)
+            state = torch.where(good[:, None], upd, state)
+            cov = torch.where(good[:, None, None], upd_cov, cov)
+            # Innovations larger than the filter expects: the model misses more than its process
+            # noise says (a wrong estimate's error persists from step to step). The process
+            # covariance is integrated up while the innovations' running mean exceeds 1 and back
+            # down (never below 1x) while it is under 1.
+            a = self.NIS_AVERAGING
+            mean_nis = (1.0 - a) * self._ekf_nis + a * nis.clamp(max=self.MAX_PROCESS_SCALE)
+            self._ekf_nis = torch.where(good, mean_nis, self._ekf_nis)
+            scale = (self._ekf_scale * self._ekf_nis ** self.PROCESS_RATE).clamp(1.0, self.MAX_PROCESS_SCALE)
+            self._ekf_scale = torch.where(good, scale, self._ekf_scale)
+            running = good
+        # (Re)start where the filter is not running: from the observation, its noise as covariance.
+        fresh = sf.state_of_observation(nxt)
+        start_var = torch.stack([r_floor[:, 0], r_floor[:, 1], r_floor[:, 4:6].mean(-1), r_floor[:, 2:4].mean(-1)], -1)
+        self._ekf_nis = torch.where(running, self._ekf_nis, torch.ones_like(self._ekf_nis))
+        self._ekf_scale = torch.where(running, self._ekf_scale, torch.ones_like(self._ekf_scale))
+        self._ekf_state = torch.where(running[:, None], state, fresh)
+        self._ekf_cov = torch.where(running[:, None, None], cov, torch.diag_embed(start_var))
+        use = noisy & torch.isfinite(fresh).all(-1)
+        self._ekf_on = use
+        _, actuator_next = greybox_step(theta, nxt, act, self.actuator, self.config, q_rate)
+        filtered = sf.observation_of_state(self._ekf_state, actuator_next, theta, self.config)
+        self.state = torch.where(use[:, None], filtered, nxt)
+        h = sf.observation_jacobian(self._ekf_state, actuator_next, theta, self.config)[..., :d]
+        variance = torch.diagonal(h @ self._ekf_cov @ h.transpose(1, 2), dim1=-2, dim2=-1)
+        self.state_variance = torch.where(use[:, None], variance, torch.zeros_like(variance))
 
     def position_std(self) -> torch.Tensor:
         """Standard deviation ``[B]`` of the filtered position (per axis, the larger of x and y)."""
