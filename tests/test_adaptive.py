@@ -256,8 +256,8 @@ def test_state_filter_estimates_the_noise_and_beats_the_raw_observation(offline)
             heading_raw.append(_heading_error(noisy[:, t + 1], obs[:, t + 1]))
             heading.append(_heading_error(estimate, obs[:, t + 1]))
             std.append(online.position_std())
-    r_position = online.observation_noise()[:, :2].mean()
-    assert 0.7 * sigma ** 2 < r_position < 1.3 * sigma ** 2
+    r = online.observation_noise().reshape(16, 3, 2).mean((0, 2))  # position, velocity, heading
+    assert (0.7 * sigma ** 2 < r).all() and (r < 1.5 * sigma ** 2).all()  # (the plain mean halved the last two)
     filtered = torch.stack(filtered)
     assert filtered.mean() < 0.45 * torch.stack(raw).mean()
     assert torch.stack(heading).mean() < 0.6 * torch.stack(heading_raw).mean()

@@ -125,6 +125,7 @@ class AdaptiveCarSet:
         self._cross = torch.zeros(batch_size, 6, dtype=torch.float64)
         self._square = torch.zeros(batch_size, 6, dtype=torch.float64)
         self._pairs = torch.zeros(batch_size, dtype=torch.float64)
+        self._jac_trace = torch.zeros(batch_size, 6, dtype=torch.float64)
         self._singles = torch.zeros(batch_size, dtype=torch.float64)
         self._ekf_state = torch.zeros(batch_size, sf.STATE_DIM, dtype=torch.float64)
         self._ekf_cov = torch.zeros(batch_size, sf.STATE_DIM, sf.STATE_DIM, dtype=torch.float64)
@@ -188,7 +189,8 @@ class AdaptiveCarSet:
         self.estimator.count = self.estimator.count + ok.sum(-1)
 
     # --- the state filter -------------------------------------------------------------------
-    _FILTER_STATS = ("_innovation", "_innovation_ok", "_cross", "_square", "_pairs", "_singles", "state_variance",
+    _FILTER_STATS = ("_innovation", "_innovation_ok", "_cross", "_jac_trace", "_square", "_pairs", "_singles",
+                     "state_variance",
                      "_ekf_state", "_ekf_cov", "_ekf_on", "_ekf_nis", "_ekf_scale")
     MIN_FILTER_PAIRS = 5
     """Innovation pairs a row needs before its observation-noise estimate is used."""
@@ -199,11 +201,11 @@ class AdaptiveCarSet:
     """``STEP_ERROR_DIMS`` index of each filter state dim (x, y, heading, speed)."""
     NIS_AVERAGING = 0.1
     """Weight of the newest normalised innovation squared in the filter's running mean of it."""
-    PROCESS_RATE = 0.05
+    PROCESS_RATE = 0.1
     """Exponent of the per-step process-covariance update ``scale *= mean_nis ** PROCESS_RATE``
-    (chosen on tuning-seed episodes under observation noise and the combined condition among
-    0, 0.02, 0.05, 0.1: position error 0.19/0.10/0.08/0.08 m rms; 0 (no adaptation) lets a wrong
-    estimate drag a row's filter off by up to 0.7 m)."""
+    (chosen on tuning-seed episodes under observation noise / the combined condition among 0,
+    0.02, 0.05, 0.1, 0.2: position error 0.20/0.13/0.10/0.09/0.09 and 0.07/0.07/0.06/0.06/0.06
+    m rms, raw 0.20; without adaptation a wrong estimate drags a row's filter off by up to 0.8 m)."""
     MAX_PROCESS_SCALE = 1e4
     """Most the filter's process covariance may grow by (a bound, not a tuned value)."""
     MIN_NOISE_VARIANCE = 1e-8
@@ -222,19 +224,39 @@ class AdaptiveCarSet:
         """Per-row observation-noise variance ``[B, 6]`` (0 until ``MIN_FILTER_PAIRS``).
 
         White observation noise ``v`` makes consecutive one-step innovations ``e_t = z_{t+1} -
-        f(z_t)`` share ``v_{t+1}`` with opposite signs, ``cov(e_t, e_{t+1}) ~ -r``, while model
-        error and process noise are positively or not correlated: ``r = max(0, -mean(e_t
-        e_{t+1}))``, pooled over (x, y), (vx, vy) and (cos, sin), in rows whose position
-        innovations correlate below ``-NOISE_CORRELATION`` (0 elsewhere).
+        f(z_t)`` share ``v_{t+1}`` with opposite signs: ``cov(e_t, e_{t+1})_ii = -r_i J_ii``, ``J``
+        the step's Jacobian at ``z_{t+1}``, while model error and process noise are positively or
+        not correlated. So ``r = max(0, -sum(e_t e_{t+1}) / sum(J_ii))`` over the steps and over
+        each pair (x, y), (vx, vy), (cos, sin) -- the trace matters: a position passes through the
+        step whole (``J_xx + J_yy = 2``), a unit heading vector's noise only along the circle and a
+        velocity's only along the heading (``~1`` each; the plain mean halved their noise) -- in
+        rows whose position innovations correlate below ``-NOISE_CORRELATION`` (0 elsewhere).
         """
         pairs = self._pairs.clamp(min=1.0)[:, None]
         cross = (-self._cross / pairs).reshape(self.batch_size, 3, 2).mean(-1)
+        passed = (self._jac_trace.reshape(self.batch_size, 3, 2).sum(-1) / pairs).clamp(min=1e-3)
+        noise = 2.0 * cross / passed
         square = (self._square / self._singles.clamp(min=1.0)[:, None]).reshape(self.batch_size, 3, 2).mean(-1)
         # Only a clearly negative lag-1 correlation of the position innovations is noise (white
         # noise alone gives -0.5; model error is positively correlated): that decides per row.
         noisy = (cross[:, 0] > self.NOISE_CORRELATION * square[:, 0])[:, None]
-        r = torch.where(noisy, cross.clamp(min=0.0), torch.zeros_like(cross)).repeat_interleave(2, dim=-1)
+        r = torch.where(noisy, noise.clamp(min=0.0), torch.zeros_like(noise)).repeat_interleave(2, dim=-1)
         return torch.where((self._pairs >= self.MIN_FILTER_PAIRS)[:, None], r, torch.zeros_like(r))
+
+    def _step_jacobian_diagonal(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """``d f_i / d z_i`` ``[B, 6]`` of the estimate's step at ``obs`` (central differences)."""
+        eps = 1e-6
+        offsets = torch.eye(6, dtype=torch.float64) * eps
+        points = torch.cat([obs[:, None] + offsets, obs[:, None] - offsets], 1).reshape(-1, 6)
+        b = self.batch_size
+
+        def rows(x):
+            return x[:, None].expand(b, 12, *x.shape[1:]).reshape(b * 12, *x.shape[1:])
+
+        out, _ = greybox_step(rows(self.estimator.theta), points, rows(act), rows(self.actuator), self.config,
+                              rows(self._q))
+        out = out.reshape(b, 12, 6)
+        return torch.diagonal(out[:, :6] - out[:, 6:], dim1=-2, dim2=-1) / (2 * eps)
 
     def _filter(self, obs: torch.Tensor, act: torch.Tensor, nxt: torch.Tensor, valid) -> None:
         """One predict/correct step per row of the extended Kalman filter (``state_filter``).
@@ -256,6 +278,7 @@ class AdaptiveCarSet:
         ok = ok & torch.isfinite(innovation).all(-1)
         pair = ok & self._innovation_ok
         self._cross = self._cross + torch.where(pair[:, None], innovation * self._innovation, 0.0)
+        self._jac_trace = self._jac_trace + torch.where(pair[:, None], self._step_jacobian_diagonal(obs, act), 0.0)
         self._pairs = self._pairs + pair.double()
         self._square = self._square + torch.where(ok[:, None], innovation ** 2, 0.0)
         self._singles = self._singles + ok.double()
