@@ -41,11 +41,14 @@ noise or a car whose dynamics the grey box fits less well, every transition look
 the set became confidently wrong (the first version collided in 4/10 action-noise and 8/10
 observation-noise episodes). Each channel's scale is now re-estimated from the episode's
 residuals (never below the offline one), and where consecutive position innovations
-anti-correlate -- the signature of white observation noise -- the planner plans from a
-filtered state and grows the footprint margin by two standard deviations of it. On free-motion
-data at observation noise 0.15 the set then holds the true car, but it is wide (parameter
-intervals ~10x the values after 15 s): single-step differences carry little information at
-that noise, which is where the method still stalls.
+anti-correlate -- the signature of white observation noise -- the planner plans from the
+state of an extended Kalman filter of the estimated car (``planning.state_filter``; half the
+raw position error and less than the old per-coordinate smoother's) and grows the footprint
+margin by two standard deviations of it. On free-motion data at observation noise 0.15 the
+set then holds the true car, but it is wide (the yaw gain's standard deviation is still 1.6x
+its value after 30 s, and the self-normalised radius is ~10 of those): single-step
+differences carry little information at that noise, which is where the method still stalls
+(the better pose did not move the noisy cells: see the README).
 
 The estimated car's lattice (``ADAPT_COST_TO_GO``) and physical members (``PHYSICAL_MEMBERS``):
 the cost-to-go's arcs were the nominal car's, so a car turning wider (wheelbase +25%) shuffled
