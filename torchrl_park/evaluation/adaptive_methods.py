@@ -19,6 +19,9 @@ adaptive+robust+hull         adaptive+robust/fixed-noise, and the first 0.5 s   
                              whole parameter set
 oracle+told                  the episode's true car, actuation lag included     CEM (its one member)
                              (``ExactCarSet``; privileged ``car_params`` key)
+rs+tracker+filter            rs+tracker's nominal Reeds-Shepp car; it plans     RRT* + pure pursuit
+                             from the grey-box filter's state where noise is    (rs+tracker's)
+                             seen (``FilteredObservationPolicy``)
 ===========================  =================================================  ========================
 
 ``prepare`` (seeded by the training seed alone) fits the grey-box prior on the (env, seed)
@@ -217,6 +220,19 @@ def build_told(ctx: MethodContext):
                          substeps=int(ctx.env.config.physics_substeps), device=ctx.device, fallback=_fallback(ctx))
 
 
+def build_rs_tracker_filtered(ctx: MethodContext):
+    """``rs+tracker`` fed the grey-box filter's state (``FilteredObservationPolicy``; the raw
+    observation wherever no observation noise is seen)."""
+    from torchrl_park.evaluation.catalogue import build_rs_tracker
+    from torchrl_park.models.greybox import fit_from_dict
+    from torchrl_park.planning.filtered_policy import FilteredObservationPolicy
+
+    if not isinstance(ctx.artifact, dict) or "fit" not in ctx.artifact:
+        raise ValueError(f"rs+tracker+filter needs the artifact of its prepare step, got {type(ctx.artifact).__name__}")
+    return FilteredObservationPolicy(build_rs_tracker(ctx), fit_from_dict(ctx.artifact["fit"]), delta=DELTA,
+                                     prior_weight=PRIOR_WEIGHT, online_noise=ONLINE_NOISE, filter_state=True)
+
+
 def told_env_spec(name: str, max_episode_steps: int | None = None) -> EnvSpec:
     """The registry env ``name`` with ``expose_car=True`` (same lots, cars and seeds)."""
     from torchrl_park.envs.registry import env_spec
@@ -266,5 +282,9 @@ ADAPTIVE_METHODS = (
            build=build_adaptive_hull, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("oracle+told", "the episode's true car (lag included; privileged car_params key) + improved CEM",
            build=build_told, env_kinds=("parking",), env_changes=(("expose_car", True),)),
+    Method("rs+tracker+filter", "rs+tracker planning and tracking from the grey-box car's filtered state "
+           "(the extended Kalman filter of adaptive+robust, on where observation noise is seen)",
+           build=build_rs_tracker_filtered, prepare=prepare_adaptive, env_kinds=("parking",), requires=("ompl",),
+           extra="baselines"),
 )
 """Registered by ``torchrl_park.evaluation.catalogue`` with the other named methods."""
