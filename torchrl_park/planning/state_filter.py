@@ -13,7 +13,7 @@ the grey-box parameters, constant in the prediction) and the env's six observed 
 actuators' steering. ``AdaptiveCarSet`` uses them as a "consider" filter: each step starts
 from the set's estimate and covariance, so the parameters' doubt widens the prediction while
 the set alone learns them. (Letting the filter re-estimate them -- joint state-parameter
-estimation -- was tried and not kept: see the issue-13 notes.) Jacobians of the prediction are
+estimation -- was tried and not kept: see the README's robust-adaptive section.) Jacobians of the prediction are
 central differences of ``greybox_step`` (one batched call), so the filter follows any change of
 the grey-box step without a hand-derived derivative; the observation's are analytic.
 """
@@ -95,7 +95,7 @@ def predict(joint: torch.Tensor, cov: torch.Tensor, action: torch.Tensor, actuat
     ``q [B]`` is the actuators' per-sub-step retention (``filter_rate`` of the estimate), held
     fixed in the Jacobian: with it following each perturbed parameter, the set's wide doubt about
     the lag made the prediction so loose that the filter smoothed less (position error 0.108 vs
-    0.077 m rms on tuning-seed episodes under observation noise).
+    0.077 m rms on tuning-seed episodes under observation noise, as first built).
     """
     b = joint.shape[0]
     state, theta = joint[:, :STATE_DIM], joint[:, STATE_DIM:]
@@ -106,9 +106,11 @@ def predict(joint: torch.Tensor, cov: torch.Tensor, action: torch.Tensor, actuat
     eps = torch.tensor(_EPS_STATE + (_EPS_THETA,) * p, dtype=joint.dtype, device=joint.device)
     offsets = torch.diag_embed(eps)  # [d, d]
     points = torch.cat([joint[:, None] + offsets, joint[:, None] - offsets], 1)  # [B, 2d, d]
-    out, _ = _step_state(points[..., :STATE_DIM].reshape(-1, STATE_DIM), action[:, None].expand(b, 2 * d, -1).reshape(-1, 2),
-                         actuator[:, None].expand(b, 2 * d, -1).reshape(-1, 2), points[..., STATE_DIM:].reshape(-1, p),
-                         config, q[:, None].expand(b, 2 * d).reshape(-1))
+    def rows(x):  # every row's value for each of its 2d perturbed points
+        return x[:, None].expand(b, 2 * d, *x.shape[1:]).reshape(b * 2 * d, *x.shape[1:])
+
+    out, _ = _step_state(points[..., :STATE_DIM].reshape(-1, STATE_DIM), rows(action), rows(actuator),
+                         points[..., STATE_DIM:].reshape(-1, p), config, rows(q))
     out = out.reshape(b, 2 * d, STATE_DIM)
     f_state = ((out[:, :d] - out[:, d:]) / (2 * eps[:, None])).transpose(1, 2)  # [B, 4, d]
     jac = torch.eye(d, dtype=joint.dtype, device=joint.device).expand(b, d, d).clone()
