@@ -39,3 +39,16 @@ CAR_PARAMS = "car_params"  # [*B, 9] CarDynamics fields in envs.simulator.PARAM_
 SET_THETA = "set_theta"  # [*B, 7] the grey-box parameter estimate (models.greybox.PARAM_NAMES)
 SET_THETA_LO = "set_theta_lo"  # [*B, 7] lower end of each parameter's interval at the set's delta
 SET_THETA_HI = "set_theta_hi"  # [*B, 7] upper end
+
+
+def observation_and_goal(tensordict):
+    """``(observation, desired_goal)`` of a policy's input, each ``[*B, STATE_DIM]``; a missing
+    key or a wrong last dim is a ValueError naming the key."""
+    obs = tensordict.get(OBSERVATION, None)
+    goal = tensordict.get(DESIRED_GOAL, None)
+    for key, value in ((OBSERVATION, obs), (DESIRED_GOAL, goal)):
+        if value is None:
+            raise ValueError(f"policy input is missing {key!r}")
+        if value.shape[-1] != STATE_DIM:
+            raise ValueError(f"{key!r} must have last dim {STATE_DIM}, got {tuple(value.shape)}")
+    return obs, goal

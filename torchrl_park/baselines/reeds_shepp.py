@@ -188,12 +188,7 @@ class _RowPolicyBase(TensorDictModuleBase):
             self._goals = [self._goals[i] for i in index]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs_t = tensordict.get(K.OBSERVATION)
-        if obs_t.shape[-1] != K.STATE_DIM:
-            raise ValueError(f"{K.OBSERVATION!r} must have last dim {K.STATE_DIM}, got {tuple(obs_t.shape)}")
-        goal_t = tensordict.get(K.DESIRED_GOAL, None)
-        if goal_t is None:
-            raise ValueError(f"policy input is missing {K.DESIRED_GOAL!r}")
+        obs_t, goal_t = K.observation_and_goal(tensordict)
         batch = obs_t.shape[:-1]
         flat = int(math.prod(batch))
         obs = obs_t.detach().reshape(flat, K.STATE_DIM).cpu().double().numpy()
