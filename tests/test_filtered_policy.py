@@ -94,3 +94,21 @@ def test_bad_arguments_are_named(fit):
         FilteredObservationPolicy(_Scripted(torch.zeros(1, 1, 2)), "fit")
     with pytest.raises(ValueError, match="delta"):
         FilteredObservationPolicy(_Scripted(torch.zeros(1, 1, 2)), fit, delta=2.0)
+
+
+def test_the_filtered_main_job_method_plans_with_the_main_jobs_own_ensemble(_one_thread):
+    # ensemble+robust+filter is an ablation of the filter alone: its prepare step trains the very
+    # ensemble ensemble+robust trains (seeded as that method's), plus the filter's grey-box prior.
+    import torchrl_park.evaluation.catalogue  # noqa: F401  (registers the methods)
+    from torchrl_park.evaluation.methods import get_methods
+    from torchrl_park.evaluation.mismatch import NOMINAL
+    from torchrl_park.evaluation.runner import Job, prepare_job
+
+    def job(name):
+        return Job(method=get_methods([name])[0], env="perpendicular", seed=0, perturbation=NOMINAL,
+                   num_episodes=1, eval_seed=0, quick=True)
+
+    plain, filtered = prepare_job(job("ensemble+robust")), prepare_job(job("ensemble+robust+filter"))
+    assert set(filtered) >= {"experiment", "fit"}
+    a, b = plain["state_dict"], filtered["experiment"]["state_dict"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

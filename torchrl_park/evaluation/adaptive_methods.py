@@ -22,6 +22,8 @@ oracle+told                  the episode's true car, actuation lag included     
 rs+tracker+filter            rs+tracker's nominal Reeds-Shepp car; it plans     RRT* + pure pursuit
                              from the grey-box filter's state where noise is    (rs+tracker's)
                              seen (``FilteredObservationPolicy``)
+ensemble+robust+filter       ensemble+robust's trained ensemble (the same       ensemble+robust's
+                             model), fed the grey-box filter's state likewise
 ===========================  =================================================  ========================
 
 ``prepare`` (seeded by the training seed alone) fits the grey-box prior on the (env, seed)
@@ -233,6 +235,41 @@ def build_rs_tracker_filtered(ctx: MethodContext):
                                      prior_weight=PRIOR_WEIGHT, online_noise=ONLINE_NOISE, filter_state=True)
 
 
+MAIN_JOB_METHOD = "ensemble+robust"
+"""The method ``ensemble+robust+filter`` feeds the filtered state (the main job's default)."""
+
+
+def _main_job_context(ctx: MethodContext, artifact=None) -> MethodContext:
+    from torchrl_park.evaluation.methods import get_methods
+
+    return dataclasses.replace(ctx, experiment=get_methods([MAIN_JOB_METHOD])[0].experiment, artifact=artifact)
+
+
+def prepare_main_filtered(ctx: MethodContext) -> dict:
+    """``ensemble+robust``'s prepare, seeded as that method's own (the same trained ensemble),
+    and the grey-box prior of ``prepare_adaptive`` for the filter."""
+    from torchrl_park.evaluation.experiment import prepare_method
+    from torchrl_park.seeding import seed_everything, stable_seed
+
+    seed_everything(stable_seed("prepare", MAIN_JOB_METHOD, ctx.env.name, ctx.seed))
+    experiment = prepare_method(_main_job_context(ctx))
+    return {"experiment": experiment, **prepare_adaptive(ctx)}
+
+
+def build_main_filtered(ctx: MethodContext):
+    """``ensemble+robust`` fed the grey-box filter's state (``FilteredObservationPolicy``)."""
+    from torchrl_park.evaluation.experiment import build_method
+    from torchrl_park.models.greybox import fit_from_dict
+    from torchrl_park.planning.filtered_policy import FilteredObservationPolicy
+
+    if not isinstance(ctx.artifact, dict) or "fit" not in ctx.artifact or "experiment" not in ctx.artifact:
+        raise ValueError(f"ensemble+robust+filter needs the artifact of its prepare step, got "
+                         f"{type(ctx.artifact).__name__}")
+    inner = build_method(_main_job_context(ctx, ctx.artifact["experiment"]))
+    return FilteredObservationPolicy(inner, fit_from_dict(ctx.artifact["fit"]), delta=DELTA,
+                                     prior_weight=PRIOR_WEIGHT, online_noise=ONLINE_NOISE, filter_state=True)
+
+
 def told_env_spec(name: str, max_episode_steps: int | None = None) -> EnvSpec:
     """The registry env ``name`` with ``expose_car=True`` (same lots, cars and seeds)."""
     from torchrl_park.envs.registry import env_spec
@@ -286,5 +323,8 @@ ADAPTIVE_METHODS = (
            "(the extended Kalman filter of adaptive+robust, on where observation noise is seen)",
            build=build_rs_tracker_filtered, prepare=prepare_adaptive, env_kinds=("parking",), requires=("ompl",),
            extra="baselines"),
+    Method("ensemble+robust+filter", "ensemble+robust (the same trained ensemble) planning from the grey-box car's "
+           "filtered state (the extended Kalman filter of adaptive+robust, on where observation noise is seen)",
+           build=build_main_filtered, prepare=prepare_main_filtered, env_kinds=("parking",)),
 )
 """Registered by ``torchrl_park.evaluation.catalogue`` with the other named methods."""
