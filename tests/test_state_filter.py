@@ -59,8 +59,7 @@ def test_predict_moves_like_the_greybox_step_and_adds_the_process_noise():
     d = sf.STATE_DIM + 7
     zero = torch.zeros(6, d, d, dtype=torch.float64)
     process = torch.tensor([1e-4, 2e-4, 3e-4, 4e-4], dtype=torch.float64)
-    drift = torch.full((7,), 1e-6, dtype=torch.float64)
-    mean, cov, actuator_next = sf.predict(_joint(state, theta), zero, action, actuator, process, drift, CONFIG, q)
+    mean, cov, actuator_next = sf.predict(_joint(state, theta), zero, action, actuator, process, CONFIG, q)
     obs_next, expected_actuator = greybox_step(theta, sf.observation_of_state(state, actuator, theta, CONFIG), action,
                                                actuator, CONFIG, q)
     predicted = sf.observation_of_state(mean[:, :4], actuator_next, theta, CONFIG)
@@ -70,21 +69,22 @@ def test_predict_moves_like_the_greybox_step_and_adds_the_process_noise():
     # end heading: one sub-step's turn apart (<= 0.02 s of yaw), a small model error it carries.
     assert torch.allclose(predicted[:, 2:4], obs_next[:, 2:4], atol=0.03)
     assert torch.allclose(actuator_next, expected_actuator)
-    expected = torch.diag_embed(torch.cat([process, drift]).expand(6, d))
+    expected = torch.diag_embed(torch.cat([process, torch.zeros(7, dtype=torch.float64)]).expand(6, d))
     assert torch.allclose(cov, expected, atol=1e-15)  # no state nor parameter doubt yet
     # Parameter doubt flows into the pose: J Cov J^T, more where the car moves, and the pose
     # becomes correlated with the parameters (what lets the observations identify them).
     doubt = zero.clone()
     doubt[:, 4:, 4:] = torch.eye(7, dtype=torch.float64) * 1e-2
-    _, cov_theta, _ = sf.predict(_joint(state, theta), doubt, action, actuator, process, drift, CONFIG, q)
+    _, cov_theta, _ = sf.predict(_joint(state, theta), doubt, action, actuator, process, CONFIG, q)
+    assert torch.equal(cov_theta[:, 4:, 4:], doubt[:, 4:, 4:])  # the parameters' doubt is carried
     assert (torch.linalg.eigvalsh(cov_theta) > -1e-12).all()
     moving = state[:, 3].abs() > 0.5
     assert bool((cov_theta[moving].diagonal(dim1=-2, dim2=-1)[:, :2].sum(-1) > 1e-5).all())
     assert bool((cov_theta[moving][:, :4, 4:].abs().amax((-1, -2)) > 1e-4).all())
     # process_scale multiplies the pose's process noise only.
-    _, scaled, _ = sf.predict(_joint(state, theta), zero, action, actuator, process, drift, CONFIG, q,
+    _, scaled, _ = sf.predict(_joint(state, theta), zero, action, actuator, process, CONFIG, q,
                               torch.full((6,), 3.0, dtype=torch.float64))
-    assert torch.allclose(scaled.diagonal(dim1=-2, dim2=-1), torch.cat([3 * process, drift]).expand(6, d))
+    assert torch.allclose(scaled.diagonal(dim1=-2, dim2=-1), torch.cat([3 * process, torch.zeros(7, dtype=torch.float64)]).expand(6, d))
 
 
 def test_correct_pulls_toward_the_observation_by_the_relative_noise():

@@ -248,14 +248,9 @@ class AdaptiveCarSet:
         eps = 1e-6
         offsets = torch.eye(6, dtype=torch.float64) * eps
         points = torch.cat([obs[:, None] + offsets, obs[:, None] - offsets], 1).reshape(-1, 6)
-        b = self.batch_size
-
-        def rows(x):
-            return x[:, None].expand(b, 12, *x.shape[1:]).reshape(b * 12, *x.shape[1:])
-
-        out, _ = greybox_step(rows(self.estimator.theta), points, rows(act), rows(self.actuator), self.config,
-                              rows(self._q))
-        out = out.reshape(b, 12, 6)
+        out, _ = greybox_step(sf.repeat_rows(self.estimator.theta, 12), points, sf.repeat_rows(act, 12),
+                              sf.repeat_rows(self.actuator, 12), self.config, sf.repeat_rows(self._q, 12))
+        out = out.reshape(self.batch_size, 12, 6)
         return torch.diagonal(out[:, :6] - out[:, 6:], dim1=-2, dim2=-1) / (2 * eps)
 
     def _filter(self, obs: torch.Tensor, act: torch.Tensor, nxt: torch.Tensor, valid) -> None:
@@ -303,9 +298,8 @@ class AdaptiveCarSet:
             joint_cov[:, :d, :d] = cov
             # The innovation test's scale applies to the parameters' share of the doubt too.
             joint_cov[:, d:, d:] = self.estimator.gram_inv * self._ekf_scale[:, None, None]
-            pred, pred_cov, actuator_next = sf.predict(joint, joint_cov, act, self.actuator, process,
-                                                       torch.zeros(p, dtype=torch.float64), self.config, q_rate,
-                                                       self._ekf_scale)
+            pred, pred_cov, actuator_next = sf.predict(joint, joint_cov, act, self.actuator, process, self.config,
+                                                       q_rate, self._ekf_scale)
             upd, upd_cov, nis = sf.correct(pred, pred_cov, nxt, r_floor, actuator_next, self.config)
             upd, upd_cov = upd[:, :d], upd_cov[:, :d, :d]
             good = running & torch.isfinite(upd).all(-1) & torch.isfinite(upd_cov).flatten(1).all(-1) \

@@ -25,7 +25,8 @@ import torch
 from torchrl_park.models.bicycle import speed_from_observation
 from torchrl_park.models.greybox import GreyBoxConfig, _slip_feature, clamp_theta, greybox_step
 
-__all__ = ["STATE_DIM", "correct", "observation_of_state", "observation_jacobian", "predict", "state_of_observation"]
+__all__ = ["STATE_DIM", "correct", "observation_of_state", "observation_jacobian", "predict", "repeat_rows",
+           "state_of_observation"]
 
 STATE_DIM = 4
 """``(x, y, psi, v)``; the filter's vector is these and the parameters."""
@@ -75,6 +76,12 @@ def observation_jacobian(state: torch.Tensor, actuator: torch.Tensor, theta: tor
     return h
 
 
+def repeat_rows(x: torch.Tensor, k: int) -> torch.Tensor:
+    """``[B, ...] -> [B k, ...]``: each row's value once for each of its ``k`` perturbed points
+    (the layout of a batched central difference)."""
+    return x[:, None].expand(x.shape[0], k, *x.shape[1:]).reshape(x.shape[0] * k, *x.shape[1:])
+
+
 def _step_state(state, action, actuator, theta, config, q):
     obs = observation_of_state(state, actuator, theta, config)
     nxt, actuator_next = greybox_step(theta, obs, action, actuator, config, q)
@@ -85,13 +92,13 @@ def _step_state(state, action, actuator, theta, config, q):
 
 
 def predict(joint: torch.Tensor, cov: torch.Tensor, action: torch.Tensor, actuator: torch.Tensor,
-            process_var: torch.Tensor, param_var: torch.Tensor, config: GreyBoxConfig, q: torch.Tensor,
+            process_var: torch.Tensor, config: GreyBoxConfig, q: torch.Tensor,
             process_scale: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One decision ahead: ``(joint [B, 4 + p], cov [B, 4 + p, 4 + p], next actuator [B, 2])``.
 
-    ``joint`` holds the state and the parameters, ``process_var`` ``[4]`` (or ``[B, 4]``) is the
-    variance of what the model misses per step (times ``process_scale [B]``, ``correct``'s
-    innovation test), ``param_var`` (``[p]`` or ``[B, p]``) the parameters' per-step random walk.
+    ``joint`` holds the state and the parameters (constant: their block of ``cov`` is carried
+    unchanged), ``process_var`` ``[4]`` (or ``[B, 4]``) is the variance of what the model misses
+    per step (times ``process_scale [B]``, ``correct``'s innovation test).
     ``q [B]`` is the actuators' per-sub-step retention (``filter_rate`` of the estimate), held
     fixed in the Jacobian: with it following each perturbed parameter, the set's wide doubt about
     the lag made the prediction so loose that the filter smoothed less (position error 0.108 vs
@@ -106,11 +113,9 @@ def predict(joint: torch.Tensor, cov: torch.Tensor, action: torch.Tensor, actuat
     eps = torch.tensor(_EPS_STATE + (_EPS_THETA,) * p, dtype=joint.dtype, device=joint.device)
     offsets = torch.diag_embed(eps)  # [d, d]
     points = torch.cat([joint[:, None] + offsets, joint[:, None] - offsets], 1)  # [B, 2d, d]
-    def rows(x):  # every row's value for each of its 2d perturbed points
-        return x[:, None].expand(b, 2 * d, *x.shape[1:]).reshape(b * 2 * d, *x.shape[1:])
-
-    out, _ = _step_state(points[..., :STATE_DIM].reshape(-1, STATE_DIM), rows(action), rows(actuator),
-                         points[..., STATE_DIM:].reshape(-1, p), config, rows(q))
+    out, _ = _step_state(points[..., :STATE_DIM].reshape(-1, STATE_DIM), repeat_rows(action, 2 * d),
+                         repeat_rows(actuator, 2 * d), points[..., STATE_DIM:].reshape(-1, p), config,
+                         repeat_rows(q, 2 * d))
     out = out.reshape(b, 2 * d, STATE_DIM)
     f_state = ((out[:, :d] - out[:, d:]) / (2 * eps[:, None])).transpose(1, 2)  # [B, 4, d]
     jac = torch.eye(d, dtype=joint.dtype, device=joint.device).expand(b, d, d).clone()
@@ -118,7 +123,6 @@ def predict(joint: torch.Tensor, cov: torch.Tensor, action: torch.Tensor, actuat
     process = torch.zeros(b, d, dtype=joint.dtype, device=joint.device)
     scale = torch.ones(b, dtype=joint.dtype, device=joint.device) if process_scale is None else process_scale
     process[:, :STATE_DIM] = process_var.expand(b, STATE_DIM) * scale[:, None]
-    process[:, STATE_DIM:] = param_var.expand(b, p)
     cov = jac @ cov @ jac.transpose(1, 2) + torch.diag_embed(process)
     return torch.cat([mean, theta], -1), 0.5 * (cov + cov.transpose(1, 2)), actuator_next
 
