@@ -163,6 +163,12 @@ def _fallback(ctx: MethodContext):
     return BrakePolicy.to_stop(ctx.env.dynamics.max_acceleration, ctx.dt)
 
 
+def _check_artifact(ctx: MethodContext, method: str, keys=("fit",)) -> None:
+    if not isinstance(ctx.artifact, dict) or any(k not in ctx.artifact for k in keys):
+        raise ValueError(f"{method} needs the artifact of its prepare step (keys {list(keys)}), got "
+                         f"{type(ctx.artifact).__name__}")
+
+
 def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter_state: bool = FILTER_STATE,
                    adapt_cost_to_go: bool = ADAPT_COST_TO_GO, physical_members: bool = PHYSICAL_MEMBERS):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
@@ -172,8 +178,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
 
-    if not isinstance(ctx.artifact, dict) or "fit" not in ctx.artifact:
-        raise ValueError(f"adaptive+robust needs the artifact of its prepare step, got {type(ctx.artifact).__name__}")
+    _check_artifact(ctx, "adaptive+robust")
     return RobustAdaptivePlanner(fit_from_dict(ctx.artifact["fit"]), _cem(ctx), CostConfig.for_env(ctx.env),
                                  delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND, num_axes=NUM_AXES,
                                  device=ctx.device, fallback=_fallback(ctx), seed=ctx.seed,
@@ -222,17 +227,23 @@ def build_told(ctx: MethodContext):
                          substeps=int(ctx.env.config.physics_substeps), device=ctx.device, fallback=_fallback(ctx))
 
 
-def build_rs_tracker_filtered(ctx: MethodContext):
-    """``rs+tracker`` fed the grey-box filter's state (``FilteredObservationPolicy``; the raw
-    observation wherever no observation noise is seen)."""
-    from torchrl_park.evaluation.catalogue import build_rs_tracker
+def _filtered(inner, ctx: MethodContext):
+    """``inner`` fed the state of ``adaptive+robust``'s estimator (``FilteredObservationPolicy``
+    on the artifact's grey-box prior, the same set options; the raw observation wherever no
+    observation noise is seen)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.filtered_policy import FilteredObservationPolicy
 
-    if not isinstance(ctx.artifact, dict) or "fit" not in ctx.artifact:
-        raise ValueError(f"rs+tracker+filter needs the artifact of its prepare step, got {type(ctx.artifact).__name__}")
-    return FilteredObservationPolicy(build_rs_tracker(ctx), fit_from_dict(ctx.artifact["fit"]), delta=DELTA,
+    return FilteredObservationPolicy(inner, fit_from_dict(ctx.artifact["fit"]), delta=DELTA,
                                      prior_weight=PRIOR_WEIGHT, online_noise=ONLINE_NOISE, filter_state=True)
+
+
+def build_rs_tracker_filtered(ctx: MethodContext):
+    """``rs+tracker`` fed the grey-box filter's state."""
+    from torchrl_park.evaluation.catalogue import build_rs_tracker
+
+    _check_artifact(ctx, "rs+tracker+filter")
+    return _filtered(build_rs_tracker(ctx), ctx)
 
 
 MAIN_JOB_METHOD = "ensemble+robust"
@@ -257,17 +268,11 @@ def prepare_main_filtered(ctx: MethodContext) -> dict:
 
 
 def build_main_filtered(ctx: MethodContext):
-    """``ensemble+robust`` fed the grey-box filter's state (``FilteredObservationPolicy``)."""
+    """``ensemble+robust`` fed the grey-box filter's state."""
     from torchrl_park.evaluation.experiment import build_method
-    from torchrl_park.models.greybox import fit_from_dict
-    from torchrl_park.planning.filtered_policy import FilteredObservationPolicy
 
-    if not isinstance(ctx.artifact, dict) or "fit" not in ctx.artifact or "experiment" not in ctx.artifact:
-        raise ValueError(f"ensemble+robust+filter needs the artifact of its prepare step, got "
-                         f"{type(ctx.artifact).__name__}")
-    inner = build_method(_main_job_context(ctx, ctx.artifact["experiment"]))
-    return FilteredObservationPolicy(inner, fit_from_dict(ctx.artifact["fit"]), delta=DELTA,
-                                     prior_weight=PRIOR_WEIGHT, online_noise=ONLINE_NOISE, filter_state=True)
+    _check_artifact(ctx, "ensemble+robust+filter", ("fit", "experiment"))
+    return _filtered(build_method(_main_job_context(ctx, ctx.artifact["experiment"])), ctx)
 
 
 def told_env_spec(name: str, max_episode_steps: int | None = None) -> EnvSpec:

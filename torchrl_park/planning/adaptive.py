@@ -411,6 +411,16 @@ class AdaptiveCarSet:
             self.estimator.update(phi / self.noise_scale[:, None], y / self.noise_scale, ok)
             self._q = filter_rate(self.estimator.theta, self.config)
 
+    def advance(self, observation: torch.Tensor, action: torch.Tensor, next_observation: torch.Tensor,
+                starts: torch.Tensor) -> None:
+        """``observe`` the transition a policy saw between two calls, where ``starts [B]`` marks
+        the rows whose ``next_observation`` begins an episode: their "transition" spans two
+        episodes, so it is not learnt from, and they restart after the actuator update."""
+        starts = torch.as_tensor(starts).reshape(self.batch_size).bool().cpu()
+        self.observe(observation, action, next_observation, valid=~starts)
+        if bool(starts.any()):
+            self.reset(starts)
+
     # --- sets ------------------------------------------------------------------------------
     @property
     def theta(self) -> torch.Tensor:

@@ -64,7 +64,7 @@ class FilteredObservationPolicy(TensorDictModuleBase):
         index = torch.as_tensor(index, dtype=torch.long).reshape(-1)
         if hasattr(self.policy, "keep_rows"):
             self.policy.keep_rows(index)
-        if self.adaptive is not None and self.adaptive.batch_size >= int(index.numel()):
+        if self.adaptive is not None:
             self.adaptive.keep_rows(index)
         for name in ("_last_obs", "_last_goal", "_last_action"):
             value = getattr(self, name)
@@ -82,10 +82,7 @@ class FilteredObservationPolicy(TensorDictModuleBase):
             self.adaptive = AdaptiveCarSet(self.prior, b, **self.set_options)
         else:
             starts = PlannerBase._episode_starts(tensordict, b) | ((self._last_goal - goal).abs().amax(-1) > 1e-6)
-            # a row starting an episode spans two episodes: not learnt from, then restarted
-            self.adaptive.observe(self._last_obs, self._last_action, obs, valid=~starts)
-            if bool(starts.any()):
-                self.adaptive.reset(starts)
+            self.adaptive.advance(self._last_obs, self._last_action, obs, starts)
         self._last_obs, self._last_goal = obs.clone(), goal.clone()
         filtered = self.adaptive.filtered(obs).to(obs_t.dtype).to(obs_t.device).reshape(obs_t.shape)
         inner = tensordict.clone(recurse=False)

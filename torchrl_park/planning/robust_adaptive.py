@@ -216,11 +216,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         if starts is None or self.adaptive.batch_size != b:
             self.adaptive = AdaptiveCarSet(self.prior, b, **self._set_options)
             return
-        # Rows starting an episode: their "transition" spans two episodes -- not learned from,
-        # and restarted (estimator and actuators) after the actuator update.
-        self.adaptive.observe(self._last_obs, self._last_action, obs.to(torch.float64), valid=~starts)
-        if bool(starts.any()):
-            self.adaptive.reset(starts.cpu())
+        self.adaptive.advance(self._last_obs, self._last_action, obs.to(torch.float64), starts)
 
     def _plan(self, obs, goal, obstacles, mask, new_episode):
         self._update_set(obs, goal, new_episode)
