@@ -148,6 +148,21 @@ def test_coverage_on_held_out_episodes_of_the_same_car(offline):
     assert 0.0 <= bare["trajectory"] <= bare["one_step"] <= 1.0
 
 
+def test_radius_scale_shrinks_the_set_about_the_same_estimate(offline):
+    obs, actions = drive(CAR, 2, 40, seed=4)
+    sets = [AdaptiveCarSet(offline, 2, prior_weight=0.0, kind="axes", radius_scale=r) for r in (1.0, 0.5)]
+    for t in range(40):
+        for online in sets:
+            online.observe(obs[:, t], actions[:, t], obs[:, t + 1])
+    full, half = sets
+    assert torch.equal(full.theta, half.theta)
+    torch.testing.assert_close(half.widths(), 0.5 * full.widths())
+    offsets = [online.member_parameters() - online.theta for online in sets]  # [K, B, 7], estimate first
+    torch.testing.assert_close(offsets[1], 0.5 * offsets[0])
+    truth_far = full.theta + 0.75 * offsets[0][1]  # three quarters along the longest axis: in the full set only
+    assert full.estimator.contains(truth_far, full.delta).all() and not half.estimator.contains(truth_far, half.delta).any()
+
+
 def test_bad_inputs_name_the_argument(offline):
     with pytest.raises(TypeError, match="prior"):
         AdaptiveCarSet("fit", 2)
@@ -158,7 +173,9 @@ def test_bad_inputs_name_the_argument(offline):
                                  (TypeError, "online_noise", {"online_noise": "yes"}),
                                  (TypeError, "filter_state", {"filter_state": 1}),
                                  (TypeError, "physical_members", {"physical_members": None}),
-                                 (ValueError, "noise_prior_count", {"noise_prior_count": 0})):
+                                 (ValueError, "noise_prior_count", {"noise_prior_count": 0}),
+                                 (ValueError, "radius_scale", {"radius_scale": 0.0}),
+                                 (ValueError, "radius_scale", {"radius_scale": 1.5})):
         with pytest.raises(error, match=word):
             AdaptiveCarSet(offline, 1, **options)
     online = AdaptiveCarSet(offline, 2)

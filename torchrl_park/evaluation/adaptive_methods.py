@@ -101,6 +101,9 @@ its uncertainty) where the innovations show observation noise."""
 ADAPT_COST_TO_GO, PHYSICAL_MEMBERS = True, True
 """The cost-to-go lattice of the estimated car, members projected to physical cars (see the
 module docstring)."""
+RADIUS_SCALE = 1.0
+"""Factor on the self-normalised radius (1: the theorem's; ``adaptive+robust/half-radius``: 0.5)."""
+HALF_RADIUS = 0.5
 SET_KIND, NUM_AXES = "axes", 2
 """Members: the estimate and both ends of the 2 longest semi-axes (5 members; see the report
 for the latency that sets this)."""
@@ -170,7 +173,8 @@ def _check_artifact(ctx: MethodContext, method: str, keys=("fit",)) -> None:
 
 
 def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter_state: bool = FILTER_STATE,
-                   adapt_cost_to_go: bool = ADAPT_COST_TO_GO, physical_members: bool = PHYSICAL_MEMBERS):
+                   adapt_cost_to_go: bool = ADAPT_COST_TO_GO, physical_members: bool = PHYSICAL_MEMBERS,
+                   radius_scale: float = RADIUS_SCALE):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise, the
     lattice of the estimated car)."""
@@ -184,7 +188,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  device=ctx.device, fallback=_fallback(ctx), seed=ctx.seed,
                                  online_noise=online_noise, filter_state=filter_state,
                                  adapt_cost_to_go=adapt_cost_to_go, physical_members=physical_members,
-                                 compile=ctx.compile)
+                                 radius_scale=radius_scale, compile=ctx.compile)
 
 
 def build_adaptive_nominal_lattice(ctx: MethodContext):
@@ -195,6 +199,11 @@ def build_adaptive_nominal_lattice(ctx: MethodContext):
 def build_adaptive_raw_members(ctx: MethodContext):
     """``build_adaptive`` without the members' physical projection (the ablation of it)."""
     return build_adaptive(ctx, physical_members=False)
+
+
+def build_adaptive_half_radius(ctx: MethodContext):
+    """``build_adaptive`` with the set's radius halved (``HALF_RADIUS``)."""
+    return build_adaptive(ctx, radius_scale=HALF_RADIUS)
 
 
 def build_adaptive_fixed_noise(ctx: MethodContext):
@@ -316,6 +325,9 @@ ADAPTIVE_METHODS = (
     Method("adaptive+robust/raw-members", "adaptive+robust without projecting the members to physical cars "
            "(the ablation of the projection)",
            build=build_adaptive_raw_members, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius", "adaptive+robust with the confidence set's self-normalised radius halved "
+           "(members and boxes at half the worst-case bound's distance)",
+           build=build_adaptive_half_radius, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/fixed-noise", "adaptive+robust as first built: the offline (clean-data) noise scales, "
            "raw observations, the plain margin",
            build=build_adaptive_fixed_noise, prepare=prepare_adaptive, env_kinds=("parking",)),

@@ -75,6 +75,8 @@ class ConfidenceEllipsoid:
                 or bound < 0:
             raise ValueError(f"bound must be a finite number >= 0, got {bound!r}")
         self.bound = float(bound)
+        self.radius_scale = 1.0
+        """Factor on ``beta`` (1: the theorem's radius); ``AdaptiveCarSet(radius_scale=...)``."""
         eye = torch.eye(dim, dtype=dtype, device=device)
         self.gram = (self.lam * eye).expand(batch_size, dim, dim).clone()
         self.gram_inv = (eye / self.lam).expand(batch_size, dim, dim).clone()
@@ -201,11 +203,11 @@ class ConfidenceEllipsoid:
         return self.prior_mean + (self.gram_inv @ self.moment[..., None])[..., 0]
 
     def radius(self, delta: float) -> torch.Tensor:
-        """``beta(delta) [B]``: the ellipsoid radius in the ``||.||_G`` norm."""
+        """``beta(delta) [B]``: the ellipsoid radius in the ``||.||_G`` norm (times ``radius_scale``)."""
         delta = _check_delta(delta)
         log_ratio = 0.5 * (self.logdet - self.dim * math.log(self.lam))
-        return self.sigma * torch.sqrt(2.0 * (log_ratio - math.log(delta))) \
-            + math.sqrt(self.lam) * self.bound
+        beta = self.sigma * torch.sqrt(2.0 * (log_ratio - math.log(delta))) + math.sqrt(self.lam) * self.bound
+        return beta if self.radius_scale == 1.0 else beta * self.radius_scale
 
     def contains(self, theta: torch.Tensor, delta: float) -> torch.Tensor:
         """Whether ``theta [B, p]`` or ``[B, K, p]`` lies in the set (bool ``[B]`` or ``[B, K]``)."""

@@ -80,7 +80,7 @@ class AdaptiveCarSet:
     def __init__(self, prior: GreyBoxFit, batch_size: int, delta: float = 0.05, prior_weight: float = 1.0,
                  kind: str = "vertices", num_samples: int = 16, seed: int = 0, num_axes: int = 2,
                  recentre: bool = False, online_noise: bool = False, noise_prior_count: float = 10.0,
-                 filter_state: bool = False, physical_members: bool = False):
+                 filter_state: bool = False, physical_members: bool = False, radius_scale: float = 1.0):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (fit_greybox), got {type(prior).__name__}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
@@ -95,6 +95,9 @@ class AdaptiveCarSet:
                             ("physical_members", physical_members)):
             if not isinstance(value, bool):
                 raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
+        if isinstance(radius_scale, bool) or not isinstance(radius_scale, (int, float)) \
+                or not 0.0 < radius_scale <= 1.0:
+            raise ValueError(f"radius_scale must be a number in (0, 1], got {radius_scale!r}")
         if isinstance(noise_prior_count, bool) or not isinstance(noise_prior_count, (int, float)) \
                 or not noise_prior_count > 0:
             raise ValueError(f"noise_prior_count must be a number > 0, got {noise_prior_count!r}")
@@ -110,6 +113,7 @@ class AdaptiveCarSet:
         self.batch_size = batch_size
         self.kind, self.num_samples = kind, num_samples
         self.generator = torch.Generator().manual_seed(int(seed))
+        self.prior.radius_scale = self.radius_scale = float(radius_scale)
         self.estimator = self.prior.expand(batch_size)
         self._q = filter_rate(self.estimator.theta, self.config)
         self.actuator = torch.zeros(batch_size, 2, dtype=torch.float64)
