@@ -35,6 +35,8 @@ class CoverageOptions:
     steps: int = field(default=100, metadata={"help": "random-action steps per held-out episode"})
     horizons: str = field(default="1,16,40", metadata={"help": "comma-separated prediction horizons (steps)"})
     delta: float = field(default=0.05, metadata={"help": "confidence level of the set (target coverage 1 - delta)"})
+    radius_scale: float = field(default=1.0, metadata={"help": "factor on the set's self-normalised radius (0.5: "
+                                                              "adaptive+robust/half-radius)"})
     out: str | None = field(default=None, metadata={"help": "JSON file to write (atomically); none: print only"})
 
     def __post_init__(self):
@@ -44,6 +46,7 @@ class CoverageOptions:
         V.positive_int("episodes", self.episodes)
         V.positive_int("steps", self.steps)
         V.real("delta", self.delta, 0.0, 1.0, low_open=True, high_open=True)
+        V.real("radius_scale", self.radius_scale, 0.0, 1.0, low_open=True)
         for h in self.horizon_list():
             if h < 1:
                 raise V.OptionError(f"--horizons must be positive integers, got {self.horizons!r}")
@@ -98,11 +101,13 @@ def main(argv: list[str] | None = None) -> dict:
             for h in options.horizon_list():
                 result = coverage(prior, data, horizon=h, delta=options.delta, mode=mode, online=True,
                                   prior_weight=PRIOR_WEIGHT, kind=SET_KIND, recentre=True,
-                                  online_noise=online_noise, physical_members=PHYSICAL_MEMBERS)
+                                  online_noise=online_noise, physical_members=PHYSICAL_MEMBERS,
+                                  radius_scale=options.radius_scale)
                 rows.append({"noise_scale": "online" if online_noise else "offline", "mode": mode, "horizon": h,
                              **result})
     print(f"Coverage at delta = {options.delta} (target >= {1 - options.delta:.2f}), {options.env}, "
-          f"{options.episodes} held-out unknown cars from env seed {start} (set delta {DELTA} in the planner)")
+          f"{options.episodes} held-out unknown cars from env seed {start} (set delta {DELTA} in the planner), "
+          f"radius x{options.radius_scale:g}")
     print("| noise scale | prediction | horizon (s) | one step | whole horizon | windows | box width first/last (m) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:

@@ -142,6 +142,9 @@ def test_coverage_on_held_out_episodes_of_the_same_car(offline):
     result = coverage(offline, held_out, horizon=20, delta=0.05, mode="interval", online=True)
     assert result["one_step"] >= 0.95 and result["trajectory"] >= 0.95
     assert result["position_width_last"] < 1.5  # metres after 2 s
+    # A halved radius is a smaller set about the same estimate: a narrower box that holds less.
+    half = coverage(offline, held_out, horizon=20, delta=0.05, mode="interval", online=True, radius_scale=0.5)
+    assert half["position_width_last"] < result["position_width_last"] and half["trajectory"] <= result["trajectory"]
     # The parameter set alone (no calibrated step error) is too tight to hold the truth:
     # the check can fail, and it says why the error bound exists.
     bare = coverage(offline, held_out, horizon=5, delta=0.05, mode="members", online=True)

@@ -12,6 +12,9 @@ adaptive+robust/nominal-     the same with the nominal car's cost-to-go         
 lattice                      lattice and unprojected members (0.2's version)    lattice
 adaptive+robust/raw-members  adaptive+robust without the members' projection     the same
                              (its ablation)
+adaptive+robust/half-radius  adaptive+robust with the set's radius halved        the same
+                             (``RADIUS_SCALE`` study: members nearer the
+                             estimate)
 adaptive+robust/fixed-noise  0.2's version with the offline noise scales and    the same, plain margin
                              raw observations (the first version; for the record)
 adaptive+robust+hull         adaptive+robust/fixed-noise, and the first 0.5 s   CEM, ``SafeNominal

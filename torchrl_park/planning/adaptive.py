@@ -484,7 +484,8 @@ def _inside(lo: torch.Tensor, hi: torch.Tensor, truth: torch.Tensor, tolerance: 
 def coverage(prior: GreyBoxFit, data: TensorDictBase | dict, horizon: int, delta: float = 0.05,
              mode: str = "interval", online: bool = True, prior_weight: float = 1.0,
              tolerance: float = 1e-6, kind: str = "vertices", step_error: bool = True,
-             recentre: bool = False, online_noise: bool = False, physical_members: bool = False) -> dict[str, float]:
+             recentre: bool = False, online_noise: bool = False, physical_members: bool = False,
+             radius_scale: float = 1.0) -> dict[str, float]:
     """Fraction of true next states and true ``horizon``-step trajectories inside the predicted set.
 
     Every held-out episode runs through its own ``AdaptiveCarSet`` row (``online=True``: the
@@ -493,9 +494,10 @@ def coverage(prior: GreyBoxFit, data: TensorDictBase | dict, horizon: int, delta
     trajectory from the true state along the true actions: ``mode="interval"`` the sound box
     of the parameter box (actuator box included; widened by the fit's calibrated one-step error
     unless ``step_error=False``), ``"members"`` the per-dimension hull of the finite model set's
-    trajectories (parameters only). ``online_noise``, ``physical_members`` as in ``AdaptiveCarSet``. A step counts as covered when every coordinate of every
-    true state is inside (``tolerance`` for float round-off). Also returns the mean widths of
-    the predicted position box at the first and last step.
+    trajectories (parameters only). ``online_noise``, ``physical_members``, ``radius_scale`` as
+    in ``AdaptiveCarSet``. A step counts as covered when every coordinate of every true state
+    is inside (``tolerance`` for float round-off). Also returns the mean widths of the
+    predicted position box at the first and last step.
     """
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
         raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
@@ -508,7 +510,8 @@ def coverage(prior: GreyBoxFit, data: TensorDictBase | dict, horizon: int, delta
     ok = ep["valid"] & ~ep.get("crashed", torch.zeros_like(ep["valid"]))
     e, steps = ok.shape
     online_set = AdaptiveCarSet(prior, e, delta=delta, prior_weight=prior_weight, kind=kind, recentre=recentre,
-                                online_noise=online_noise, physical_members=physical_members)
+                                online_noise=online_noise, physical_members=physical_members,
+                                radius_scale=radius_scale)
     # A window is usable when all its transitions are valid (padding and contact excluded).
     contiguous = torch.zeros(e, steps, dtype=torch.long)  # length of the valid run starting at t
     acc = torch.zeros(e, dtype=torch.long)
