@@ -295,3 +295,24 @@ def test_state_filter_leaves_clean_observations_bit_for_bit(offline):
     assert (online.observation_noise() == 0).all()
     online.keep_rows(torch.tensor([1]))
     assert online.state.shape == (1, 6) and online._cross.shape == (1, 6)
+
+
+def test_noisy_radius_scale_follows_each_rows_noise_test(offline):
+    # Row 0 clean, row 1 under observation noise: the per-row factor is the half radius where
+    # no noise is seen and the full one where the test fires, about the same estimates.
+    obs, actions = drive(CAR, 2, 60, seed=16)
+    obs = torch.stack([obs[0], _noisy(obs[1:], 0.1, seed=17)[0]])
+    options = dict(online_noise=True, filter_state=True, kind="axes")
+    full, half, mixed = (_run(offline, obs, actions, **options, radius_scale=r, noisy_radius_scale=n)
+                         for r, n in ((1.0, None), (0.5, None), (0.5, 1.0)))
+    assert mixed._ekf_on.tolist() == [False, True]  # the test fired on the noisy row only
+    assert torch.equal(mixed.theta, full.theta) and torch.equal(mixed.theta, half.theta)
+    widths = mixed.widths()
+    torch.testing.assert_close(widths[0], half.widths()[0])
+    torch.testing.assert_close(widths[1], full.widths()[1])
+    mixed.keep_rows(torch.tensor([1]))
+    torch.testing.assert_close(mixed.widths()[0], full.widths()[1])
+    mixed.reset()  # a fresh row has seen no noise yet: the half radius
+    assert mixed.estimator.radius_scale.tolist() == [0.5]
+    with pytest.raises(ValueError, match="noisy_radius_scale"):
+        AdaptiveCarSet(offline, 1, noisy_radius_scale=0.0)

@@ -15,6 +15,8 @@ adaptive+robust/raw-members  adaptive+robust without the members' projection    
 adaptive+robust/half-radius  adaptive+robust with the set's radius halved        the same
                              (``RADIUS_SCALE`` study: members nearer the
                              estimate)
+adaptive+robust/quiet-half-  half-radius where no observation noise is seen,     the same
+radius                       the full radius where the noise test fires
 adaptive+robust/fixed-noise  0.2's version with the offline noise scales and    the same, plain margin
                              raw observations (the first version; for the record)
 adaptive+robust+hull         adaptive+robust/fixed-noise, and the first 0.5 s   CEM, ``SafeNominal
@@ -177,7 +179,7 @@ def _check_artifact(ctx: MethodContext, method: str, keys=("fit",)) -> None:
 
 def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter_state: bool = FILTER_STATE,
                    adapt_cost_to_go: bool = ADAPT_COST_TO_GO, physical_members: bool = PHYSICAL_MEMBERS,
-                   radius_scale: float = RADIUS_SCALE):
+                   radius_scale: float = RADIUS_SCALE, noisy_radius_scale: float | None = None):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise, the
     lattice of the estimated car)."""
@@ -191,7 +193,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  device=ctx.device, fallback=_fallback(ctx), seed=ctx.seed,
                                  online_noise=online_noise, filter_state=filter_state,
                                  adapt_cost_to_go=adapt_cost_to_go, physical_members=physical_members,
-                                 radius_scale=radius_scale, compile=ctx.compile)
+                                 radius_scale=radius_scale, noisy_radius_scale=noisy_radius_scale,
+                                 compile=ctx.compile)
 
 
 def build_adaptive_nominal_lattice(ctx: MethodContext):
@@ -207,6 +210,12 @@ def build_adaptive_raw_members(ctx: MethodContext):
 def build_adaptive_half_radius(ctx: MethodContext):
     """``build_adaptive`` with the set's radius halved (``HALF_RADIUS``)."""
     return build_adaptive(ctx, radius_scale=HALF_RADIUS)
+
+
+def build_adaptive_quiet_half_radius(ctx: MethodContext):
+    """``build_adaptive`` with the radius halved on rows where no observation noise is seen
+    (the full radius where the noise test fires)."""
+    return build_adaptive(ctx, radius_scale=HALF_RADIUS, noisy_radius_scale=RADIUS_SCALE)
 
 
 def build_adaptive_fixed_noise(ctx: MethodContext):
@@ -331,6 +340,9 @@ ADAPTIVE_METHODS = (
     Method("adaptive+robust/half-radius", "adaptive+robust with the confidence set's self-normalised radius halved "
            "(members and boxes at half the worst-case bound's distance)",
            build=build_adaptive_half_radius, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/quiet-half-radius", "adaptive+robust/half-radius on rows where no observation noise is "
+           "seen, the full radius where the noise test fires",
+           build=build_adaptive_quiet_half_radius, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/fixed-noise", "adaptive+robust as first built: the offline (clean-data) noise scales, "
            "raw observations, the plain margin",
            build=build_adaptive_fixed_noise, prepare=prepare_adaptive, env_kinds=("parking",)),

@@ -76,7 +76,8 @@ class ConfidenceEllipsoid:
             raise ValueError(f"bound must be a finite number >= 0, got {bound!r}")
         self.bound = float(bound)
         self.radius_scale = 1.0
-        """Factor on ``beta`` (1: the theorem's radius); ``AdaptiveCarSet(radius_scale=...)``."""
+        """Factor on ``beta`` (1: the theorem's radius): a float, or one per row ``[B]``
+        (``AdaptiveCarSet(radius_scale=..., noisy_radius_scale=...)``)."""
         eye = torch.eye(dim, dtype=dtype, device=device)
         self.gram = (self.lam * eye).expand(batch_size, dim, dim).clone()
         self.gram_inv = (eye / self.lam).expand(batch_size, dim, dim).clone()
@@ -207,7 +208,10 @@ class ConfidenceEllipsoid:
         delta = _check_delta(delta)
         log_ratio = 0.5 * (self.logdet - self.dim * math.log(self.lam))
         beta = self.sigma * torch.sqrt(2.0 * (log_ratio - math.log(delta))) + math.sqrt(self.lam) * self.bound
-        return beta if self.radius_scale == 1.0 else beta * self.radius_scale
+        scale = self.radius_scale
+        if isinstance(scale, float) and scale == 1.0:
+            return beta
+        return beta * torch.as_tensor(scale, dtype=beta.dtype, device=beta.device)
 
     def contains(self, theta: torch.Tensor, delta: float) -> torch.Tensor:
         """Whether ``theta [B, p]`` or ``[B, K, p]`` lies in the set (bool ``[B]`` or ``[B, K]``)."""

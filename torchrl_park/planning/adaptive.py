@@ -80,7 +80,8 @@ class AdaptiveCarSet:
     def __init__(self, prior: GreyBoxFit, batch_size: int, delta: float = 0.05, prior_weight: float = 1.0,
                  kind: str = "vertices", num_samples: int = 16, seed: int = 0, num_axes: int = 2,
                  recentre: bool = False, online_noise: bool = False, noise_prior_count: float = 10.0,
-                 filter_state: bool = False, physical_members: bool = False, radius_scale: float = 1.0):
+                 filter_state: bool = False, physical_members: bool = False, radius_scale: float = 1.0,
+                 noisy_radius_scale: float | None = None):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (fit_greybox), got {type(prior).__name__}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
@@ -95,9 +96,11 @@ class AdaptiveCarSet:
                             ("physical_members", physical_members)):
             if not isinstance(value, bool):
                 raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
-        if isinstance(radius_scale, bool) or not isinstance(radius_scale, (int, float)) \
-                or not 0.0 < radius_scale <= 1.0:
-            raise ValueError(f"radius_scale must be a number in (0, 1], got {radius_scale!r}")
+        for name, value in (("radius_scale", radius_scale), ("noisy_radius_scale", noisy_radius_scale)):
+            if value is None and name == "noisy_radius_scale":
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 < value <= 1.0:
+                raise ValueError(f"{name} must be a number in (0, 1], got {value!r}")
         if isinstance(noise_prior_count, bool) or not isinstance(noise_prior_count, (int, float)) \
                 or not noise_prior_count > 0:
             raise ValueError(f"noise_prior_count must be a number > 0, got {noise_prior_count!r}")
@@ -114,6 +117,7 @@ class AdaptiveCarSet:
         self.kind, self.num_samples = kind, num_samples
         self.generator = torch.Generator().manual_seed(int(seed))
         self.prior.radius_scale = self.radius_scale = float(radius_scale)
+        self.noisy_radius_scale = None if noisy_radius_scale is None else float(noisy_radius_scale)
         self.estimator = self.prior.expand(batch_size)
         self._q = filter_rate(self.estimator.theta, self.config)
         self.actuator = torch.zeros(batch_size, 2, dtype=torch.float64)
@@ -136,6 +140,15 @@ class AdaptiveCarSet:
         self._ekf_on = torch.zeros(batch_size, dtype=torch.bool)
         self._ekf_nis = torch.ones(batch_size, dtype=torch.float64)
         self._ekf_scale = torch.ones(batch_size, dtype=torch.float64)
+        self._sync_radius()
+
+    def _sync_radius(self) -> None:
+        """With ``noisy_radius_scale``, each row's radius factor follows its observation-noise
+        test (``_ekf_on``): the noisy rows' factor there, ``radius_scale`` elsewhere."""
+        if self.noisy_radius_scale is not None:
+            self.estimator.radius_scale = torch.where(
+                self._ekf_on, torch.tensor(self.noisy_radius_scale, dtype=torch.float64),
+                torch.tensor(self.radius_scale, dtype=torch.float64))
 
     # --- online noise scales ---------------------------------------------------------------
     _CHANNEL_STATS = ("_chan_gram", "_chan_moment", "_chan_rss0", "_chan_count")
@@ -223,6 +236,7 @@ class AdaptiveCarSet:
             setattr(self, name, torch.where(mask, torch.zeros_like(value), value))
         if self.state is not None:
             self.state = torch.where(rows[:, None], torch.full_like(self.state, float("nan")), self.state)
+        self._sync_radius()
 
     def observation_noise(self) -> torch.Tensor:
         """Per-row observation-noise variance ``[B, 6]`` (0 until ``MIN_FILTER_PAIRS``).
@@ -329,6 +343,7 @@ class AdaptiveCarSet:
         self._ekf_cov = torch.where(running[:, None, None], cov, torch.diag_embed(start_var))
         use = noisy & torch.isfinite(fresh).all(-1)
         self._ekf_on = use
+        self._sync_radius()
         _, actuator_next = greybox_step(theta, nxt, act, self.actuator, self.config, q_rate)
         filtered = sf.observation_of_state(self._ekf_state, actuator_next, theta, self.config)
         self.state = torch.where(use[:, None], filtered, nxt)
@@ -377,6 +392,7 @@ class AdaptiveCarSet:
             self.state = self.state[index]
         for name in ("actuator", "actuator_lo", "actuator_hi", *self._CHANNEL_STATS, *self._FILTER_STATS):
             setattr(self, name, getattr(self, name)[index])
+        self._sync_radius()
 
     def _check_rows(self, name: str, value: torch.Tensor, last: int) -> torch.Tensor:
         if not torch.is_tensor(value):

@@ -144,6 +144,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
             one lag for both actuators, yaw gain >= 0).
         radius_scale: factor on the set's self-normalised radius (``AdaptiveCarSet``; 1 = the
             theorem's worst-case radius).
+        noisy_radius_scale: the factor on rows whose observation-noise test fires (None:
+            ``radius_scale`` on every row).
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -154,7 +156,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  fallback: BrakePolicy | None = None, write_set: bool = True, seed: int = 0,
                  recentre: bool = True, online_noise: bool = True, filter_state: bool = True,
                  adapt_cost_to_go: bool = True, physical_members: bool = True, radius_scale: float = 1.0,
-                 compile=False):
+                 noisy_radius_scale: float | None = None, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -162,7 +164,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
         self._set_options = dict(delta=delta, prior_weight=prior_weight, kind=kind, num_axes=num_axes,
                                  num_samples=num_samples, seed=seed, recentre=recentre,
                                  online_noise=online_noise, filter_state=filter_state,
-                                 physical_members=physical_members, radius_scale=radius_scale)
+                                 physical_members=physical_members, radius_scale=radius_scale,
+                                 noisy_radius_scale=noisy_radius_scale)
         adaptive = AdaptiveCarSet(prior, 1, **self._set_options)  # validates the options
         super().__init__(adaptive.model_set(), config, cost, objective=objective or SafeNominal(),
                          device=device, fallback=fallback, compile=compile)
