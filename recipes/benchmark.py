@@ -84,6 +84,9 @@ class BenchmarkOptions:
     suite_seeds: int | None = field(default=None, metadata={
         "help": f"training seeds run on the non-headline cells, 0 = all (default: {FULL_SUITE_SEEDS}; quick: all)"})
     first_seed: int = field(default=0, metadata={"help": "first training seed"})
+    tuning_seed: int | None = field(default=None, metadata={
+        "help": "run on tuning episodes instead: env seeds tuning_seed + i, inside the tuning range "
+                "(every training seed on the same ones); for choosing settings, never for reporting"})
     episodes: int | None = field(default=None, metadata={
         "help": f"evaluation episodes per job (default: {FULL_EPISODES}; quick: 4)"})
     headline_episodes: int | None = field(default=None, metadata={
@@ -163,6 +166,11 @@ def check_options(options: BenchmarkOptions) -> None:
         V.positive_int(name, getattr(options, name), none=True)
     V.integer("suite_seeds", options.suite_seeds, 0, none=True)
     V.seed("first_seed", options.first_seed)
+    if options.tuning_seed is not None:
+        from torchrl_park.evaluation.seeds import RANGE_WIDTH, TUNING_SEED_BASE
+
+        most = max(options.episodes or FULL_EPISODES, options.headline_episodes or 0)
+        V.integer("tuning_seed", options.tuning_seed, TUNING_SEED_BASE, TUNING_SEED_BASE + RANGE_WIDTH - most)
     V.real("max_seconds", options.max_seconds, 0.0, none=True)
     V.integer("trajectories", options.trajectories, 0)
     V.choice("backend", options.backend, BACKENDS)
@@ -264,9 +272,12 @@ def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -
         f"Mode: {'quick' if options.quick else 'full'}; backend {options.backend} "
         f"({options.workers} workers); {len(results)} jobs in {wall_s:.0f} s.",
         f"Training seeds {options.first_seed}..{options.first_seed + options.seeds - 1}; "
-        f"{options.episodes} evaluation episodes per job ({options.headline_episodes} on nominal "
-        f"{' and '.join(HEADLINE_ENVS)}; training seed s gets its own env seeds from "
-        f"seeds.eval_seed(s) = EVAL_SEED_BASE + {10_000} s, so pooled episodes are unique), "
+        + (f"**TUNING episodes** (env seeds {options.tuning_seed} + i, the same for every training "
+           f"seed: for choosing settings, not for reporting), {options.episodes} per job, "
+           if options.tuning_seed is not None else
+           f"{options.episodes} evaluation episodes per job ({options.headline_episodes} on nominal "
+           f"{' and '.join(HEADLINE_ENVS)}; training seed s gets its own env seeds from "
+           f"seeds.eval_seed(s) = EVAL_SEED_BASE + {10_000} s, so pooled episodes are unique), ") +
         f"episodes cut at {options.max_seconds:g} s of simulated time" if options.max_seconds else
         "episodes run to the env's own limit",
         f"; {options.episodes_per_batch} episodes per batch (planning ms is then the time of one "
@@ -341,8 +352,9 @@ def build_jobs(options: BenchmarkOptions) -> list:
         suite = select(selectable_conditions(), _names(options.perturbations))
     seeds = list(range(options.first_seed, options.first_seed + options.seeds))
     envs = _names(options.envs)
+    tuning = {} if options.tuning_seed is None else {"eval_seed": options.tuning_seed}
     jobs = make_grid(methods, envs, seeds, suite, num_episodes=options.episodes, quick=options.quick,
-                     episodes_per_batch=options.episodes_per_batch, compile=options.compile)
+                     episodes_per_batch=options.episodes_per_batch, compile=options.compile, **tuning)
     if not jobs:
         raise ValueError("the grid is empty: no method supports the chosen envs")
     suite_envs = set(_names(options.suite_envs) or envs)

@@ -203,6 +203,13 @@ def test_full_mode_grid_is_the_planned_one():
     quick = recipe.build_jobs(recipe.parse_options(["--quick"]).resolved())
     assert all(j.quick for j in quick) and not any(j.quick for j in jobs)
     assert len({j.num_episodes for j in quick}) == 1
+    # Tuning runs: every job on the tuning episodes asked for, none on the evaluation range.
+    from torchrl_park.evaluation.seeds import range_of
+
+    tuning = recipe.build_jobs(recipe.parse_options(["--tuning-seed", "500000", "--seeds", "2", "--suite-seeds", "0", "--episodes", "8",
+                                                     "--methods", "brake", "--envs", "perpendicular"]).resolved())
+    assert {j.eval_seed for j in tuning} == {500000} and {j.seed for j in tuning} == {0, 1}
+    assert {range_of(j.eval_seed + j.num_episodes - 1) for j in tuning} == {"tuning"}
 
 
 def test_the_main_recipe_runs_the_benchmark_job():

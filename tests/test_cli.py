@@ -56,12 +56,13 @@ BAD = {
     ],
     "coverage": [
         "--env parking-v0", "--env garage", "--seed -1", "--episodes 0", "--steps 0", "--delta 1",
-        "--delta nan", "--horizons 0,16", "--horizons ten", "--out {file}/x.json", "--out " + READ_ONLY + "/x.json",
+        "--delta nan", "--radius-scale 0", "--radius-scale 1.5", "--horizons 0,16", "--horizons ten", "--out {file}/x.json", "--out " + READ_ONLY + "/x.json",
     ],
     "benchmark": [
         "--seeds -1", "--seeds 0", "--max-seconds nan", "--max-seconds -1", "--max-seconds inf",
         "--episodes 0", "--headline-episodes -3", "--episodes-per-batch 0", "--suite-seeds -1",
-        "--first-seed -1", "--trajectories -1", "--backend threads", "--workers 0",
+        "--first-seed -1", "--tuning-seed -1", "--tuning-seed 999999", "--tuning-seed 1000000",
+        "--trajectories -1", "--backend threads", "--workers 0",
         "--methods brake,brake", "--envs garage", "--envs ,", "--perturbations windy",
         "--suite-envs pillars --envs empty", "--ray-address auto", "--method-modules no.such.module",
         "--out {file}", "--out {file}/bench", "--out " + READ_ONLY,
