@@ -278,8 +278,8 @@ def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -
            f"{options.episodes} evaluation episodes per job ({options.headline_episodes} on nominal "
            f"{' and '.join(HEADLINE_ENVS)}; training seed s gets its own env seeds from "
            f"seeds.eval_seed(s) = EVAL_SEED_BASE + {10_000} s, so pooled episodes are unique), ") +
-        f"episodes cut at {options.max_seconds:g} s of simulated time" if options.max_seconds else
-        "episodes run to the env's own limit",
+        (f"episodes cut at {options.max_seconds:g} s of simulated time" if options.max_seconds else
+         "episodes run to the env's own limit"),
         f"; {options.episodes_per_batch} episodes per batch (planning ms is then the time of one "
         "batched call for the episodes still running); rollouts "
         f"{'compiled (torch.compile)' if options.compile else 'eager'}.", "",
