@@ -166,11 +166,6 @@ def check_options(options: BenchmarkOptions) -> None:
         V.positive_int(name, getattr(options, name), none=True)
     V.integer("suite_seeds", options.suite_seeds, 0, none=True)
     V.seed("first_seed", options.first_seed)
-    if options.tuning_seed is not None:
-        from torchrl_park.evaluation.seeds import RANGE_WIDTH, TUNING_SEED_BASE
-
-        most = max(options.episodes or FULL_EPISODES, options.headline_episodes or 0)
-        V.integer("tuning_seed", options.tuning_seed, TUNING_SEED_BASE, TUNING_SEED_BASE + RANGE_WIDTH - most)
     V.real("max_seconds", options.max_seconds, 0.0, none=True)
     V.integer("trajectories", options.trajectories, 0)
     V.choice("backend", options.backend, BACKENDS)
@@ -181,6 +176,11 @@ def check_options(options: BenchmarkOptions) -> None:
         raise V.OptionError("--backend ray needs the optional ray package (pip install ray); "
                             "or use --backend process")
     resolved = options.resolved()
+    if options.tuning_seed is not None:  # every episode of every job inside the tuning range
+        from torchrl_park.evaluation.seeds import RANGE_WIDTH, TUNING_SEED_BASE
+
+        most = max(resolved.episodes, resolved.headline_episodes)
+        V.integer("tuning_seed", options.tuning_seed, TUNING_SEED_BASE, TUNING_SEED_BASE + RANGE_WIDTH - most)
     unknown = sorted(set(suite_envs) - set(_names(resolved.envs)))
     if unknown:
         raise V.OptionError(f"--suite-envs {unknown} are not among --envs {_names(resolved.envs)}")

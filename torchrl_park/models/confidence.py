@@ -209,9 +209,7 @@ class ConfidenceEllipsoid:
         log_ratio = 0.5 * (self.logdet - self.dim * math.log(self.lam))
         beta = self.sigma * torch.sqrt(2.0 * (log_ratio - math.log(delta))) + math.sqrt(self.lam) * self.bound
         scale = self.radius_scale
-        if isinstance(scale, float) and scale == 1.0:
-            return beta
-        return beta * torch.as_tensor(scale, dtype=beta.dtype, device=beta.device)
+        return beta * (scale.to(beta) if torch.is_tensor(scale) else scale)
 
     def contains(self, theta: torch.Tensor, delta: float) -> torch.Tensor:
         """Whether ``theta [B, p]`` or ``[B, K, p]`` lies in the set (bool ``[B]`` or ``[B, K]``)."""

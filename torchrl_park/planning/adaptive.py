@@ -97,9 +97,8 @@ class AdaptiveCarSet:
             if not isinstance(value, bool):
                 raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
         for name, value in (("radius_scale", radius_scale), ("noisy_radius_scale", noisy_radius_scale)):
-            if value is None and name == "noisy_radius_scale":
-                continue
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 < value <= 1.0:
+            if (value is not None or name == "radius_scale") and (
+                    isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 < value <= 1.0):
                 raise ValueError(f"{name} must be a number in (0, 1], got {value!r}")
         if isinstance(noise_prior_count, bool) or not isinstance(noise_prior_count, (int, float)) \
                 or not noise_prior_count > 0:
