@@ -258,3 +258,43 @@ def test_numpy_and_torch_box_corners_agree_in_order():
     ours = box_corners(torch.as_tensor(boxes)).numpy()
     assert np.allclose(ours, numpy_corners(boxes), atol=1e-12)
     assert np.allclose(ours[1], [[1.0, 0.5], [-1.0, 0.5], [-1.0, -0.5], [1.0, -0.5]])
+
+
+def test_speed_limit_penalises_fast_plans_and_crashes_still_lose():
+    """A finite ``speed_limit`` ranks a slower plan along the same path above a faster one, costs
+    nothing below the limit, keeps every crash below every speeding non-crash (the penalty stays
+    inside the reward floor), keeps blown-up states at -inf, and holds as a bound on boxes."""
+    limited = CostConfig(speed_limit=1.5)
+    free = CostConfig()
+    goal = torch.tensor([0.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+    horizon = 6
+    slow = goal.expand(horizon, 6).clone()
+    slow[:, 0] = -4.0
+    slow[:, 2] = 1.0  # 1 m/s: under the limit
+    fast = slow.clone()
+    fast[:, 0], fast[:, 2] = -2.0, 2.5  # further along: what the speed bought
+    assert torch.equal(trajectory_return(slow, goal, None, None, limited), trajectory_return(slow, goal, None, None, free))
+    # the faster plan wins without the limit, the slower one with it
+    assert trajectory_return(fast, goal, None, None, free) > trajectory_return(slow, goal, None, None, free)
+    assert trajectory_return(fast, goal, None, None, limited) < trajectory_return(slow, goal, None, None, limited)
+    penalty = trajectory_return(fast, goal, None, None, free) - trajectory_return(fast, goal, None, None, limited)
+    assert torch.allclose(penalty, torch.tensor(horizon * 1.0 * (2.5 - 1.5)))
+    # the worst speeding trajectory (far away, flat out) still beats any crash
+    obstacle = torch.tensor([[50.0, 0.0, 1.0, 1.0, 1.0, 0.0]])
+    worst = fast.clone()
+    worst[:, 1], worst[:, 2] = 1e4, 40.0
+    crash = slow.clone()
+    crash[-1, 0] = 50.0
+    scores = trajectory_return(torch.stack([worst, crash]), goal, obstacle, None, limited)
+    assert scores[1] < scores[0]
+    nan = fast.clone()
+    nan[2, 3] = float("nan")
+    assert trajectory_return(nan, goal, None, None, limited) == -math.inf
+    # boxes: the fastest corner pays, so the box's return stays below each of its points'
+    box = interval_trajectory_return(fast - 0.2, fast + 0.2, goal, None, None, limited)
+    assert box < trajectory_return(fast, goal, None, None, limited)
+    for bad in (0.0, -1.0, True, "fast"):
+        with pytest.raises(ValueError, match="speed_limit"):
+            CostConfig(speed_limit=bad)
+    with pytest.raises(ValueError, match="speed_penalty"):
+        CostConfig(speed_penalty=-1.0)

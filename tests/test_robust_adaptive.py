@@ -234,6 +234,10 @@ def test_methods_prepare_build_and_pickle():
     planner = am.build_adaptive(dataclasses.replace(ctx, artifact=again))
     assert isinstance(planner, RobustAdaptivePlanner) and planner.adaptive.num_axes == am.NUM_AXES
     assert planner.adapt_cost_to_go and planner.adaptive.physical_members
+    assert planner.noisy_speed_limit == am.NOISY_SPEED_LIMIT == 1.5
+    assert am.build_adaptive_half_radius(dataclasses.replace(ctx, artifact=artifact)).noisy_speed_limit == 1.5
+    for build in (am.build_adaptive_full_speed, am.build_adaptive_quiet_half_radius):  # 0.5's planners
+        assert build(dataclasses.replace(ctx, artifact=artifact)).noisy_speed_limit is None
     raw = am.build_adaptive_raw_members(dataclasses.replace(ctx, artifact=artifact))
     assert raw.adapt_cost_to_go and not raw.adaptive.physical_members
     for build in (am.build_adaptive_nominal_lattice, am.build_adaptive_fixed_noise):  # 0.2's versions, kept
@@ -266,6 +270,9 @@ def test_arguments_are_checked(prior):
         _planner(prior, prior_weight=2.0)
     with pytest.raises(TypeError, match="adapt_cost_to_go"):
         _planner(prior, adapt_cost_to_go=1)
+    for bad in (0.0, math.inf, True, "slow"):
+        with pytest.raises(ValueError, match="noisy_speed_limit"):
+            _planner(prior, noisy_speed_limit=bad)
 
 
 def test_rerun_logger_draws_the_set(tmp_path, prior):
@@ -320,17 +327,18 @@ def test_safe_nominal_hull_steps_count_a_box_that_may_touch():
 
 def test_observation_noise_grows_the_margin_and_clean_runs_keep_it(prior):
     # Under the suite's observation noise the planner notices it (anti-correlated innovations),
-    # plans from the filtered state and grows its footprint margin; on clean observations the
-    # cost is the configured one and the planned-from state is the observation itself.
+    # plans from the filtered state, grows its footprint margin and (noisy_speed_limit) limits
+    # its speed; on clean observations the cost is the configured one and the planned-from state
+    # is the observation itself.
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     spec = env_spec("perpendicular")
     for name, noisy in (("obs_noise_severe", True), ("nominal", False)):
-        planner = _planner(prior)
+        planner = _planner(prior, noisy_speed_limit=1.5)
         factory = spec.factory(select(default_suite(), name)[0], seed=TUNING_SEED_BASE + 3, batch_size=2)
         env = factory()
         td = env.reset()
-        for _ in range(12):
+        for _ in range(16):
             out = planner(td)  # the planner has now observed td's observation
             seen = td[K.OBSERVATION].double()
             td = env.step(out)["next"].clone()
@@ -338,6 +346,7 @@ def test_observation_noise_grows_the_margin_and_clean_runs_keep_it(prior):
         planned_from = planner.adaptive.filtered(seen)
         if noisy:
             assert margin > 0.05 and bool((planner.adaptive.observation_noise()[:, :2] > 0).all())
+            assert planner.cost.speed_limit == 1.5 and math.isinf(planner.base_cost.speed_limit)
             assert not torch.equal(planned_from, seen)
             assert (planned_from[:, 4:].norm(dim=-1) - 1).abs().max() < 1e-6  # a unit heading
         else:

@@ -8,6 +8,10 @@ adaptive+robust              grey-box car, offline prior + online confidence    
                              axes + estimate projected to physical cars; noise  progress: estimate);
                              scales from the episode's residuals; state         cost-to-go lattice
                              filtered under observation noise                   of the estimated car
+                                                                                plans slowed to 1.5 m/s
+                                                                                under observation noise
+adaptive+robust/full-speed   the same                                           the same without the
+                                                                                speed limit (0.5's)
 adaptive+robust/nominal-     the same with the nominal car's cost-to-go         the same, nominal
 lattice                      lattice and unprojected members (0.2's version)    lattice
 adaptive+robust/raw-members  adaptive+robust without the members' projection     the same
@@ -60,6 +64,16 @@ its value after 30 s, and the self-normalised radius is ~10 of those): single-st
 differences carry little information at that noise, which is where the method still stalls
 (the better pose did not move the noisy cells: see the README).
 
+The speed limit under observation noise (``NOISY_SPEED_LIMIT``, new in 0.6): recorded
+tuning-seed episodes at sigma 0.15 showed the contacts happening at speed with the filtered
+pose behind the car -- the filter lags a fast car (along-track error -0.04 m on average above
+2.5 m/s, 0 below 1.5), and at the car's top speed its clamped prediction biases the estimated
+speed low (-0.11 m/s), so a car planned at 3 m/s was 0.15-0.2 m further on than the planner
+thought, with a 2-sigma margin of 0.1 m. Where the filtered position's standard deviation
+exceeds ``robust_adaptive.NOISY_POSITION_STD`` the plans pay ``CostConfig.speed_penalty`` per
+m/s over 1.5 m/s (the NMPC baseline's forward cap, which touched once in 30 episodes there);
+the filter then never sees the top speed. Rows without observation noise are unchanged.
+
 The estimated car's lattice (``ADAPT_COST_TO_GO``) and physical members (``PHYSICAL_MEMBERS``):
 the cost-to-go's arcs were the nominal car's, so a car turning wider (wheelbase +25%) shuffled
 at the bay's mouth until the episode ended (first 10 evaluation episodes: 5/10 parked with the
@@ -106,6 +120,10 @@ its uncertainty) where the innovations show observation noise."""
 ADAPT_COST_TO_GO, PHYSICAL_MEMBERS = True, True
 """The cost-to-go lattice of the estimated car, members projected to physical cars (see the
 module docstring)."""
+NOISY_SPEED_LIMIT = 1.5
+"""Speed limit (m/s) of the plans wherever the planner plans from a filtered pose (the noise test
+fired; ``RobustAdaptivePlanner(noisy_speed_limit=...)``): the NMPC baseline's forward cap, not a
+tuned value (see the module docstring; ``adaptive+robust/full-speed`` plans without it)."""
 RADIUS_SCALE = 1.0
 """Factor on the self-normalised radius (1: the theorem's; ``adaptive+robust/half-radius``: 0.5)."""
 HALF_RADIUS = 0.5
@@ -179,10 +197,11 @@ def _check_artifact(ctx: MethodContext, method: str, keys=("fit",)) -> None:
 
 def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter_state: bool = FILTER_STATE,
                    adapt_cost_to_go: bool = ADAPT_COST_TO_GO, physical_members: bool = PHYSICAL_MEMBERS,
-                   radius_scale: float = RADIUS_SCALE, noisy_radius_scale: float | None = None):
+                   radius_scale: float = RADIUS_SCALE, noisy_radius_scale: float | None = None,
+                   noisy_speed_limit: float | None = NOISY_SPEED_LIMIT):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
-    members, noise scales estimated online, the state filtered under observation noise, the
-    lattice of the estimated car)."""
+    members, noise scales estimated online, the state filtered under observation noise and the
+    plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
@@ -194,12 +213,17 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  online_noise=online_noise, filter_state=filter_state,
                                  adapt_cost_to_go=adapt_cost_to_go, physical_members=physical_members,
                                  radius_scale=radius_scale, noisy_radius_scale=noisy_radius_scale,
-                                 compile=ctx.compile)
+                                 noisy_speed_limit=noisy_speed_limit, compile=ctx.compile)
+
+
+def build_adaptive_full_speed(ctx: MethodContext):
+    """``build_adaptive`` without the speed limit under observation noise (0.5's planner)."""
+    return build_adaptive(ctx, noisy_speed_limit=None)
 
 
 def build_adaptive_nominal_lattice(ctx: MethodContext):
     """``build_adaptive`` as in 0.2: the nominal car's lattice, unprojected members."""
-    return build_adaptive(ctx, adapt_cost_to_go=False, physical_members=False)
+    return build_adaptive(ctx, adapt_cost_to_go=False, physical_members=False, noisy_speed_limit=None)
 
 
 def build_adaptive_raw_members(ctx: MethodContext):
@@ -214,13 +238,14 @@ def build_adaptive_half_radius(ctx: MethodContext):
 
 def build_adaptive_quiet_half_radius(ctx: MethodContext):
     """``build_adaptive`` with the radius halved on rows where no observation noise is seen
-    (the full radius where the noise test fires)."""
-    return build_adaptive(ctx, radius_scale=HALF_RADIUS, noisy_radius_scale=RADIUS_SCALE)
+    (the full radius where the noise test fires; as measured in 0.5, without the speed limit)."""
+    return build_adaptive(ctx, radius_scale=HALF_RADIUS, noisy_radius_scale=RADIUS_SCALE, noisy_speed_limit=None)
 
 
 def build_adaptive_fixed_noise(ctx: MethodContext):
     """``build_adaptive`` as first built: the offline noise scales, raw observations (0.2's lattice and members)."""
-    return build_adaptive(ctx, online_noise=False, filter_state=False, adapt_cost_to_go=False, physical_members=False)
+    return build_adaptive(ctx, online_noise=False, filter_state=False, adapt_cost_to_go=False, physical_members=False,
+                          noisy_speed_limit=None)
 
 
 HULL_STEPS = 5
@@ -329,8 +354,11 @@ ADAPTIVE_METHODS = (
     Method("adaptive+robust", "grey-box car, online confidence set (delta 0.05, RLS per episode from a wide "
            "offline prior; noise scales estimated online, state filtered under observation noise) + CEM: "
            "crash if any of 5 physical members touches, progress on the estimate, cost-to-go lattice of the "
-           "estimated car",
+           "estimated car; plans slowed to 1.5 m/s where observation noise is seen",
            build=build_adaptive, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/full-speed", "adaptive+robust without the speed limit under observation noise (0.5's "
+           "planner)",
+           build=build_adaptive_full_speed, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/nominal-lattice", "adaptive+robust as in 0.2: the nominal car's cost-to-go lattice, "
            "members not projected to physical cars",
            build=build_adaptive_nominal_lattice, prepare=prepare_adaptive, env_kinds=("parking",)),

@@ -75,6 +75,13 @@ class CostConfig:
     state, subtracted from the return (0 = off: the plain highway-env goal reward)."""
     cost_to_go: CostToGoConfig = field(default_factory=CostToGoConfig)
     """Lattice / primitive settings of the cost-to-go table (used when the weight is > 0)."""
+    speed_limit: float = math.inf
+    """Predicted speeds (m/s, either gear) above this pay ``speed_penalty`` per m/s at every step
+    (inf = no limit). A soft limit inside the reward floor, so a crash still scores below any
+    speeding trajectory; the robust-adaptive planner sets it where it plans from a filtered pose."""
+    speed_penalty: float = 1.0
+    """Reward per m/s over ``speed_limit`` per step (the goal reward is ~0.1-0.5 per step here, so
+    1 outweighs what driving faster gains on the cost-to-go)."""
 
     def __post_init__(self):
         if len(self.reward_weights) != 6:
@@ -93,6 +100,12 @@ class CostConfig:
             raise ValueError(f"CostConfig.cost_to_go_weight must be finite and >= 0, got {self.cost_to_go_weight}")
         if not isinstance(self.cost_to_go, CostToGoConfig):
             raise TypeError(f"CostConfig.cost_to_go must be a CostToGoConfig, got {type(self.cost_to_go).__name__}")
+        if not (isinstance(self.speed_limit, (int, float)) and not isinstance(self.speed_limit, bool)
+                and self.speed_limit > 0):
+            raise ValueError(f"CostConfig.speed_limit must be a number > 0 (inf = none), got {self.speed_limit!r}")
+        if not (isinstance(self.speed_penalty, (int, float)) and not isinstance(self.speed_penalty, bool)
+                and math.isfinite(self.speed_penalty) and self.speed_penalty >= 0):
+            raise ValueError(f"CostConfig.speed_penalty must be finite and >= 0, got {self.speed_penalty!r}")
 
     @classmethod
     def from_env_config(cls, env_config, **overrides) -> CostConfig:
@@ -165,6 +178,22 @@ def goal_reward(states: torch.Tensor, goal: torch.Tensor, config: CostConfig) ->
     A non-finite state (a model that blew up) gets ``-inf``.
     """
     return _power_reward(goal_distance(states, goal, config), config)
+
+
+def _with_speed_limit(reward: torch.Tensor, speed: torch.Tensor, config: CostConfig) -> torch.Tensor:
+    """``reward - speed_penalty * max(0, speed - speed_limit)``, kept at or above the reward floor
+    (so the crash reward stays below every non-crashing return); ``-inf`` stays ``-inf``."""
+    if not math.isfinite(config.speed_limit):
+        return reward
+    penalised = (reward - config.speed_penalty * (speed - config.speed_limit).clamp_min(0.0))
+    return torch.where(reward == -math.inf, reward, penalised.clamp_min(-config.reward_floor))
+
+
+def step_reward(states: torch.Tensor, goal: torch.Tensor, config: CostConfig) -> torch.Tensor:
+    """Per-step planning reward: :func:`goal_reward` and, with a finite ``speed_limit``, its
+    penalty on the predicted speed."""
+    reward = goal_reward(states, goal, config)
+    return _with_speed_limit(reward, torch.hypot(states[..., 2], states[..., 3]), config)
 
 
 def goal_reward_lower_bound(lo: torch.Tensor, hi: torch.Tensor, goal: torch.Tensor,
@@ -265,7 +294,7 @@ def trajectory_return(states: torch.Tensor, goal: torch.Tensor, obstacles: torch
     Returns ``[...]``.
     """
     config = config or CostConfig()
-    rewards = goal_reward(states, goal.unsqueeze(-2), config)
+    rewards = step_reward(states, goal.unsqueeze(-2), config)
     crashed = None
     if obstacles is not None and config.collision:
         obstacles, obstacles_mask = _over_time(obstacles, obstacles_mask)
@@ -293,6 +322,9 @@ def interval_trajectory_return(lo: torch.Tensor, hi: torch.Tensor, goal: torch.T
     """
     config = config or CostConfig()
     rewards = goal_reward_lower_bound(lo, hi, goal.unsqueeze(-2), config)
+    top_speed = torch.hypot(torch.maximum(lo[..., 2].abs(), hi[..., 2].abs()),
+                            torch.maximum(lo[..., 3].abs(), hi[..., 3].abs()))
+    rewards = _with_speed_limit(rewards, top_speed, config)  # the box's fastest state: still a bound
     crashed = None
     if obstacles is not None and config.collision:
         obstacles, obstacles_mask = _over_time(obstacles, obstacles_mask)

@@ -20,7 +20,7 @@ from torch import nn
 
 from torchrl_park import contract as K
 from torchrl_park.planning.base import PlannerBase
-from torchrl_park.planning.cost import CostConfig, collides, goal_reward
+from torchrl_park.planning.cost import CostConfig, collides, step_reward
 from torchrl_park.planning.fallback import BrakePolicy
 from torchrl_park.planning.rollout import num_members
 
@@ -90,7 +90,7 @@ class DROPPlanner(PlannerBase):
     def _step_reward(self, states, goal, obstacles, mask):
         """Per-member search reward in [0, 1], the plain goal reward in [0, 1], and the crash
         flag, for ``states [K, B, X, 6]``."""
-        plain = (1.0 + goal_reward(states, goal[:, None, :], self.cost) / self.cost.reward_floor).clamp(0.0, 1.0)
+        plain = (1.0 + step_reward(states, goal[:, None, :], self.cost) / self.cost.reward_floor).clamp(0.0, 1.0)
         reward = plain
         terminal = self._terminal_cost(states)
         if terminal is not None:

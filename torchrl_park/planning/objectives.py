@@ -29,8 +29,8 @@ from torchrl_park.planning.cost import (
     cull_obstacles,
     discounted_return,
     footprint_reach,
-    goal_reward,
     interval_trajectory_return,
+    step_reward,
     trajectory_return,
 )
 from torchrl_park.planning.rollout import (
@@ -211,7 +211,7 @@ def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull
     overlap test and no data-dependent branch (the form ``torch.compile`` fuses), with the
     footprint ``size`` (length, width; default ``cost.footprint(cost)``)."""
     nominal = states[0]  # [B, N, H, 6]
-    rewards = goal_reward(nominal, goal[:, None, None, :], cost)  # [B, N, H]
+    rewards = step_reward(nominal, goal[:, None, None, :], cost)  # [B, N, H]
     crashed = None
     if obstacles is not None and cost.collision:
         hit = collides(states, obstacles[:, None, None], None if mask is None else mask[:, None, None], cost,

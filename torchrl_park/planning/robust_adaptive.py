@@ -8,7 +8,8 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
    first call after ``reset()``) restarts from the offline prior instead; by default each
    channel's noise scale is re-estimated from the episode's residuals (``online_noise``) and,
    where the innovations show observation noise, the planner plans from a filtered state with
-   the footprint margin grown by ``MARGIN_SIGMAS`` of its standard deviation (``filter_state``);
+   the footprint margin grown by ``MARGIN_SIGMAS`` of its standard deviation (``filter_state``)
+   and, with ``noisy_speed_limit``, plans slower than that limit (``CostConfig.speed_limit``);
 2. the planner's model becomes the current model set (``AdaptiveCarSet.model_set()``: the
    estimate first, then the set's points, each carrying the row's actuator state);
 3. CEM plans against it with ``SafeNominal`` by default: a candidate crashes when *any*
@@ -58,12 +59,15 @@ from torchrl_park.planning.fallback import BrakePolicy
 from torchrl_park.planning.objectives import Objective, SafeNominal, WorstCase
 from torchrl_park.planning.rollout import rollout_members
 
-__all__ = ["LATTICE_IDENTIFIED", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS", "RobustAdaptivePlanner",
+__all__ = ["LATTICE_IDENTIFIED", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS", "NOISY_POSITION_STD", "RobustAdaptivePlanner",
            "OraclePlanner"]
 
 MARGIN_SIGMAS = 2.0
 """``filter_state``: the footprint margin grows by this many standard deviations of the
 filtered position where the innovations show observation noise (unchanged without noise)."""
+NOISY_POSITION_STD = 0.02
+"""``noisy_speed_limit`` applies once the filtered position's standard deviation exceeds this (m):
+the noise test also fires, with a tiny estimate, in some action-noise episodes."""
 LATTICE_TOLERANCE = 0.075
 """``adapt_cost_to_go``: a row's lattice is rebuilt when the estimate's lattice wheelbase differs
 from the table's by more than this fraction (a rebuild costs ~0.4-0.9 s of one core)."""
@@ -156,7 +160,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  fallback: BrakePolicy | None = None, write_set: bool = True, seed: int = 0,
                  recentre: bool = True, online_noise: bool = True, filter_state: bool = True,
                  adapt_cost_to_go: bool = True, physical_members: bool = True, radius_scale: float = 1.0,
-                 noisy_radius_scale: float | None = None, compile=False):
+                 noisy_radius_scale: float | None = None, noisy_speed_limit: float | None = None, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -167,6 +171,10 @@ class RobustAdaptivePlanner(_TransitionMemory):
                                  physical_members=physical_members, radius_scale=radius_scale,
                                  noisy_radius_scale=noisy_radius_scale)
         adaptive = AdaptiveCarSet(prior, 1, **self._set_options)  # validates the options
+        if noisy_speed_limit is not None and (isinstance(noisy_speed_limit, bool) or not isinstance(
+                noisy_speed_limit, (int, float)) or not 0.0 < noisy_speed_limit < math.inf):
+            raise ValueError(f"noisy_speed_limit must be None or a finite number > 0 (m/s), got {noisy_speed_limit!r}")
+        self.noisy_speed_limit = None if noisy_speed_limit is None else float(noisy_speed_limit)
         super().__init__(adaptive.model_set(), config, cost, objective=objective or SafeNominal(),
                          device=device, fallback=fallback, compile=compile)
         if str(self.device) != "cpu":
@@ -232,9 +240,14 @@ class RobustAdaptivePlanner(_TransitionMemory):
         obs = self.adaptive.filtered(obs.to(torch.float64)).to(obs.dtype)
         # The current state is itself a set under observation noise: every footprint check of
         # this decision grows by MARGIN_SIGMAS standard deviations of the filtered position.
-        extra = MARGIN_SIGMAS * float(self.adaptive.position_std().max()) if self.adaptive.filter_state else 0.0
-        self.cost = self.base_cost if extra == 0.0 else dataclasses.replace(
-            self.base_cost, safety_margin=self.base_cost.safety_margin + extra)
+        std = float(self.adaptive.position_std().max()) if self.adaptive.filter_state else 0.0
+        changes = {"safety_margin": self.base_cost.safety_margin + MARGIN_SIGMAS * std} if std > 0.0 else {}
+        if self.noisy_speed_limit is not None and std > NOISY_POSITION_STD:
+            # ... and the car drives slower there: the pose error grows with speed (the filter
+            # lags a fast car), and a lower speed also keeps the filter off the car's top speed,
+            # where its clamped prediction biases the estimated speed low.
+            changes["speed_limit"] = min(self.base_cost.speed_limit, self.noisy_speed_limit)
+        self.cost = dataclasses.replace(self.base_cost, **changes) if changes else self.base_cost
         plan, ok = super()._plan(obs, goal, obstacles, mask, new_episode)
         if self.write_set:
             lo, hi = self.adaptive.parameter_box()
