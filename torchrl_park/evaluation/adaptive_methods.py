@@ -67,9 +67,9 @@ differences carry little information at that noise, which is where the method st
 The speed limit under observation noise (``NOISY_SPEED_LIMIT``, new in 0.6): recorded
 tuning-seed episodes at sigma 0.15 showed the contacts happening at speed with the filtered
 pose behind the car -- the filter lags a fast car (along-track error -0.04 m on average above
-2.5 m/s, 0 below 1.5), and at the car's top speed its clamped prediction biases the estimated
-speed low (-0.11 m/s), so a car planned at 3 m/s was 0.15-0.2 m further on than the planner
-thought, with a 2-sigma margin of 0.1 m. Where the filtered position's standard deviation
+2.5 m/s, -0.01 m or less below 1.5), and at the car's top speed its clamped prediction biases
+the estimated speed low (-0.11 m/s), so a car driven at 3 m/s was 0.15-0.22 m from where the
+planner thought it was, with a 2-sigma margin of 0.11 m. Where the filtered position's standard deviation
 exceeds ``robust_adaptive.NOISY_POSITION_STD`` the plans pay ``CostConfig.speed_penalty`` per
 m/s over 1.5 m/s (the NMPC baseline's forward cap, which touched once in 30 episodes there);
 the filter then never sees the top speed. Rows without observation noise are unchanged.

@@ -80,8 +80,8 @@ class CostConfig:
     (inf = no limit). A soft limit inside the reward floor, so a crash still scores below any
     speeding trajectory; the robust-adaptive planner sets it where it plans from a filtered pose."""
     speed_penalty: float = 1.0
-    """Reward per m/s over ``speed_limit`` per step (the goal reward is ~0.1-0.5 per step here, so
-    1 outweighs what driving faster gains on the cost-to-go)."""
+    """Reward per m/s over ``speed_limit`` per step. 1 outweighs what the speed buys: 1 m/s more
+    covers 0.1 m more per 0.1 s step, worth 0.15 at the default cost-to-go weight of 1.5 per metre."""
 
     def __post_init__(self):
         if len(self.reward_weights) != 6:

@@ -59,8 +59,8 @@ from torchrl_park.planning.fallback import BrakePolicy
 from torchrl_park.planning.objectives import Objective, SafeNominal, WorstCase
 from torchrl_park.planning.rollout import rollout_members
 
-__all__ = ["LATTICE_IDENTIFIED", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS", "NOISY_POSITION_STD", "RobustAdaptivePlanner",
-           "OraclePlanner"]
+__all__ = ["LATTICE_IDENTIFIED", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS", "NOISY_POSITION_STD",
+           "RobustAdaptivePlanner", "OraclePlanner"]
 
 MARGIN_SIGMAS = 2.0
 """``filter_state``: the footprint margin grows by this many standard deviations of the
