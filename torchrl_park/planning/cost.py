@@ -181,10 +181,9 @@ def goal_reward(states: torch.Tensor, goal: torch.Tensor, config: CostConfig) ->
 
 
 def _with_speed_limit(reward: torch.Tensor, speed: torch.Tensor, config: CostConfig) -> torch.Tensor:
-    """``reward - speed_penalty * max(0, speed - speed_limit)``, kept at or above the reward floor
-    (so the crash reward stays below every non-crashing return); ``-inf`` stays ``-inf``."""
-    if not math.isfinite(config.speed_limit):
-        return reward
+    """``reward - speed_penalty * max(0, speed - speed_limit)`` for a finite limit, kept at or above
+    the reward floor (so the crash reward stays below every non-crashing return); ``-inf`` stays
+    ``-inf``. Callers skip it (and computing ``speed``) when there is no limit."""
     penalised = (reward - config.speed_penalty * (speed - config.speed_limit).clamp_min(0.0))
     return torch.where(reward == -math.inf, reward, penalised.clamp_min(-config.reward_floor))
 
@@ -193,6 +192,8 @@ def step_reward(states: torch.Tensor, goal: torch.Tensor, config: CostConfig) ->
     """Per-step planning reward: :func:`goal_reward` and, with a finite ``speed_limit``, its
     penalty on the predicted speed."""
     reward = goal_reward(states, goal, config)
+    if not math.isfinite(config.speed_limit):  # the default: no speed term on the hot path
+        return reward
     return _with_speed_limit(reward, torch.hypot(states[..., 2], states[..., 3]), config)
 
 
@@ -322,9 +323,10 @@ def interval_trajectory_return(lo: torch.Tensor, hi: torch.Tensor, goal: torch.T
     """
     config = config or CostConfig()
     rewards = goal_reward_lower_bound(lo, hi, goal.unsqueeze(-2), config)
-    top_speed = torch.hypot(torch.maximum(lo[..., 2].abs(), hi[..., 2].abs()),
-                            torch.maximum(lo[..., 3].abs(), hi[..., 3].abs()))
-    rewards = _with_speed_limit(rewards, top_speed, config)  # the box's fastest state: still a bound
+    if math.isfinite(config.speed_limit):  # charged at the box's fastest state: still a bound
+        top_speed = torch.hypot(torch.maximum(lo[..., 2].abs(), hi[..., 2].abs()),
+                                torch.maximum(lo[..., 3].abs(), hi[..., 3].abs()))
+        rewards = _with_speed_limit(rewards, top_speed, config)
     crashed = None
     if obstacles is not None and config.collision:
         obstacles, obstacles_mask = _over_time(obstacles, obstacles_mask)
