@@ -276,6 +276,21 @@ class RecordingError(Exception):
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
+class _StopRequest:
+    """The first SIGINT/SIGTERM of a run (its name), and whether an episode is being recorded.
+
+    Deferral is done here in Python, not with the thread's signal mask: the kernel hands a
+    process-directed signal to any thread that does not block it (the Rerun writer's, torch's),
+    and Python then runs the handler in the main thread anyway, inside the recorded block."""
+
+    def __init__(self):
+        self.name: str | None = None
+        self.recording = 0
+
+
+_STOP = _StopRequest()
+
+
 @contextlib.contextmanager
 def _stop_signals_handled_by(handler):
     """SIGINT and SIGTERM go to ``handler`` while the block runs; the previous handlers after."""
@@ -287,12 +302,24 @@ def _stop_signals_handled_by(handler):
             signal.signal(s, h)
 
 
+@contextlib.contextmanager
 def signals_interrupt():
-    """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread while the block runs."""
+    """While the block runs, the first SIGINT or SIGTERM raises :class:`Interrupted` in the main
+    thread (at the end of the episode being recorded, if one is); repeats are ignored, since
+    the stop is already on its way."""
     def handler(signum, frame):
-        raise Interrupted(signal.Signals(signum).name)
+        if _STOP.name is not None:
+            return
+        _STOP.name = signal.Signals(signum).name
+        if not _STOP.recording:
+            raise Interrupted(_STOP.name)
 
-    return _stop_signals_handled_by(handler)
+    _STOP.name, _STOP.recording = None, 0
+    try:
+        with _stop_signals_handled_by(handler):
+            yield
+    finally:
+        _STOP.name = None
 
 
 def signals_ignored():
@@ -302,14 +329,18 @@ def signals_ignored():
 
 @contextlib.contextmanager
 def signals_deferred():
-    """Hold SIGINT / SIGTERM back while an episode is recorded (its row on disk and in memory
-    together): a signal arriving in between would count a row the file already holds as lost.
-    The held signal is delivered when the block ends."""
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, set(STOP_SIGNALS))
+    """Hold a stop back while an episode is recorded (its row on disk and in memory together): a
+    signal arriving in between would count a row the file already holds as lost. A stop that
+    arrived, during the block or before it (one whose exception a library swallowed, e.g. a
+    C callback's), is raised when the block ends, so a run stops at the latest after the
+    episode it is in."""
+    _STOP.recording += 1
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        _STOP.recording -= 1
+    if _STOP.name is not None and not _STOP.recording:
+        raise Interrupted(_STOP.name)
 
 
 def _b64(tensor) -> str:
@@ -573,26 +604,26 @@ def run(options: Options, experiment: ExperimentSpec) -> Path:
             old.unlink()
     state = {"out": out, "created": created, "log": None, "rerun": None, "rerun_path": None,
              "model": False, "table": None, "started": time.perf_counter()}
-    try:
-        with signals_interrupt():
+    with signals_interrupt():  # around the handlers too: a second Ctrl-C cannot cut them short
+        try:
             _run(options, experiment, state)
-    except (Interrupted, KeyboardInterrupt) as stop:
-        name = getattr(stop, "signal_name", "SIGINT")
-        with signals_ignored():
-            finish(options, state, f"interrupted ({name})", 130 if name == "SIGINT" else 143)
-    except ResumeError as error:
-        with signals_ignored():
-            finish(options, state, f"cannot resume ({error})", 2)
-    except RecordingError as error:
-        with signals_ignored():
-            finish(options, state, f"the Rerun file could not be written ({error})", 1, rerun_failed=True)
-    except OSError as error:
-        with signals_ignored():
-            finish(options, state, f"a write failed ({describe_os_error(error)})", 1)
-    except BaseException:
-        with signals_ignored():
-            finish(options, state, None, None)
-        raise
+        except (Interrupted, KeyboardInterrupt) as stop:
+            name = getattr(stop, "signal_name", "SIGINT")
+            with signals_ignored():
+                finish(options, state, f"interrupted ({name})", 130 if name == "SIGINT" else 143)
+        except ResumeError as error:
+            with signals_ignored():
+                finish(options, state, f"cannot resume ({error})", 2)
+        except RecordingError as error:
+            with signals_ignored():
+                finish(options, state, f"the Rerun file could not be written ({error})", 1, rerun_failed=True)
+        except OSError as error:
+            with signals_ignored():
+                finish(options, state, f"a write failed ({describe_os_error(error)})", 1)
+        except BaseException:
+            with signals_ignored():
+                finish(options, state, None, None)
+            raise
     return out
 
 
@@ -795,4 +826,9 @@ def finish(options: Options, state: dict, reason: str | None, code: int | None, 
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except SystemExit:  # the exit code says what was kept: a repeated Ctrl-C while the
+        for stop_signal in STOP_SIGNALS:  # interpreter shuts down must not replace it (-2)
+            signal.signal(stop_signal, signal.SIG_IGN)
+        raise

@@ -116,7 +116,9 @@ def rows_of(folder: Path) -> list[dict]:
 
 def test_sigint_keeps_the_finished_episodes_and_says_where(tmp_path):
     """Ctrl-C after the first episode row: exit 130, one line naming what was kept, the rows on
-    disk, a summary of them, and the Rerun file final only if it holds them."""
+    disk, a summary of them, and the Rerun file final only if it holds them. Ctrl-C is pressed
+    again every 2 s until the process ends, as a user would (once, CI saw a run exit 0 after one
+    SIGINT, with nothing on stderr; the cause was not found): repeats must not change the outcome."""
     import signal
     import time
 
@@ -130,8 +132,16 @@ def test_sigint_keeps_the_finished_episodes_and_says_where(tmp_path):
             break
         time.sleep(0.05)
     assert process.poll() is None, process.communicate()
-    process.send_signal(signal.SIGINT)
-    stdout, stderr = process.communicate(timeout=120)
+    for _ in range(60):
+        process.send_signal(signal.SIGINT)
+        try:
+            stdout, stderr = process.communicate(timeout=2)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    else:
+        process.kill()
+        raise AssertionError("the run did not stop within 120 s of Ctrl-C")
     assert process.returncode == 130, stderr
     lines = stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in stderr, stderr
@@ -145,6 +155,36 @@ def test_sigint_keeps_the_finished_episodes_and_says_where(tmp_path):
         assert "rollouts.rrd" in lines[0] and not (out / "rollouts.rrd.partial").exists()
     else:
         assert (out / "rollouts.rrd.partial").exists() and "rollouts.rrd.partial" in lines[0]
+
+
+def test_a_stop_is_held_back_while_an_episode_is_recorded_and_raised_after(recipe):
+    """A signal inside the recorded block raises only when the block ends; one whose exception a
+    library swallowed is raised at the next episode boundary; repeats change nothing; outside a
+    run nothing is raised."""
+    import os
+    import signal
+
+    with recipe.signals_interrupt():
+        done = []
+        with pytest.raises(recipe.Interrupted) as stop:
+            with recipe.signals_deferred():
+                os.kill(os.getpid(), signal.SIGTERM)
+                os.kill(os.getpid(), signal.SIGINT)
+                done.append("the rest of the block")
+        assert done == ["the rest of the block"] and stop.value.signal_name == "SIGTERM"
+
+    with recipe.signals_interrupt():
+        try:  # a C callback, say, swallows the exception
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):
+                pass
+        except recipe.Interrupted:
+            pass
+        with pytest.raises(recipe.Interrupted):
+            with recipe.signals_deferred():
+                pass
+    with recipe.signals_deferred():  # no run, no stop
+        pass
 
 
 def test_a_full_disk_stops_cleanly_with_the_rows_written_so_far(recipe, tmp_path, capsys, monkeypatch):
