@@ -218,7 +218,12 @@ def test_nmpc_falls_back_on_a_tiny_time_budget(nmpc):
 
 
 def test_nmpc_short_episode_through_the_harness(nmpc):
-    _, policy = nmpc
+    """Twelve decisions through evaluate_policy: finite bounded actions, no contact, mostly
+    solved. The CPU budgets are generous here: the default 1 s cold start needs ~1.25 s on a
+    slow day (then every decision falls back); speed belongs to the benchmarks."""
+    module, _ = nmpc
+    car = ParkingEnv("perpendicular").config
+    policy = module.NonlinearMPCPolicy(car.dynamics, car.dt, module.NMPCConfig(max_cpu_time=2.0, cold_cpu_time=10.0))
     metrics, rollouts = evaluate_policy(lambda: ParkingEnv("perpendicular"), policy, 1,
                                         seed=1_000_000, max_steps=12, progress=False)
     actions = rollouts[0][K.ACTION]

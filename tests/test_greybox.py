@@ -258,7 +258,53 @@ def test_bad_inputs_name_the_argument():
     with pytest.raises(ValueError, match="theta_lo"):
         interval_rollout(torch.ones(7), torch.zeros(7), torch.zeros(6), torch.zeros(6),
                          torch.zeros(2, 2), torch.zeros(2), torch.zeros(2))
+    from torchrl_park.models.greybox import GreyBoxConfig
     with pytest.raises(ValueError, match="substeps"):
-        from torchrl_park.models.greybox import GreyBoxConfig
         GreyBoxConfig(substeps=0)
+    for bad in (-0.1, float("nan"), True):
+        with pytest.raises(ValueError, match="command_noise"):
+            GreyBoxConfig(command_noise=bad)
     assert math.isfinite(float(GenericCar().theta().sum()))
+
+
+def test_expected_clipped_command_is_the_mean_of_the_clipped_noisy_command():
+    """Against 400k draws of clip(u + e): within 2e-3 everywhere; full lock is weakened by
+    sigma / sqrt(2 pi); sigma 0 is the plain clip."""
+    from torchrl_park.models.greybox import expected_clipped_command
+
+    g = torch.Generator().manual_seed(0)
+    u = torch.linspace(-1.3, 1.3, 27, dtype=torch.float64)
+    for sigma in (0.1, 0.25, 0.5):
+        draws = (u.clamp(-1, 1)[:, None] + sigma * torch.randn(27, 400_000, generator=g, dtype=torch.float64))
+        assert torch.allclose(expected_clipped_command(u, sigma), draws.clamp(-1, 1).mean(1), atol=2e-3)
+        assert float(expected_clipped_command(torch.tensor(1.0, dtype=torch.float64), sigma)) == pytest.approx(
+            1 - sigma / math.sqrt(2 * math.pi), abs=1e-5)  # the far bound adds < 1e-5
+    assert torch.equal(expected_clipped_command(u, 0.0), u.clamp(-1, 1))
+
+
+def test_a_model_told_of_command_noise_drives_with_the_expected_command():
+    """greybox_step with command_noise equals the noise-free step on the expected clipped
+    command (the loop reference too), and turns less at full lock than without it."""
+    from torchrl_park.models.greybox import (
+        GreyBoxConfig,
+        _greybox_step_loop,
+        expected_clipped_command,
+        greybox_step,
+    )
+
+    g = torch.Generator().manual_seed(1)
+    theta = GenericCar().theta()[None].repeat(16, 1)
+    obs = torch.randn(16, 6, generator=g, dtype=torch.float64)
+    obs[:, 2:4] = obs[:, 2:4].abs() + 1.0  # moving forwards
+    obs[:, 4:] = torch.tensor([1.0, 0.0], dtype=torch.float64)
+    obs[:, 3] = 0.0
+    act = torch.ones(16, 2, dtype=torch.float64)
+    s = torch.ones(16, 2, dtype=torch.float64)
+    noisy = GreyBoxConfig(command_noise=0.25)
+    told, told_s = greybox_step(theta, obs, act, s, noisy)
+    plain, plain_s = greybox_step(theta, obs, expected_clipped_command(act, 0.25), s, GreyBoxConfig())
+    assert torch.allclose(told, plain, atol=1e-12) and torch.allclose(told_s, plain_s, atol=1e-12)
+    loop, loop_s = _greybox_step_loop(theta, obs, act, s, noisy)
+    assert torch.allclose(told, loop, atol=1e-12) and torch.allclose(told_s, loop_s, atol=1e-12)
+    full, _ = greybox_step(theta, obs, act, s, GreyBoxConfig())
+    assert bool((told[:, 5] < full[:, 5]).all())  # less yaw at full lock (sin of the heading)

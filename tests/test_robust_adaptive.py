@@ -246,6 +246,15 @@ def test_methods_prepare_build_and_pickle():
     hull = am.build_adaptive_hull(dataclasses.replace(ctx, artifact=artifact))
     assert isinstance(hull.objective, SafeNominal) and hull.objective.hull_steps == am.HULL_STEPS
     assert isinstance(am.build_told(ctx), OraclePlanner)
+    from torchrl_park.evaluation.mismatch import default_suite, select
+
+    severe = select(default_suite(), ["action_noise_severe"])[0]
+    told_noise = am.build_adaptive_told_action_noise(
+        dataclasses.replace(ctx, artifact=artifact, eval_env_factory=spec.factory(severe)))
+    assert told_noise.prior.config.command_noise == severe.action_noise == 0.25
+    assert planner.prior.config.command_noise == 0.0 and artifact["fit"]["config"].get("command_noise", 0.0) == 0.0
+    with pytest.raises(ValueError, match="evaluation env"):
+        am.build_adaptive_told_action_noise(dataclasses.replace(ctx, artifact=artifact))
     pickle.dumps(am.ADAPTIVE_METHODS)
     with pytest.raises(ValueError, match="artifact"):
         am.build_adaptive(ctx)

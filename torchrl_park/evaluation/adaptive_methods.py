@@ -248,6 +248,20 @@ def build_adaptive_fixed_noise(ctx: MethodContext):
                           noisy_speed_limit=None)
 
 
+def build_adaptive_told_action_noise(ctx: MethodContext):
+    """``build_adaptive`` told the evaluation condition's action-noise level: its grey-box car
+    drives with the expected clipped command (``GreyBoxConfig.command_noise``). What knowing the
+    actuator noise is worth, as ``oracle+told`` is for the car; not a deployable method."""
+    import dataclasses
+
+    _check_artifact(ctx, "adaptive+robust/told-action-noise")
+    if ctx.eval_env_factory is None:
+        raise ValueError("adaptive+robust/told-action-noise needs the job's evaluation env (its perturbation)")
+    fit = ctx.artifact["fit"]
+    told = {**fit, "config": {**fit["config"], "command_noise": float(ctx.eval_env_factory.perturbation.action_noise)}}
+    return build_adaptive(dataclasses.replace(ctx, artifact={**ctx.artifact, "fit": told}))
+
+
 HULL_STEPS = 5
 """``adaptive+robust+hull``: the first 0.5 s of every candidate also checked on the sound box."""
 
@@ -377,6 +391,9 @@ ADAPTIVE_METHODS = (
     Method("adaptive+robust+hull", "adaptive+robust/fixed-noise, and the first 0.5 s of each candidate checked on the "
            "sound box of the whole parameter set (any point touching = crash)",
            build=build_adaptive_hull, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/told-action-noise", "adaptive+robust told the condition's action-noise level: its car "
+           "model drives with the expected clipped command (a diagnostic of what knowing it is worth)",
+           build=build_adaptive_told_action_noise, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("oracle+told", "the episode's true car (lag included; privileged car_params key) + improved CEM",
            build=build_told, env_kinds=("parking",), env_changes=(("expose_car", True),)),
     Method("rs+tracker+filter", "rs+tracker planning and tracking from the grey-box car's filtered state "

@@ -60,7 +60,7 @@ __all__ = [
     "theta_from_dynamics", "lag_weight", "lag_from_weight", "filter_rate", "clamp_theta", "physical_parameters",
     "bicycle_turn", "lattice_wheelbase", "physical_theta",
     "transition_features", "actuator_states", "one_step_errors", "calibrate_step_error", "episodes_from_dataset", "fit_greybox",
-    "greybox_step", "GreyBoxModelSet", "interval_step", "interval_rollout",
+    "greybox_step", "expected_clipped_command", "GreyBoxModelSet", "interval_step", "interval_rollout",
     "GreyBoxIntervalPredictor", "lpv_interval_step", "simulate_free_motion", "dataset_from_rollouts",
     "param_boxes", "step_coefficients", "fit_to_dict", "fit_from_dict", "ExactCarSet",
 ]
@@ -80,6 +80,13 @@ class GreyBoxConfig:
     """Forward speed limit (m/s)."""
     max_reverse_speed: float = 2.0
     """Reverse speed limit (m/s)."""
+    command_noise: float = 0.0
+    """Standard deviation of Gaussian noise on each normalised command before the car clips it
+    to [-1, 1] (0: none). With it the model drives with the expected clipped command
+    (:func:`expected_clipped_command`): a command at full lock or full brake is weakened on
+    average and never strengthened, so the car turns wider and brakes softer than the command
+    says. Used where the model predicts (``greybox_step``: the planner's members, the filter,
+    the online residual scales); the least-squares features keep the commanded action."""
 
     def __post_init__(self):
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
@@ -91,6 +98,9 @@ class GreyBoxConfig:
         for name in ("max_speed", "max_reverse_speed"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"GreyBoxConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        noise = self.command_noise
+        if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not (math.isfinite(noise) and noise >= 0):
+            raise ValueError(f"GreyBoxConfig.command_noise must be a finite number >= 0, got {noise!r}")
 
 
 @dataclass(frozen=True)
@@ -334,6 +344,20 @@ def step_coefficients(theta: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig
             "roll": roll, "neg_roll": -roll, "slip": t[..., 6], "q_pow": q[..., None] ** k}
 
 
+def expected_clipped_command(command: torch.Tensor, sigma: float) -> torch.Tensor:
+    """``E[clip(u + e, -1, 1)]`` for ``e ~ N(0, sigma^2)`` per component (``u`` clipped first):
+    ``u - sigma g((u - 1) / sigma) + sigma g((-1 - u) / sigma)`` with ``g(z) = z Phi(z) + phi(z)``
+    (``E[max(x, 0)]`` of a unit normal shifted by ``z``). ``sigma == 0``: the clipped command."""
+    u = command.clamp(-1.0, 1.0)
+    if sigma <= 0:
+        return u
+
+    def g(z):
+        return z * torch.special.ndtr(z) + torch.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi)
+
+    return u - sigma * g((u - 1.0) / sigma) + sigma * g((-1.0 - u) / sigma)
+
+
 def greybox_step(theta: torch.Tensor, observation: torch.Tensor, action: torch.Tensor,
                  actuator: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig(),
                  q: torch.Tensor | None = None, coefficients: dict | None = None
@@ -349,7 +373,7 @@ def greybox_step(theta: torch.Tensor, observation: torch.Tensor, action: torch.T
     dtype = observation.dtype
     co = coefficients if coefficients is not None else step_coefficients(theta, config, q)
     obs = observation.to(torch.float64)
-    c = action.to(torch.float64).clamp(-1.0, 1.0)
+    c = expected_clipped_command(action.to(torch.float64), config.command_noise)
     s = actuator.to(torch.float64)
     n, dt = config.substeps, config.dt
     h = dt / n
@@ -389,7 +413,7 @@ def _greybox_step_loop(theta: torch.Tensor, observation: torch.Tensor, action: t
     dtype = observation.dtype
     t = clamp_theta(theta.to(torch.float64))
     obs = observation.to(torch.float64)
-    c = action.to(torch.float64).clamp(-1.0, 1.0)
+    c = expected_clipped_command(action.to(torch.float64), config.command_noise)
     s = actuator.to(torch.float64)
     if q is None:
         q = filter_rate(t, config)
