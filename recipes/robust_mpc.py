@@ -1,25 +1,30 @@
 """The main job: one method of the catalogue on one env: collect, fit, plan, park, report.
 
-    python recipes/robust_mpc.py                      # defaults: ensemble+robust on perpendicular
+    python recipes/robust_mpc.py                      # defaults: adaptive+robust on perpendicular
+    python recipes/robust_mpc.py --perturbation unknown_car   # a car no model was fitted on
     python recipes/robust_mpc.py --method interval --ensemble-size 3
     python recipes/robust_mpc.py --env parking-v0 --method notebook
     python recipes/robust_mpc.py --help
 
 The run is exactly one job of ``recipes/benchmark.py`` (same env construction, data, fitting,
-planner presets and evaluation episodes: the same numbers for the same method, env, seed and
-episodes); ``--model/--planner/--ensemble-size/--noise-*/--horizon/...`` change fields of the
-method, and a combination in which one of them would be ignored is refused.
+planner presets and evaluation episodes: the same numbers for the same method, env, condition,
+seed and episodes). Any method of the catalogue runs here; for the world-model methods
+``--model/--planner/--ensemble-size/--noise-*/--horizon/...`` change fields of the method, and a
+combination in which one of them would be ignored is refused (so is any of them with a method
+that is not a world model + planner experiment, e.g. ``adaptive+robust``).
 
 Writes to the output folder: rollouts.rrd (open with ``rerun <folder>/rollouts.rrd``),
-loss_curves.png, trajectories.png, results.md, results.csv (one row per evaluation episode),
-model_errors.md, config.json and the fitted model (model.pt).
+trajectories.png, results.md, results.csv (one row per evaluation episode), config.json, and
+what the method fitted: model.pt, loss_curves.png and model_errors.md for a world model, or
+prepared.pt (e.g. the grey-box prior of ``adaptive+robust``) for a method with its own
+prepare step.
 
 Nothing finished is lost: each episode's row is appended to results.csv (and its path to
 trajectories.jsonl) as it ends. Ctrl-C, SIGTERM or a write error (a full disk) stops the run
 with one line saying what was kept and where; results.md then summarises the finished
 episodes, and rollouts.rrd gets its final name only if it holds all of them (else it stays
 rollouts.rrd.partial). ``--resume --out <folder>`` continues such a run with the same options:
-it reuses model.pt and the finished batches of episodes (the planner's random state is saved
+it reuses model.pt (or prepared.pt) and the finished batches of episodes (the planner's random state is saved
 at every batch boundary, in resume.json), so its rows equal an uninterrupted run's; the
 resumed episodes are logged to rollouts-from-<k>.rrd.
 
@@ -45,23 +50,37 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from torchrl_park import validation as V
-from torchrl_park.envs.registry import ENV_NAMES  # NumPy + pymunk: no torch
+from torchrl_park.envs.registry import (  # NumPy + pymunk: no torch
+    ENV_NAMES,
+    HIGHWAY_KIND,
+    PARKING_KIND,
+    PARKING_SCENARIOS,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from torchrl_park.evaluation.experiment import ExperimentSpec
     from torchrl_park.evaluation.methods import Method
 
-DEFAULT_METHOD = "ensemble+robust"
+DEFAULT_METHODS = {"parking": "adaptive+robust", "highway": "ensemble+robust"}
+"""The main job's method per env kind (README, "Robust-adaptive control on unknown cars": the
+online confidence set collides least across the mismatch suite and is the only set planner that
+parks on ``parallel``); on highway-env ensemble+robust: the grey-box car models ParkingEnv's car,
+and its calibration drives random cars, which highway-env cannot."""
 
 
 @dataclass
 class Options:
-    method: str = DEFAULT_METHOD
-    """A method of the catalogue (torchrl_park.evaluation.catalogue): notebook, residual+cem,
-    residual+noise+cem, prior+cem, ensemble+robust, interval, drop, oracle+cem, oracle+robust."""
+    method: str | None = None
+    """A method of the catalogue (torchrl_park.evaluation.catalogue), e.g. adaptive+robust,
+    ensemble+robust, prior+cem, interval, drop, notebook, oracle+cem, rs+tracker, nmpc, sac+her;
+    None = adaptive+robust on a ParkingEnv lot, ensemble+robust on parking-v0."""
     env: str = "perpendicular"
     """Where to park: a ParkingEnv scenario (empty, parallel, perpendicular, pillars) or
     parking-v0 (highway-env's parking task through HighwayParkingEnv)."""
+    perturbation: str = "nominal"
+    """The evaluation car: nominal, a condition of the mismatch suite (e.g. wheelbase_severe,
+    obs_noise_severe, combined_severe) or unknown_car (a new random car every episode); models
+    are always fitted on the nominal car."""
     planner: str | None = None
     """Change the method's planner: cem (nominal objective), robust (worst case over the model
     set), interval (interval-hull lower bound), drop (optimistic tree search). None = the method's."""
@@ -119,30 +138,69 @@ class Options:
     """Progress bars for collection, fitting and episodes."""
 
 
-OUTPUTS = ("config.json", "model.pt", "model_errors.md", "loss_curves.png", "results.csv", "results.md",
+OUTPUTS = ("config.json", "model.pt", "prepared.pt", "model_errors.md", "loss_curves.png", "results.csv", "results.md",
            "trajectories.jsonl", "trajectories.png", "resume.json", "rollouts.rrd", "rollouts.rrd.partial")
 """What a run writes (``rollouts-from-<k>.rrd`` too); --overwrite removes these first."""
 RESUME_FREE = ("out", "overwrite", "resume", "progress", "rerun")
 """Options a resumed run may change; every other one must equal the interrupted run's."""
+PREPARED = "prepared.pt"
+"""The prepare step's artifact of a method that is not a world-model experiment (--resume reuses it)."""
 CHANGES = ("model", "planner", "ensemble_size", "num_transitions", "horizon", "population", "iterations")
 """Options that change fields of the method's experiment."""
 
 
-def experiment_of(options: Options) -> ExperimentSpec:
-    """The method's experiment with the options' changes; ValueError naming an ignored option.
-    (Imports the catalogue, i.e. torch: run :func:`check_options` first.)"""
+def method_name(options: Options) -> str:
+    """``--method``, or the env kind's default (``DEFAULT_METHODS``)."""
+    if options.method is not None:
+        return options.method
+    return DEFAULT_METHODS[PARKING_KIND if options.env in PARKING_SCENARIOS else HIGHWAY_KIND]
+
+
+def experiment_of(options: Options) -> ExperimentSpec | None:
+    """The method's experiment with the options' changes, or None for a method that is not one
+    (``adaptive+robust``, the baselines); ValueError naming an ignored option, a method that does
+    not run on the env, or its missing extra. (Imports the catalogue, i.e. torch: run
+    :func:`check_options` first.)"""
     import torchrl_park.evaluation.catalogue  # noqa: F401  (registers the catalogue methods)
     from torchrl_park.evaluation.methods import METHODS
 
-    V.choice("method", options.method, [name for name, m in METHODS.items() if m.experiment is not None])
-    base = METHODS[options.method].experiment
+    name = V.choice("method", method_name(options), list(METHODS))
+    method = METHODS[name]
+    kind = PARKING_KIND if options.env in PARKING_SCENARIOS else HIGHWAY_KIND
+    if not method.supports(kind):
+        raise V.OptionError(f"--method {name!r} runs on {', '.join(method.env_kinds)} envs only, not on "
+                            f"--env {options.env!r} ({kind})")
+    missing = method.missing()
+    if missing:
+        raise V.OptionError(f"--method {name!r} needs {', '.join(missing)}: pip install -e \".[{method.extra}]\"")
     changes = {k: getattr(options, k) for k in CHANGES if getattr(options, k) is not None}
+    check_noise(options)
+    if method.experiment is None:
+        given = [*changes, *(["noise_sigma", "noise_epsilon"] if options.noise_sigma > 0 else [])]
+        if given:
+            raise V.OptionError(f"--{given[0].replace('_', '-')} changes a world-model experiment; --method "
+                                f"{name!r} is not one (its settings are its build function's): drop "
+                                f"{', '.join('--' + g.replace('_', '-') for g in given)}")
+        return None
     if options.model == "oracle" and options.ensemble_size is None:
         changes["ensemble_size"] = 1
-    check_noise(options)
     if options.noise_sigma > 0:
         changes["obs_noise"] = changes["action_noise"] = (options.noise_sigma, options.noise_epsilon)
-    return base.replace(**changes)
+    return method.experiment.replace(**changes)
+
+
+def perturbation_of(options: Options):
+    """The evaluation condition ``--perturbation`` names (the benchmark's selectable conditions)."""
+    from torchrl_park.evaluation.mismatch import default_suite, unknown_car
+
+    conditions = {p.name: p for p in [*default_suite(), unknown_car()]}
+    condition = conditions[V.choice("perturbation", options.perturbation, list(conditions))]
+    kind = PARKING_KIND if options.env in PARKING_SCENARIOS else HIGHWAY_KIND
+    if not condition.applies_to(kind):
+        noise = [name for name, p in conditions.items() if p.applies_to(kind)]
+        raise V.OptionError(f"--perturbation {options.perturbation!r} changes the car, which --env "
+                            f"{options.env!r} does not expose; allowed there: {', '.join(noise)}")
+    return condition
 
 
 def check_noise(options: Options) -> None:
@@ -178,8 +236,9 @@ def check_options(options: Options) -> None:
     last (its check may load the CUDA driver). The method's name and the rules between the
     experiment's fields are :func:`experiment_of`'s (the catalogue imports torch)."""
     V.choice("env", options.env, ENV_NAMES)
-    if not isinstance(options.method, str) or not options.method.strip():
+    if options.method is not None and (not isinstance(options.method, str) or not options.method.strip()):
         raise V.OptionError(f"--method must name a catalogue method, got {options.method!r}")
+    perturbation_of(options)
     V.choice("planner", options.planner, V.PLANNER_KINDS, none=True)
     V.choice("model", options.model, V.MODEL_KINDS, none=True)
     V.positive_int("ensemble_size", options.ensemble_size, none=True)
@@ -207,17 +266,18 @@ def check_options(options: Options) -> None:
     V.device("device", options.device)
 
 
-def validate(options: Options) -> ExperimentSpec:
-    """Fail before any work, naming the option and its allowed values; the run's experiment."""
+def validate(options: Options) -> ExperimentSpec | None:
+    """Fail before any work, naming the option and its allowed values; the run's experiment
+    (None for a method that is not a world-model experiment)."""
     check_options(options)
     return experiment_of(options)
 
 
-def method_of(options: Options, experiment: ExperimentSpec) -> Method:
+def method_of(options: Options, experiment: ExperimentSpec | None) -> Method:
     """The catalogue's method, or a renamed copy when an option changed its experiment."""
     from torchrl_park.evaluation.methods import METHODS, Method
 
-    method = METHODS[options.method]
+    method = METHODS[method_name(options)]
     if experiment == method.experiment:
         return method
     changed = [f"{f.name}={getattr(experiment, f.name)}" for f in dataclasses.fields(experiment)
@@ -590,7 +650,52 @@ def prepare_or_reuse(options: Options, experiment, env, job, out: Path, resumed:
     return dataclasses.replace(job, artifact=artifact), artifact
 
 
-def run(options: Options, experiment: ExperimentSpec) -> Path:
+def prepared_or_reuse(options: Options, job, out: Path, resumed: bool):
+    """The job with its prepare step's artifact (a method that is not a world-model experiment:
+    e.g. ``adaptive+robust``'s grey-box prior), reused from prepared.pt on --resume, else
+    prepared as the benchmark prepares it and saved atomically."""
+    import torch
+
+    from torchrl_park.evaluation.runner import prepare_job
+    from torchrl_park.io import atomic_open
+    from torchrl_park.models.checkpoint import torch_load_error_reason
+
+    path = out / PREPARED
+    if resumed and path.is_file():
+        try:
+            saved = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as error:  # unpickling, truncation, a foreign file
+            raise ResumeError(f"{path} cannot be loaded safely ({torch_load_error_reason(error)}); "
+                              "rerun without --resume") from None
+        if not isinstance(saved, dict) or not {"options", "artifact"} <= set(saved):
+            raise ResumeError(f"{path} is not a prepared artifact of this recipe; rerun without --resume")
+        differ = config_differences(options, saved["options"])
+        if differ:
+            raise ResumeError(f"{path} was prepared with other options: {'; '.join(differ)}")
+        print(f"Resuming: reusing the prepared artifact in {path}", flush=True)
+        return dataclasses.replace(job, artifact=saved["artifact"]), saved["artifact"]
+    artifact = prepare_job(job)  # seeded from (method, env, seed), as the benchmark's prepare phase
+    with atomic_open(path, "wb") as handle:
+        torch.save({"options": dataclasses.asdict(options), "artifact": artifact}, handle)
+    return dataclasses.replace(job, artifact=artifact), artifact
+
+
+def prepared_summary(artifact) -> list[dict]:
+    """The numbers of a prepare step's artifact, one row per group, for results.md."""
+    if not isinstance(artifact, dict):
+        return []
+    number = (int, float)
+    top = {k: v for k, v in artifact.items() if isinstance(v, number) and not isinstance(v, bool)}
+    rows = [{"": "prepare", **top}] if top else []
+    for key, value in artifact.items():
+        if isinstance(value, dict):
+            values = {k: v for k, v in value.items() if isinstance(v, number) and not isinstance(v, bool)}
+            if values:
+                rows.append({"": key, **values})
+    return rows
+
+
+def run(options: Options, experiment: ExperimentSpec | None) -> Path:
     """Create the output folder (after validation) and run; see :func:`_run` for the job and
     :func:`finish` for what an interrupted or failed run keeps."""
     out = choose_folder(options.out, options.overwrite, options.resume)
@@ -603,7 +708,7 @@ def run(options: Options, experiment: ExperimentSpec) -> Path:
         for old in out.glob("rollouts-from-*.rrd*"):
             old.unlink()
     state = {"out": out, "created": created, "log": None, "rerun": None, "rerun_path": None,
-             "model": False, "table": None, "started": time.perf_counter()}
+             "model": None, "table": None, "started": time.perf_counter()}
     with signals_interrupt():  # around the handlers too: a second Ctrl-C cannot cut them short
         try:
             _run(options, experiment, state)
@@ -634,10 +739,11 @@ def describe_os_error(error: OSError) -> str:
     return f"{error.strerror or error}{where}"
 
 
-def _run(options: Options, experiment: ExperimentSpec, state: dict) -> None:
+def _run(options: Options, experiment: ExperimentSpec | None, state: dict) -> None:
     import torch
 
-    from torchrl_park.envs.registry import NOMINAL, env_spec
+    from torchrl_park import contract as K
+    from torchrl_park.envs.registry import env_spec
     from torchrl_park.evaluation.episodes import evaluate_policy
     from torchrl_park.evaluation.metrics import to_markdown, write_text_atomic
     from torchrl_park.evaluation.runner import Job, build_job_policy
@@ -651,7 +757,7 @@ def _run(options: Options, experiment: ExperimentSpec, state: dict) -> None:
     method = method_of(options, experiment)
     env = env_spec(options.env, options.max_steps)
     state.update(method=method, env=env)
-    job = Job(method, options.env, options.seed, NOMINAL, num_episodes=options.episodes,
+    job = Job(method, options.env, options.seed, perturbation_of(options), num_episodes=options.episodes,
               eval_seed=eval_seed(options.seed), max_steps=options.max_steps,
               episodes_per_batch=options.batch_episodes, device=options.device, compile=options.compile)
     batch = min(options.batch_episodes, options.episodes)
@@ -666,9 +772,9 @@ def _run(options: Options, experiment: ExperimentSpec, state: dict) -> None:
 
     # 1-2. Data and world model(s): the benchmark's prepare step, seeded the same way (or model.pt).
     errors = []
-    if experiment.learned:
+    if experiment is not None and experiment.learned:
         job, artifact = prepare_or_reuse(options, experiment, env, job, out, options.resume)
-        state["model"] = True
+        state["model"] = "model.pt"
         kind = f"{experiment.model} x{experiment.ensemble_size}"
         plot_loss_curves({kind: {"train": artifact["train_loss"], "val": artifact["val_loss"]}},
                          out / "loss_curves.png", title=f"{kind} world model: MSE per epoch")
@@ -677,11 +783,18 @@ def _run(options: Options, experiment: ExperimentSpec, state: dict) -> None:
                        **{f"pos err@{h} (m)": e["position_error"] for h, e in artifact["val_open_loop"].items()}})
         write_text_atomic("# World-model error on held-out episodes\n\n" + to_markdown(errors),
                           out / "model_errors.md")
+    elif experiment is None and method.prepare is not None:
+        job, artifact = prepared_or_reuse(options, job, out, options.resume)
+        state["model"] = PREPARED
+        state["prepared"] = prepared_summary(artifact)
     state["errors"] = errors
 
-    # 3. The planner, as the env.rollout policy (PlanPreview adds its predicted plan for the logs).
+    # 3. The planner, as the env.rollout policy (PlanPreview adds its predicted plan for the logs,
+    #    unless the planner writes its own: the robust-adaptive one plans from a filtered state).
     _, policy = build_job_policy(job)
-    planner = PlanPreview(policy)
+    out_keys = list(getattr(policy, "out_keys", ()))
+    previews = hasattr(policy, "model") and K.PLAN in out_keys and K.PLAN_STATES not in out_keys
+    planner = PlanPreview(policy) if previews else policy
     if saved is not None:
         restore_random_state(planner, saved)
 
@@ -741,6 +854,10 @@ def write_summary(options: Options, state: dict) -> list[str]:
               f"{min(options.batch_episodes, options.episodes)} episodes that run side by side.", "", table]
     if state.get("errors"):
         report += ["## World model on held-out episodes", "", to_markdown(state["errors"])]
+    if state.get("prepared"):
+        report += ["## What the prepare step fitted", ""]
+        for row in state["prepared"]:
+            report += [to_markdown([row]), ""]
     report += ["## Options", "", "```json", json.dumps(dataclasses.asdict(options), indent=2), "```", ""]
     write_text_atomic("\n".join(report), out / "results.md")
     written = ["results.md"]
@@ -805,7 +922,7 @@ def finish(options: Options, state: dict, reason: str | None, code: int | None, 
         V.remove_created(state["created"], whole=True)
         where = f"nothing was kept (removed {out})"
     elif kept == 0:
-        where = f"no episode finished; {out} keeps {'model.pt' if state['model'] else 'config.json'}"
+        where = f"no episode finished; {out} keeps {state['model'] or 'config.json'}"
     else:
         files = ["results.csv", *written]
         if rrd is not None:

@@ -213,7 +213,7 @@ def test_full_mode_grid_is_the_planned_one():
 
 
 def test_the_main_recipe_runs_the_benchmark_job():
-    """The main job's default method is a catalogue method, built by the same builder: its
+    """The main job's world-model methods are catalogue methods, built by the same builder: its
     policy is the one the benchmark's job builds (same objective, presets, interval bound)."""
     from torchrl_park.evaluation.experiment import ExperimentSpec
     from torchrl_park.planning.objectives import IntervalLowerBound, WorstCase

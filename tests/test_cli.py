@@ -40,6 +40,7 @@ BAD = {
         "--ensemble-size 0", "--num-transitions 50", "--episodes 0", "--max-steps 0", "--horizon 0",
         "--iterations 0", "--batch-episodes 0", "--threads 0", "--population 9", "--population 0",
         "--resume", "--resume --overwrite", "--seed abc", "--bogus", "--episodes 1.5",
+        "--perturbation windy", "--env parking-v0 --perturbation wheelbase_severe",
     ],
     "collect": [
         "--env carla", "--num-transitions 0", "--seed -1", "--action-repeat 0", "--num-envs 0",
@@ -69,10 +70,11 @@ BAD = {
     ],
 }
 CATALOGUE = {
-    "robust_mpc": [("--method nope", "nope"), ("--method brake", "brake"),
+    "robust_mpc": [("--method nope", "nope"), ("--env parking-v0 --method adaptive+robust", "parking-v0"),
+                   ("--horizon 10", "adaptive+robust"),
                    ("--planner drop --horizon 10", "horizon"), ("--method drop --population 50", "population"),
                    ("--method oracle+cem --ensemble-size 3", "ensemble_size"),
-                   ("--planner robust --model residual --ensemble-size 1", "ensemble_size"),
+                   ("--method ensemble+robust --planner robust --model residual --ensemble-size 1", "ensemble_size"),
                    ("--method oracle+cem --num-transitions 500", "num_transitions")],
     "benchmark": [("--methods nope", "nope"), ("--methods nope --method-modules json", "nope")],
 }

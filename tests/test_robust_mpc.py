@@ -30,6 +30,8 @@ def recipe():
     ("--env", "garage", "perpendicular"),
     ("--planner", "mppi", "interval"),
     ("--model", "transformer", "prior_residual"),
+    ("--perturbation", "icy_road", "unknown_car"),
+    ("--method", "mppi", "adaptive+robust"),
 ])
 def test_unknown_option_values_fail_before_any_work(recipe, tmp_path, capsys, flag, value, allowed):
     out = tmp_path / "run"
@@ -45,12 +47,16 @@ def test_impossible_combinations_are_refused(recipe):
     from torchrl_park.evaluation.methods import METHODS
 
     with pytest.raises(ValueError, match="ensemble_size"):
-        recipe.validate(recipe.Options(planner="robust", model="residual", ensemble_size=1))
+        recipe.validate(recipe.Options(method="ensemble+robust", planner="robust", model="residual",
+                                       ensemble_size=1))
     assert recipe.validate(recipe.Options(env="parking-v0", model="oracle")).model == "oracle"
-    assert recipe.validate(recipe.Options(env="parking-v0")).model == "prior_residual"
-    # the default run is the catalogue's ensemble+robust, unchanged
-    assert recipe.validate(recipe.Options()) == METHODS["ensemble+robust"].experiment
+    # the default run: adaptive+robust on a ParkingEnv lot (not an experiment), ensemble+robust on
+    # parking-v0 (highway-env does not expose the car the grey-box set needs), unchanged
+    assert recipe.validate(recipe.Options()) is None
+    assert recipe.method_of(recipe.Options(), None) is METHODS["adaptive+robust"]
+    assert recipe.validate(recipe.Options(env="parking-v0")) == METHODS["ensemble+robust"].experiment
     assert recipe.validate(recipe.Options(method="interval")) == METHODS["interval"].experiment
+    assert recipe.validate(recipe.Options(method="rs+tracker")) is None  # a baseline runs here too
 
 
 @pytest.mark.parametrize("changes, option", [
@@ -60,6 +66,10 @@ def test_impossible_combinations_are_refused(recipe):
     ({"noise_sigma": 0.1}, "noise_epsilon"),
     ({"noise_epsilon": 0.1}, "noise_sigma"),
     ({"method": "oracle+cem", "num_transitions": 500}, "num_transitions"),
+    ({"horizon": 10}, "horizon"),  # the default adaptive+robust is not a world-model experiment
+    ({"method": "adaptive+robust", "noise_sigma": 0.1, "noise_epsilon": 0.2}, "noise-sigma"),
+    ({"env": "parking-v0", "method": "adaptive+robust"}, "parking-v0"),
+    ({"env": "parking-v0", "perturbation": "wheelbase_severe"}, "obs_noise_severe"),
 ])
 def test_options_a_method_would_ignore_are_refused(recipe, tmp_path, capsys, changes, option):
     argv = [item for key, value in changes.items() for item in (f"--{key.replace('_', '-')}", str(value))]
@@ -83,7 +93,7 @@ def test_an_existing_output_folder_is_not_overwritten(recipe, tmp_path):
 
 
 def test_tiny_end_to_end_run_writes_every_output(recipe, tmp_path):
-    out = recipe.main(["--env", "empty", "--model", "oracle", "--planner", "cem", "--episodes", "2",
+    out = recipe.main(["--env", "empty", "--method", "ensemble+robust", "--model", "oracle", "--planner", "cem", "--episodes", "2",
                        "--max-steps", "8", "--population", "20", "--iterations", "1", "--horizon", "10",
                        "--out", str(tmp_path / "run"), "--no-progress", "--threads", "1"])
     for name in ("results.md", "results.csv", "trajectories.png", "config.json", "rollouts.rrd"):
@@ -100,7 +110,7 @@ def test_tiny_end_to_end_run_writes_every_output(recipe, tmp_path):
 
 
 # ---- results survive: interruptions, full disks, resume --------------------------------------
-TINY = ["--env", "empty", "--model", "oracle", "--planner", "cem", "--max-steps", "8", "--population", "20",
+TINY = ["--env", "empty", "--method", "ensemble+robust", "--model", "oracle", "--planner", "cem", "--max-steps", "8", "--population", "20",
         "--iterations", "1", "--horizon", "10", "--no-progress", "--threads", "1"]
 
 
@@ -280,6 +290,52 @@ def test_resume_gives_the_rows_of_an_uninterrupted_run(recipe, tmp_path, capsys,
     # nothing left to do: the summary is rewritten, the rows stay
     recipe.main([*argv, "--out", str(part), "--resume"])
     assert rows_of(part) == rows_of(whole)
+
+
+def test_the_default_robust_adaptive_run_on_an_unknown_car_resumes_with_its_prepared_prior(
+        recipe, tmp_path, capsys, monkeypatch):
+    """The default method (not a world-model experiment): its prepare step's grey-box prior is
+    kept in prepared.pt and summarised in results.md, the online set reaches the Rerun file, and
+    --resume reuses the prior and the finished episodes: the rows of an uninterrupted run."""
+    argv = ["--env", "empty", "--perturbation", "unknown_car", "--max-steps", "6", "--no-progress",
+            "--threads", "1", "--episodes", "2", "--batch-episodes", "1"]
+    whole = recipe.main([*argv, "--out", str(tmp_path / "whole")])
+    assert (whole / "prepared.pt").is_file() and not (whole / "model.pt").exists()
+    report = (whole / "results.md").read_text()
+    assert "# robust_mpc: adaptive+robust on empty" in report and "What the prepare step fitted" in report
+    assert "wheelbase" in report
+    from rerun.chunk import RrdReader
+
+    entities = {chunk.entity_path for chunk in RrdReader(whole / "rollouts.rrd").stream()}
+    for name in ("metrics/set/yaw_cmd/estimate", "metrics/set/yaw_cmd/lo", "plan/hull", "plan/chosen"):
+        assert f"/episodes/0/{name}" in entities, (name, sorted(entities))
+
+    real = recipe.EpisodeLog.log_rollout
+
+    def stop_at_one(self, rollout, episode_index):
+        if self.first + episode_index == 1:
+            raise recipe.Interrupted("SIGTERM")
+        return real(self, rollout, episode_index)
+
+    monkeypatch.setattr(recipe.EpisodeLog, "log_rollout", stop_at_one)
+    part = tmp_path / "part"
+    with pytest.raises(SystemExit) as stop:
+        recipe.main([*argv, "--out", str(part)])
+    assert stop.value.code == 143 and "kept 1 of 2 episodes" in capsys.readouterr().err
+    monkeypatch.setattr(recipe.EpisodeLog, "log_rollout", real)
+
+    def no_prepare(*args, **kwargs):
+        raise AssertionError("--resume prepared the prior again")
+
+    monkeypatch.setattr("torchrl_park.evaluation.runner.prepare_job", no_prepare)
+    recipe.main([*argv, "--out", str(part), "--resume"])
+    assert "reusing the prepared artifact" in capsys.readouterr().out
+    assert rows_of(part) == rows_of(whole)
+    (part / "prepared.pt").write_bytes(b"not a checkpoint")
+    (part / "results.csv").write_text((part / "results.csv").read_text().splitlines()[0] + "\n")
+    with pytest.raises(SystemExit) as stop:
+        recipe.main([*argv, "--out", str(part), "--resume"])
+    assert stop.value.code == 2 and "prepared.pt cannot be loaded safely" in capsys.readouterr().err
 
 
 def test_resume_refuses_other_options_naming_them(recipe, tmp_path, capsys):
