@@ -149,11 +149,16 @@ CHANGES = ("model", "planner", "ensemble_size", "num_transitions", "horizon", "p
 """Options that change fields of the method's experiment."""
 
 
+def env_kind(name: str) -> str:
+    """``parking`` (a ParkingEnv scenario) or ``highway`` (a highway-env variant)."""
+    return PARKING_KIND if name in PARKING_SCENARIOS else HIGHWAY_KIND
+
+
 def method_name(options: Options) -> str:
     """``--method``, or the env kind's default (``DEFAULT_METHODS``)."""
     if options.method is not None:
         return options.method
-    return DEFAULT_METHODS[PARKING_KIND if options.env in PARKING_SCENARIOS else HIGHWAY_KIND]
+    return DEFAULT_METHODS[env_kind(options.env)]
 
 
 def experiment_of(options: Options) -> ExperimentSpec | None:
@@ -166,10 +171,10 @@ def experiment_of(options: Options) -> ExperimentSpec | None:
 
     name = V.choice("method", method_name(options), list(METHODS))
     method = METHODS[name]
-    kind = PARKING_KIND if options.env in PARKING_SCENARIOS else HIGHWAY_KIND
-    if not method.supports(kind):
-        raise V.OptionError(f"--method {name!r} runs on {', '.join(method.env_kinds)} envs only, not on "
-                            f"--env {options.env!r} ({kind})")
+    if not method.supports(env_kind(options.env)):
+        where = [env for env in ENV_NAMES if method.supports(env_kind(env))]
+        raise V.OptionError(f"--method {name!r} does not run on --env {options.env!r}; it runs on: "
+                            f"{', '.join(where)}")
     missing = method.missing()
     if missing:
         raise V.OptionError(f"--method {name!r} needs {', '.join(missing)}: pip install -e \".[{method.extra}]\"")
@@ -195,9 +200,8 @@ def perturbation_of(options: Options):
 
     conditions = {p.name: p for p in [*default_suite(), unknown_car()]}
     condition = conditions[V.choice("perturbation", options.perturbation, list(conditions))]
-    kind = PARKING_KIND if options.env in PARKING_SCENARIOS else HIGHWAY_KIND
-    if not condition.applies_to(kind):
-        noise = [name for name, p in conditions.items() if p.applies_to(kind)]
+    if not condition.applies_to(env_kind(options.env)):
+        noise = [name for name, p in conditions.items() if p.applies_to(env_kind(options.env))]
         raise V.OptionError(f"--perturbation {options.perturbation!r} changes the car, which --env "
                             f"{options.env!r} does not expose; allowed there: {', '.join(noise)}")
     return condition

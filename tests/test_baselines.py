@@ -199,7 +199,8 @@ def test_nmpc_falls_back_cleanly_when_infeasible(nmpc):
     dt, a_max = policy.spec.dt, policy.spec.max_acceleration
     expected = torch.tensor([max(-1.0, -1.0 / (a_max * dt)), 0.0])
     torch.testing.assert_close(out[K.ACTION], expected)
-    assert policy._rows[0].u is None  # warm start dropped
+    row = policy._rows[0]
+    assert row.u is None or row.unfinished  # no solution kept as a warm start (at most an unfinished iterate)
     # and recovers on a feasible state
     assert not bool(policy(td.clone())[K.PLANNER_FALLBACK])
 
@@ -215,6 +216,26 @@ def test_nmpc_falls_back_on_a_tiny_time_budget(nmpc):
                                                  K.OBSTACLES_MASK)}, batch_size=[]))
     assert bool(out[K.PLANNER_FALLBACK])
     torch.testing.assert_close(out[K.ACTION], torch.zeros(2))  # at rest: brake = hold, wheels straight
+
+
+def test_nmpc_goes_on_from_an_unfinished_cold_start(nmpc):
+    """A cold start cut short by its limit (8 IPOPT iterations here, a deterministic stand-in for
+    the CPU budget) brakes, and the next decisions continue from its iterate until solved, where
+    starting over from rest (``carry_iterate=False``) never gets there."""
+    module, _ = nmpc
+    car = ParkingEnv("perpendicular").config
+    _, td = _lot(seed=0)
+    td = TensorDict({k: td[k] for k in (K.OBSERVATION, K.DESIRED_GOAL, K.GOAL_SLOT, K.OBSTACLES, K.OBSTACLES_MASK)},
+                    batch_size=[])
+    fallbacks = {}
+    for carry in (True, False):
+        config = module.NMPCConfig(max_iter=8, max_cpu_time=100.0, cold_cpu_time=100.0, carry_iterate=carry)
+        policy = module.NonlinearMPCPolicy(car.dynamics, car.dt, config)
+        fallbacks[carry] = [bool(policy(td.clone())[K.PLANNER_FALLBACK]) for _ in range(5)]
+    assert fallbacks[True][0] and not any(fallbacks[True][-2:]), fallbacks[True]
+    assert fallbacks[False] == [True] * 5
+    with pytest.raises(TypeError, match="carry_iterate"):
+        module.NMPCConfig(carry_iterate=1)
 
 
 def test_nmpc_short_episode_through_the_harness(nmpc):

@@ -32,8 +32,9 @@ then the goal; a plain goal-pose cost from the aisle stalls beside a
 bay (the same local minimum the project's CEM needs a cost-to-go for).
 
 Fallback: when IPOPT fails (infeasible, out of time without a feasible point, or a non-finite
-solution) the row brakes with straight wheels, ``planner_fallback`` is set and its warm start
-is dropped.
+solution) the row brakes with straight wheels and ``planner_fallback`` is set; its warm start
+is dropped, except that a solve stopped by its time or iteration limit hands its last iterate
+to the next decision, which goes on from it with the cold budget (``carry_iterate``).
 """
 
 from __future__ import annotations
@@ -80,6 +81,12 @@ class NMPCConfig:
     failure), which needs many more iterations than a warm one (s)."""
     max_iter: int = 200
     """IPOPT iterations per decision at most."""
+    carry_iterate: bool = True
+    """A solve stopped by its CPU-time or iteration limit short of a usable point hands its last
+    iterate on: the row brakes, and its next decision continues from that iterate with the cold
+    budget instead of starting over from rest. False: 0.6's restart, under which the 1 s cold
+    start ran out in 122 of 177 cold starts on 10 nominal perpendicular episodes (a slow machine
+    then brakes decision after decision)."""
     circles: int = 4
     """Circles covering the footprint (their radius covers the car's half-width). Four, not
     three: three circles of ParkingEnv's car have a 1.23 m radius, which with the margin and
@@ -131,6 +138,8 @@ class NMPCConfig:
                 raise ValueError(f"NMPCConfig.{name} must be finite and > 0, got {value!r}")
         if self.margin < 0:
             raise ValueError("NMPCConfig.margin must be >= 0")
+        if not isinstance(self.carry_iterate, bool):
+            raise TypeError(f"NMPCConfig.carry_iterate must be a bool, got {type(self.carry_iterate).__name__}")
 
 
 @dataclass
@@ -142,6 +151,9 @@ class _RowState:
     """Staging poses of this episode (computed at its first decision)."""
     stage: int = 0
     """Index of the staging pose being approached; ``len(waypoints)``: the goal."""
+    unfinished: bool = False
+    """``u``/``x`` are an unfinished iterate (``carry_iterate``), not a solution: solve on from
+    them, unshifted, with the cold budget."""
 
 
 def box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
@@ -384,14 +396,14 @@ class NonlinearMPCPolicy(_RowPolicyBase):
             xs = np.tile(x0[:, None], (1, n + 1))
         else:  # warm start: the previous solution, shifted when a knot is one decision
             us, xs = state.u.copy(), state.x.copy()
-            if self.block == 1:
+            if self.block == 1 and not state.unfinished:  # an unfinished iterate was not acted on
                 us = np.concatenate([us[:, 1:], us[:, -1:]], axis=1)
                 xs = np.concatenate([xs[:, 1:], xs[:, -1:]], axis=1)
             ref = float(xs[2, 0])
             xs[2] += (heading - ref) - float(wrap_angle(heading - ref))  # same 2*pi branch
             xs[:, 0] = x0
         z0 = np.concatenate([xs.ravel(order="F"), us.ravel(order="F")])
-        solver = self._cold_solver if state.u is None else self._solver
+        solver = self._cold_solver if state.u is None or state.unfinished else self._solver
         sol = solver(x0=z0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
         stats = solver.stats()
         self.last_stats = stats
@@ -405,12 +417,20 @@ class NonlinearMPCPolicy(_RowPolicyBase):
                                            "Maximum_Iterations_Exceeded")
             and violation <= 1e-3 and int(stats.get("iter_count", 0)) > 0)
         if not ok or not np.isfinite(z).all():
-            state.u = state.x = None
+            limited = stats.get("return_status") in ("Maximum_CpuTime_Exceeded", "Maximum_Iterations_Exceeded")
+            if cfg.carry_iterate and limited and np.isfinite(z).all() and int(stats.get("iter_count", 0)) > 0:
+                state.x = z[: self._nx].reshape(4, n + 1, order="F")
+                state.u = z[self._nx:].reshape(2, n, order="F")
+                state.unfinished = True
+            else:
+                state.u = state.x = None
+                state.unfinished = False
             action = spec.brake(speed)
             state.last_action = action
             return action, True
         state.x = z[: self._nx].reshape(4, n + 1, order="F")
         state.u = z[self._nx:].reshape(2, n, order="F")
+        state.unfinished = False
         action = np.clip(state.u[:, 0], -1.0, 1.0)
         state.last_action = action
         return action, False
