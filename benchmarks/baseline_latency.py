@@ -94,7 +94,7 @@ def main() -> None:
         median = statistics.median(values)
         print(f"  {name:16s} first decision (median of {args.rounds}) {statistics.median(first[name]):8.1f}   "
               f"later: median {median:7.1f}  p95 {quantile(values, 0.95):7.1f}  max {max(values):7.1f}   "
-              f"median / {MAIN} {median / main_median:5.2f}")
+              f"median / {MAIN} {median / main_median:6.3f}")
 
 
 if __name__ == "__main__":

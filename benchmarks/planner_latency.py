@@ -11,7 +11,7 @@ Rows, all at equal settings (population N, horizon H, iterations I, ensemble siz
   but the model work is identical);
 * loop      -- a plain-loop, notebook-style CEM (Python loop over members and steps).
 
-Then the "main job" default (``CEMPlanner(objective=WorstCase())`` + ``CEMConfig.improved()``, K=5 ResidualModel
+Then ``ensemble+robust``, the main job's default until 0.6 (``CEMPlanner(objective=WorstCase())`` + ``CEMConfig.improved()``, K=5 ResidualModel
 ensemble, parking-lot obstacles). ``--quality`` adds success rates of the notebook CEM vs the
 improved CEM on fixed ParkingEnv episodes (oracle bicycle model).
 
@@ -25,12 +25,12 @@ job's CEM settings (``CEMConfig.improved()``): per model-set size K (``AdaptiveC
 the online update alone (``observe``), building the model set, the model floor (I rollouts of
 H chained grey-box calls on [K, N, 6]) and the whole decision (update + planning with the
 ``SafeNominal`` objective): the episode's ``planning_ms`` after 5 warm-up decisions, and the
-same decision timed interleaved with the main job's planner (``ensemble+robust``'s K=5 worst
+same decision timed interleaved with ``ensemble+robust``'s planner (0.6's main job: K=5 worst
 case CEM) on the same lot state, whose ratio survives a loaded machine; and the cost of one
 cost-to-go rebuild for a learned turning circle (``adapt_cost_to_go``), which the decision
 that rebuilds pays on top (the episode's max).
 
-``--compile`` times each planner (nominal CEM, the main job's worst case, DROP, the
+``--compile`` times each planner (nominal CEM, ``ensemble+robust``'s worst case, DROP, the
 robust-adaptive planner with its online update, the interval planner, whose boxes are not
 compiled) eager and compiled (``planning.compiled``: rollouts and scores), interleaved on the
 same real lots, for one lot and 10 side by side,
@@ -244,7 +244,7 @@ def latency(args) -> None:
         print(f"  ratio loop/ours        = {best['loop'] / best['ours']:.2f}")
     collision_cost_rows(k, n, h, args.repeats)
     cfg = main_job.config
-    print(f"main job default: worst-case CEM K=5 N={cfg.population} H={cfg.horizon} I={cfg.iterations} "
+    print(f"ensemble+robust (the main job until 0.6): worst-case CEM K=5 N={cfg.population} H={cfg.horizon} I={cfg.iterations} "
           f"with obstacles: {best['main job']:.1f} ms/decision (target <= 100)")
 
 
@@ -368,7 +368,7 @@ def adaptive_latency(args) -> None:
               f"decision (update + plan) in the episode min {decision[0]:.1f} / median {decision[1]:.1f} / "
               f"max {max(ms) if ms else float('nan'):.1f} ms over {len(ms)} decisions "
               f"({planner.cost_to_go.recomputed} lattice builds in the episode, the first included); interleaved: "
-              f"{pair['adaptive'][0]:.1f} ms vs main job {pair['main job'][0]:.1f} ms "
+              f"{pair['adaptive'][0]:.1f} ms vs ensemble+robust {pair['main job'][0]:.1f} ms "
               f"(ratio {pair['adaptive'][0] / pair['main job'][0]:.2f}; target <= 100 ms)")
         if rebuild is not None:
             built = timed_rows({"lattice": rebuild}, max(1, args.repeats // 3))
