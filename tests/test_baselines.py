@@ -236,6 +236,14 @@ def test_nmpc_goes_on_from_an_unfinished_cold_start(nmpc):
     assert fallbacks[False] == [True] * 5
     with pytest.raises(TypeError, match="carry_iterate"):
         module.NMPCConfig(carry_iterate=1)
+    # the catalogue's ablation row is the restart, its main row the carry
+    import torchrl_park.evaluation.catalogue as catalogue
+    from torchrl_park.envs.registry import env_spec
+    from torchrl_park.evaluation.methods import MethodContext
+
+    context = MethodContext(env=env_spec("perpendicular"), seed=0)
+    assert catalogue.build_nmpc(context).config.carry_iterate
+    assert not catalogue.build_nmpc_restart(context).config.carry_iterate
 
 
 def test_nmpc_short_episode_through_the_harness(nmpc):

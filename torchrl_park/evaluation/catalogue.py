@@ -86,6 +86,15 @@ def build_nmpc(context: MethodContext):
     return NonlinearMPCPolicy(exact_dynamics(context.env), dt=context.env.dt)
 
 
+def build_nmpc_restart(context: MethodContext):
+    """``nmpc`` without ``carry_iterate``: a solve stopped by its limit is dropped (0.6's restart)."""
+    from torchrl_park.baselines.nmpc import NMPCConfig, NonlinearMPCPolicy
+    from torchrl_park.evaluation.experiment import exact_dynamics
+
+    return NonlinearMPCPolicy(exact_dynamics(context.env), dt=context.env.dt,
+                              config=NMPCConfig(carry_iterate=False))
+
+
 def prepare_sac_her(context: MethodContext) -> dict:
     """Train SAC + HER on the env's gymnasium goal env (training seed range), or load the cached checkpoint."""
     from torchrl_park.baselines.sac_her import prepare
@@ -191,6 +200,9 @@ METHOD_SPECS = (
     Method("nmpc", "nonlinear MPC (CasADi/IPOPT) on the nominal kinematic bicycle, footprint circles vs "
            "obstacle boxes, 0.2 s CPU per decision, brake fallback", build=build_nmpc,
            requires=("casadi",), extra="baselines"),
+    Method("nmpc/restart", "nmpc whose solve stopped by its time or iteration limit is dropped and "
+           "the next decision starts from rest (0.6's behaviour; the carry_iterate ablation)",
+           build=build_nmpc_restart, requires=("casadi",), extra="baselines"),
 )
 MODEL_FREE_METHODS = (
     Method("sac+her", "model-free: Stable-Baselines3 SAC + HER (highway-env's parking_her settings, 2 x 256 "
