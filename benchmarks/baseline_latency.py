@@ -4,7 +4,7 @@ Every policy is the catalogue's (``recipes/benchmark.py`` builds the same: ``pre
 ``build_job_policy``) and decides for one ParkingEnv lot at a time, in one process, on the same
 tuning-range lots (env seeds ``TUNING_SEED_BASE + r``, never evaluation episodes). Each round
 runs one short episode per method, methods in turn, so a burst of load from another process
-hits every row alike; the ratio to the main job's planner (``adaptive+robust``) is the number
+hits every row alike; the ratio to the main job's planner (``adaptive+robust/half-radius``) is the number
 that survives a loaded machine. What each row's budget is:
 
 * ``rs+tracker`` -- RRT* over Reeds-Shepp curves gets ``ReedsSheppConfig.planning_time`` (1 s)
@@ -14,7 +14,7 @@ that survives a loaded machine. What each row's budget is:
   ``max_cpu_time`` (0.2 s) warm started after it;
 * ``sac+her`` -- one actor forward (trained here for the quick budget only: latency does not
   depend on the weights, and the quick checkpoint goes to a temporary cache);
-* ``adaptive+robust`` -- online update + CEM (no budget: it runs its iterations).
+* ``adaptive+robust/half-radius`` -- online update + CEM (no budget: it runs its iterations).
 
     python benchmarks/baseline_latency.py                      # 3 rounds x 20 decisions
     python benchmarks/baseline_latency.py --rounds 5 --decisions 30 --scenario parallel
@@ -34,7 +34,7 @@ import tempfile
 
 import torch
 
-MAIN = "adaptive+robust"
+MAIN = "adaptive+robust/half-radius"
 METHODS = (MAIN, "rs+tracker", "nmpc", "sac+her")
 
 

@@ -2,9 +2,10 @@
 
 Each thread count runs in its own process with ``OMP_NUM_THREADS``/``MKL_NUM_THREADS`` set
 before torch loads (``torch.set_num_threads`` alone does not reach MKL's vector math), timing
-the main job's planner on one perpendicular lot: ``adaptive+robust`` (the default since 0.7:
-online update + CEM over five cars of the grey-box set, its prior fitted as the benchmark
-fits it) or, with ``--method ensemble+robust``, the default before it (a 5-member
+the main job's planner on one perpendicular lot: ``adaptive+robust/half-radius`` (the default
+since 0.7: online update + CEM over five cars of the grey-box set, its prior fitted as the
+benchmark fits it; ``adaptive+robust``, the full radius, does the same arithmetic) or, with
+``--method ensemble+robust``, the default before it (a 5-member
 physics-prior set, worst-case CEM; untrained weights, the same arithmetic per decision). The
 processes alternate, so a machine whose load changes during the run affects both; run it once
 idle and once with other work on the cores.
@@ -66,7 +67,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--decisions", type=int, default=6)
-    parser.add_argument("--method", default="adaptive+robust", choices=("adaptive+robust", "ensemble+robust"))
+    parser.add_argument("--method", default="adaptive+robust/half-radius",
+                        choices=("adaptive+robust/half-radius", "adaptive+robust", "ensemble+robust"))
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:

@@ -1,6 +1,6 @@
 """The main job: one method of the catalogue on one env: collect, fit, plan, park, report.
 
-    python recipes/robust_mpc.py                      # defaults: adaptive+robust on perpendicular
+    python recipes/robust_mpc.py                      # defaults: adaptive+robust/half-radius on perpendicular
     python recipes/robust_mpc.py --perturbation unknown_car   # a car no model was fitted on
     python recipes/robust_mpc.py --method interval --ensemble-size 3
     python recipes/robust_mpc.py --env parking-v0 --method notebook
@@ -61,11 +61,12 @@ if TYPE_CHECKING:  # pragma: no cover
     from torchrl_park.evaluation.experiment import ExperimentSpec
     from torchrl_park.evaluation.methods import Method
 
-DEFAULT_METHODS = {"parking": "adaptive+robust", "highway": "ensemble+robust"}
-"""The main job's method per env kind (README, "Robust-adaptive control on unknown cars": the
-online confidence set collides least across the mismatch suite and is the only set planner that
-parks on ``parallel``); on highway-env ensemble+robust: the grey-box car models ParkingEnv's car,
-and its calibration drives random cars, which highway-env cannot."""
+DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius", "highway": "ensemble+robust"}
+"""The main job's method per env kind (README, "Robust-adaptive control on unknown cars"): on
+ParkingEnv lots the online confidence set with its self-normalised radius halved -- chosen on
+tuning episodes only (12 cells x 30, env seeds from 700,000: as many collisions as the full
+radius, 7 in 360, and 292 parks against 276). On highway-env ensemble+robust: the grey-box car
+models ParkingEnv's car, and its calibration drives random cars, which highway-env cannot."""
 
 
 @dataclass
@@ -73,7 +74,7 @@ class Options:
     method: str | None = None
     """A method of the catalogue (torchrl_park.evaluation.catalogue), e.g. adaptive+robust,
     ensemble+robust, prior+cem, interval, drop, notebook, oracle+cem, rs+tracker, nmpc, sac+her;
-    None = adaptive+robust on a ParkingEnv lot, ensemble+robust on parking-v0."""
+    None = adaptive+robust/half-radius on a ParkingEnv lot, ensemble+robust on parking-v0."""
     env: str = "perpendicular"
     """Where to park: a ParkingEnv scenario (empty, parallel, perpendicular, pillars) or
     parking-v0 (highway-env's parking task through HighwayParkingEnv)."""
