@@ -255,6 +255,21 @@ def test_an_interrupt_before_any_result_leaves_no_folder(recipe, tmp_path, capsy
     assert not (tmp_path / "new").exists()  # next run gets --out itself, not <out>-2
 
 
+def interrupted_run(recipe, monkeypatch, capsys, argv, at: int, of: int) -> None:
+    """Run the recipe with a SIGTERM as episode ``at`` is logged: exit 143, ``at`` of ``of`` kept."""
+    real = recipe.EpisodeLog.log_rollout
+
+    def stop(self, rollout, episode_index):
+        if self.first + episode_index == at:
+            raise recipe.Interrupted("SIGTERM")
+        return real(self, rollout, episode_index)
+
+    monkeypatch.setattr(recipe.EpisodeLog, "log_rollout", stop)
+    with pytest.raises(SystemExit) as stopped:
+        recipe.main(argv)
+    assert stopped.value.code == 143 and f"kept {at} of {of} episodes" in capsys.readouterr().err
+    monkeypatch.setattr(recipe.EpisodeLog, "log_rollout", real)
+
 def test_resume_gives_the_rows_of_an_uninterrupted_run(recipe, tmp_path, capsys, monkeypatch):
     """A learned model, 5 episodes in batches of 2, stopped while the second batch is being
     written: --resume reuses model.pt (no new fit) and the first batch; its rows equal an
@@ -264,19 +279,8 @@ def test_resume_gives_the_rows_of_an_uninterrupted_run(recipe, tmp_path, capsys,
             "--episodes", "5", "--batch-episodes", "2"]
     whole = recipe.main([*argv, "--out", str(tmp_path / "whole")])
 
-    real = recipe.EpisodeLog.log_rollout
-
-    def stop_at_three(self, rollout, episode_index):
-        if self.first + episode_index == 3:
-            raise recipe.Interrupted("SIGTERM")
-        return real(self, rollout, episode_index)
-
-    monkeypatch.setattr(recipe.EpisodeLog, "log_rollout", stop_at_three)
     part = tmp_path / "part"
-    with pytest.raises(SystemExit) as stop:
-        recipe.main([*argv, "--out", str(part)])
-    assert stop.value.code == 143 and "kept 3 of 5 episodes" in capsys.readouterr().err
-    monkeypatch.setattr(recipe.EpisodeLog, "log_rollout", real)
+    interrupted_run(recipe, monkeypatch, capsys, [*argv, "--out", str(part)], at=3, of=5)
 
     def no_fit(*args, **kwargs):
         raise AssertionError("--resume fitted the model again")
@@ -310,19 +314,8 @@ def test_the_default_robust_adaptive_run_on_an_unknown_car_resumes_with_its_prep
     for name in ("metrics/set/yaw_cmd/estimate", "metrics/set/yaw_cmd/lo", "plan/hull", "plan/chosen"):
         assert f"/episodes/0/{name}" in entities, (name, sorted(entities))
 
-    real = recipe.EpisodeLog.log_rollout
-
-    def stop_at_one(self, rollout, episode_index):
-        if self.first + episode_index == 1:
-            raise recipe.Interrupted("SIGTERM")
-        return real(self, rollout, episode_index)
-
-    monkeypatch.setattr(recipe.EpisodeLog, "log_rollout", stop_at_one)
     part = tmp_path / "part"
-    with pytest.raises(SystemExit) as stop:
-        recipe.main([*argv, "--out", str(part)])
-    assert stop.value.code == 143 and "kept 1 of 2 episodes" in capsys.readouterr().err
-    monkeypatch.setattr(recipe.EpisodeLog, "log_rollout", real)
+    interrupted_run(recipe, monkeypatch, capsys, [*argv, "--out", str(part)], at=1, of=2)
 
     def no_prepare(*args, **kwargs):
         raise AssertionError("--resume prepared the prior again")
