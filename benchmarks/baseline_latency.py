@@ -92,7 +92,7 @@ def main() -> None:
     for name in policies:
         values = later[name]
         median = statistics.median(values)
-        print(f"  {name:16s} first decision (median of {args.rounds}) {statistics.median(first[name]):8.1f}   "
+        print(f"  {name:28s} first decision (median of {args.rounds}) {statistics.median(first[name]):8.1f}   "
               f"later: median {median:7.1f}  p95 {quantile(values, 0.95):7.1f}  max {max(values):7.1f}   "
               f"median / {MAIN} {median / main_median:6.3f}")
 
