@@ -270,6 +270,7 @@ def interrupted_run(recipe, monkeypatch, capsys, argv, at: int, of: int) -> None
     assert stopped.value.code == 143 and f"kept {at} of {of} episodes" in capsys.readouterr().err
     monkeypatch.setattr(recipe.EpisodeLog, "log_rollout", real)
 
+
 def test_resume_gives_the_rows_of_an_uninterrupted_run(recipe, tmp_path, capsys, monkeypatch):
     """A learned model, 5 episodes in batches of 2, stopped while the second batch is being
     written: --resume reuses model.pt (no new fit) and the first batch; its rows equal an

@@ -78,21 +78,18 @@ def build_rs_tracker(context: MethodContext):
     return ReedsSheppTrackerPolicy(exact_dynamics(context.env), dt=context.env.dt)
 
 
-def build_nmpc(context: MethodContext):
+def build_nmpc(context: MethodContext, carry_iterate: bool = True):
     """CasADi/IPOPT nonlinear MPC on the nominal car's kinematic bicycle with obstacle constraints."""
-    from torchrl_park.baselines.nmpc import NonlinearMPCPolicy
-    from torchrl_park.evaluation.experiment import exact_dynamics
-
-    return NonlinearMPCPolicy(exact_dynamics(context.env), dt=context.env.dt)
-
-
-def build_nmpc_restart(context: MethodContext):
-    """``nmpc`` without ``carry_iterate``: a solve stopped by its limit is dropped (0.6's restart)."""
     from torchrl_park.baselines.nmpc import NMPCConfig, NonlinearMPCPolicy
     from torchrl_park.evaluation.experiment import exact_dynamics
 
     return NonlinearMPCPolicy(exact_dynamics(context.env), dt=context.env.dt,
-                              config=NMPCConfig(carry_iterate=False))
+                              config=NMPCConfig(carry_iterate=carry_iterate))
+
+
+def build_nmpc_restart(context: MethodContext):
+    """``nmpc`` without ``carry_iterate``: a solve stopped by its limit is dropped (0.6's restart)."""
+    return build_nmpc(context, carry_iterate=False)
 
 
 def prepare_sac_her(context: MethodContext) -> dict:
