@@ -31,10 +31,11 @@ cost-to-go rebuild for a learned turning circle (``adapt_cost_to_go``), which th
 that rebuilds pays on top (the episode's max).
 
 ``--compile`` times each planner (nominal CEM, ``ensemble+robust``'s worst case, DROP, the
-robust-adaptive planner with its online update, the interval planner, whose boxes are not
-compiled) eager and compiled (``planning.compiled``: rollouts and scores), interleaved on the
-same real lots, for one lot and 10 side by side,
-beside the eager and compiled model floors; the first compiled call's time (the compile) is
+robust-adaptive planner with its online update, at the main job's settings, the interval
+planner, whose boxes are not compiled) eager and compiled (``planning.compiled``: rollouts and
+scores), interleaved on the same real lots, for one lot and 10 side by side, beside the eager
+and compiled model floors (the 0.6 ensemble's and the robust-adaptive planner's grey-box set's,
+whose ratio to that planner is printed); the first compiled call's time (the compile) is
 reported apart.
 """
 
@@ -380,10 +381,23 @@ def compiled_latency(args) -> None:
     """Eager vs compiled rollouts (``planning.compiled``), per planner, on real ParkingEnv lots."""
     from torchrl_park.envs.dynamics import CarDynamics
     from torchrl_park.envs.registry import NOMINAL, env_spec
-    from torchrl_park.evaluation.adaptive_methods import PRIOR_WEIGHT, greybox_config
+    from torchrl_park.evaluation.adaptive_methods import (
+        DELTA,
+        HALF_RADIUS,
+        NOISY_SPEED_LIMIT,
+        NUM_AXES,
+        PRIOR_WEIGHT,
+        SET_KIND,
+        greybox_config,
+    )
     from torchrl_park.evaluation.episodes import TUNING_SEED_BASE
     from torchrl_park.models.ensemble import make_ensemble
-    from torchrl_park.models.greybox import dataset_from_rollouts, fit_greybox, simulate_free_motion
+    from torchrl_park.models.greybox import (
+        GreyBoxModelSet,
+        dataset_from_rollouts,
+        fit_greybox,
+        simulate_free_motion,
+    )
     from torchrl_park.models.world_models import PriorResidualModel
     from torchrl_park.planning.compiled import step_function
     from torchrl_park.planning.factory import default_cem, default_drop, make_planner
@@ -404,12 +418,15 @@ def compiled_latency(args) -> None:
     planners = {  # name -> factory(compile)
         "cem (nominal, K=1)": lambda c: make_planner("cem", ensemble(1).member(0), cem=default_cem("cem", dt=spec.dt),
                                                      cost=cost, fallback=fallback, compile=c),
-        "robust (main job, K=5)": lambda c: make_planner("robust", ensemble(5), cem=default_cem("robust", dt=spec.dt),
-                                                         cost=cost, fallback=fallback, compile=c),
+        "robust (0.6 main job, K=5)": lambda c: make_planner(
+            "robust", ensemble(5), cem=default_cem("robust", dt=spec.dt), cost=cost, fallback=fallback, compile=c),
         "drop (K=5)": lambda c: make_planner("drop", ensemble(5), drop=default_drop(spec.dt), cost=cost,
                                              fallback=fallback, compile=c),
+        # the main job's default, adaptive+robust/half-radius (the catalogue's settings)
         "robust-adaptive (K=5, update incl.)": lambda c: RobustAdaptivePlanner(
-            fit, CEMConfig.improved(), cost, prior_weight=PRIOR_WEIGHT, fallback=fallback, compile=c),
+            fit, CEMConfig.improved(), cost, delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND,
+            num_axes=NUM_AXES, radius_scale=HALF_RADIUS, noisy_speed_limit=NOISY_SPEED_LIMIT, fallback=fallback,
+            compile=c),
         "interval (K=5; boxes not compiled)": lambda c: make_planner(
             "interval", ensemble(5), cem=default_cem("interval", dt=spec.dt), cost=cost,
             interval=IntervalConfig(state_epsilon=0.01), fallback=fallback, compile=c),
@@ -418,16 +435,27 @@ def compiled_latency(args) -> None:
     print(f"compiled vs eager rollouts on {args.scenario} lots (N={cfg.population} H={cfg.horizon} "
           f"I={cfg.iterations}), threads={torch.get_num_threads()}, {args.repeats} interleaved repeats")
     model = ensemble(5)
-    for lots in args.lots:
+
+    def floor_row(lots, label, model_set) -> float:
+        """Eager vs compiled model floor of one model set; prints the row, returns the compiled ms."""
         n = lots * cfg.population
-        floors = {"eager": floor_fn(model, 5, n, cfg.horizon, cfg.iterations),
-                  "compiled": floor_fn(model, 5, n, cfg.horizon, cfg.iterations, step=step_function(True))}
+        floors = {"eager": floor_fn(model_set, 5, n, cfg.horizon, cfg.iterations),
+                  "compiled": floor_fn(model_set, 5, n, cfg.horizon, cfg.iterations, step=step_function(True))}
         start = time.perf_counter()
         floors["compiled"]()
         compile_s = time.perf_counter() - start
         rows = timed_rows(floors, args.repeats)
-        print(f"  {lots:2d} lot(s) model floor (K=5 main-job ensemble)   eager {rows['eager'][0]:7.1f} ms  compiled "
+        name = f"model floor ({label})"
+        print(f"  {lots:2d} lot(s) {name:36s} eager {rows['eager'][0]:7.1f} ms  compiled "
               f"{rows['compiled'][0]:7.1f} ms  (x{rows['eager'][0] / rows['compiled'][0]:.2f}; first call {compile_s:.1f} s)")
+        return rows["compiled"][0]
+
+    for lots in args.lots:
+        floor_row(lots, "K=5 0.6 ensemble", model)
+        # the robust-adaptive planner's floor: its 5-member grey-box set (the prior's car, spread)
+        spread = 1.0 + 0.05 * torch.arange(5, dtype=torch.float64)[:, None, None]
+        cars = GreyBoxModelSet(fit.theta.reshape(1, 1, -1).expand(5, lots, -1) * spread, greybox_config(spec))
+        floor = floor_row(lots, "K=5 grey-box set", cars)
         state = spec.factory(NOMINAL, seed=TUNING_SEED_BASE, batch_size=lots if lots > 1 else 0)().reset()
         for name, make in planners.items():
             eager, compiled = make(False), make(True)
@@ -437,9 +465,11 @@ def compiled_latency(args) -> None:
             first = time.perf_counter() - start
             pair = timed_rows({"eager": lambda p=eager, s=state: p(s.clone()),
                                "compiled": lambda p=compiled, s=state: p(s.clone())}, args.repeats)
+            versus = (f"; {pair['compiled'][0] / floor:.2f}x the compiled grey-box floor, median "
+                      f"{pair['compiled'][1]:.1f} ms" if name.startswith("robust-adaptive") else "")
             print(f"  {lots:2d} lot(s) {name:36s} eager {pair['eager'][0]:7.1f} ms  compiled "
                   f"{pair['compiled'][0]:7.1f} ms  (x{pair['eager'][0] / pair['compiled'][0]:.2f}; "
-                  f"first compiled call {first:.1f} s)")
+                  f"first compiled call {first:.1f} s{versus})")
 
 
 def lattice_rebuild_fn(planner, state):

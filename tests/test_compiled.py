@@ -99,9 +99,10 @@ def test_branch_free_scores_equal_the_eager_scores():
 def test_traced_rollouts_match_eager_and_reuse_one_graph_per_layout():
     """``aot_eager`` traces exactly what inductor compiles (no code generation): the traced
     rollouts of an ensemble (members and mean) and of the robust-adaptive planner's grey-box
-    set equal the eager ones. The graphs stop growing: once two instances and batch sizes have
-    run (a shared-state and a per-member layout each, and the stride patterns of a rollout's
-    first and later steps), a third instance with a third batch size compiles nothing new."""
+    set (its unrolled, packed kernel) equal the eager ones. The graphs stop growing: once two
+    instances and batch sizes have run (a shared-state and a per-member layout each, and the
+    stride patterns of a rollout's first and later steps), a third instance with a third batch
+    size compiles nothing new."""
     from torch._dynamo.utils import counters
 
     step = step_function("aot_eager")
@@ -115,7 +116,9 @@ def test_traced_rollouts_match_eager_and_reuse_one_graph_per_layout():
             torch.testing.assert_close(rollout_members(traced, obs, actions, step), rollout_members(eager, obs, actions))
             if seed == 1:
                 graphs = counters["stats"]["unique_graphs"]
-    assert graphs >= 4  # ensemble and grey-box set, each a shared-state and a per-member graph
+    # the ensemble: a shared-state and a per-member graph; the grey-box set: one (its kernel
+    # always gets channel-major per-member inputs, the first step's shared state copied to them)
+    assert graphs >= 3
     assert counters["stats"]["unique_graphs"] == graphs
 
 
@@ -146,13 +149,15 @@ def test_traced_planners_plan_as_eager():
                     reason="inductor generates C++: no compiler on this machine")
 def test_inductor_plans_match_eager_to_float_tolerance():
     """The fast path itself (fused C++ loops for the rollouts and the scores): the main job's
-    planner kind, a worst-case CEM over an ensemble, plans the same actions as eager from the
-    same lot state and seed, to float tolerance."""
+    planner kind, a safe-nominal CEM over the robust-adaptive planner's grey-box set (its
+    vectorised unrolled kernel), and 0.6's, a worst-case CEM over an ensemble, plan the same
+    actions as eager from the same lot state and seed, to float tolerance."""
     b = 2
     state = _lot_state(b)
-    plans = [CEMPlanner(_ensemble(0), PLAN_CONFIG, objective=WorstCase(), compile=compile)(state.clone())["plan"]
-             for compile in (False, True)]
-    torch.testing.assert_close(plans[1], plans[0], atol=1e-4, rtol=1e-4)
+    for make, objective in ((lambda: _greybox_set(b, 1.2), SafeNominal()), (lambda: _ensemble(0), WorstCase())):
+        plans = [CEMPlanner(make(), PLAN_CONFIG, objective=objective, compile=compile)(state.clone())["plan"]
+                 for compile in (False, True)]
+        torch.testing.assert_close(plans[1], plans[0], atol=1e-4, rtol=1e-4)
 
 
 def test_compile_reaches_the_planner_from_a_job():

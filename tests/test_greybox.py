@@ -287,9 +287,9 @@ def test_a_model_told_of_command_noise_drives_with_the_expected_command():
     command (the loop reference too), and turns less at full lock than without it."""
     from torchrl_park.models.greybox import (
         GreyBoxConfig,
-        _greybox_step_loop,
         expected_clipped_command,
         greybox_step,
+        greybox_step_unrolled,
     )
 
     g = torch.Generator().manual_seed(1)
@@ -304,7 +304,7 @@ def test_a_model_told_of_command_noise_drives_with_the_expected_command():
     told, told_s = greybox_step(theta, obs, act, s, noisy)
     plain, plain_s = greybox_step(theta, obs, expected_clipped_command(act, 0.25), s, GreyBoxConfig())
     assert torch.allclose(told, plain, atol=1e-12) and torch.allclose(told_s, plain_s, atol=1e-12)
-    loop, loop_s = _greybox_step_loop(theta, obs, act, s, noisy)
+    loop, loop_s = greybox_step_unrolled(theta, obs, act, s, noisy)
     assert torch.allclose(told, loop, atol=1e-12) and torch.allclose(told_s, loop_s, atol=1e-12)
     full, _ = greybox_step(theta, obs, act, s, GreyBoxConfig())
     assert bool((told[:, 5] < full[:, 5]).all())  # less yaw at full lock (sin of the heading)

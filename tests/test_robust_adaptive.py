@@ -21,23 +21,27 @@ from torchrl_park.envs.simulator import PARAM_NAMES, ParkingConfig
 from torchrl_park.evaluation.episodes import TUNING_SEED_BASE, evaluate_policy
 from torchrl_park.evaluation.mismatch import unknown_car
 from torchrl_park.models.greybox import (
-    PARAM_NAMES as GREYBOX_PARAMS,
-)
-from torchrl_park.models.greybox import (
+    PACKED_COEFFICIENTS,
     ExactCarSet,
     GenericCar,
-    _greybox_step_loop,
     dataset_from_rollouts,
     fit_from_dict,
     fit_greybox,
     fit_to_dict,
     greybox_step,
+    greybox_step_packed,
+    greybox_step_unrolled,
     simulate_free_motion,
+    step_coefficients,
+)
+from torchrl_park.models.greybox import (
+    PARAM_NAMES as GREYBOX_PARAMS,
 )
 from torchrl_park.planning.cem import CEMConfig
 from torchrl_park.planning.cost import CostConfig, discounted_return, goal_reward, trajectory_return
 from torchrl_park.planning.objectives import SafeNominal
 from torchrl_park.planning.robust_adaptive import OraclePlanner, RobustAdaptivePlanner
+from torchrl_park.planning.rollout import rollout_members
 
 SMALL_CEM = CEMConfig.improved(population=16, top_k=4, iterations=1, horizon=8)
 LAGGED = CarDynamics(actuation_lag=0.2, steering_gain=0.8, wheelbase=3.1, max_acceleration=2.2, drag=0.4,
@@ -78,6 +82,22 @@ def test_planner_runs_batched_episodes_and_the_set_shrinks(prior):
             assert torch.allclose(width[0], rollouts[0][K.SET_THETA_HI][0].sub(rollouts[0][K.SET_THETA_LO][0]).sum())
         assert torch.all(rollout[K.HULL_HI] >= rollout[K.HULL_LO])
         assert rollout[K.PLANNING_MS].gt(0).all()
+
+
+def test_written_plan_states_are_the_plans_own_rollout(prior):
+    """The prediction the planner writes along its plan (kept from the CEM's scoring, no second
+    rollout) is the model set's rollout of the plan it returns, from the state it planned from."""
+    planner = _planner(prior, filter_state=False)
+    env = ParkingEnv("perpendicular", batch_size=(2,), seed=5)
+    td = env.reset()
+    for _ in range(3):
+        out = planner(td.clone())
+        assert planner.plan_states is not None
+        obs = td[K.OBSERVATION].reshape(2, 6).to(torch.float64)
+        again = rollout_members(planner.model, obs, out[K.PLAN].reshape(2, 1, -1, 2).to(torch.float64))[:, :, 0]
+        torch.testing.assert_close(out[K.PLAN_STATES].to(torch.float64), again[0], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(out[K.HULL_LO].to(torch.float64), again.amin(0), atol=1e-5, rtol=1e-5)
+        td = env.step(out)["next"].clone()
 
 
 def test_keep_rows_follows_the_remaining_rows(prior):
@@ -205,8 +225,12 @@ def test_vectorised_greybox_step_equals_the_sub_step_loop():
     act = torch.rand(32, 2, generator=g, dtype=torch.float64) * 2 - 1
     s = torch.rand(32, 2, generator=g, dtype=torch.float64) * 2 - 1
     fast, fast_s = greybox_step(theta, obs, act, s)
-    slow, slow_s = _greybox_step_loop(theta, obs, act, s)
+    slow, slow_s = greybox_step_unrolled(theta, obs, act, s)
     assert torch.allclose(fast, slow, atol=1e-12) and torch.allclose(fast_s, slow_s, atol=1e-12)
+    # the compiled rollouts' form: precomputed coefficients packed in one tensor
+    co = step_coefficients(theta)
+    packed, packed_s = greybox_step_packed(torch.stack([co[k] for k in PACKED_COEFFICIENTS]), obs, act, s)
+    assert torch.allclose(fast, packed, atol=1e-12) and torch.allclose(fast_s, packed_s, atol=1e-12)
 
 
 def test_fit_round_trips_through_plain_data(prior):

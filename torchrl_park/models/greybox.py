@@ -60,7 +60,8 @@ __all__ = [
     "theta_from_dynamics", "lag_weight", "lag_from_weight", "filter_rate", "clamp_theta", "physical_parameters",
     "bicycle_turn", "lattice_wheelbase", "physical_theta",
     "transition_features", "actuator_states", "one_step_errors", "calibrate_step_error", "episodes_from_dataset", "fit_greybox",
-    "greybox_step", "expected_clipped_command", "GreyBoxModelSet", "interval_step", "interval_rollout",
+    "greybox_step", "greybox_step_unrolled", "greybox_step_packed", "PACKED_COEFFICIENTS", "expected_clipped_command",
+    "GreyBoxModelSet", "interval_step", "interval_rollout",
     "GreyBoxIntervalPredictor", "lpv_interval_step", "simulate_free_motion", "dataset_from_rollouts",
     "param_boxes", "step_coefficients", "fit_to_dict", "fit_from_dict", "ExactCarSet",
 ]
@@ -340,8 +341,10 @@ def step_coefficients(theta: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig
     h = config.dt / n
     k = torch.arange(1, n + 1, dtype=torch.float64, device=t.device)
     roll = h * t[..., 3]
-    return {"gain": t[..., 0] + t[..., 1], "yaw_cmd": t[..., 4], "yaw_act": t[..., 5], "keep": 1.0 - h * t[..., 2],
-            "roll": roll, "neg_roll": -roll, "slip": t[..., 6], "q_pow": q[..., None] ** k}
+    # contiguous: a compiled kernel vectorises across rows only where every input is dense
+    return {"gain": t[..., 0] + t[..., 1], "yaw_cmd": t[..., 4].contiguous(), "yaw_act": t[..., 5].contiguous(),
+            "keep": 1.0 - h * t[..., 2], "roll": roll, "neg_roll": -roll, "slip": t[..., 6].contiguous(),
+            "q_pow": q[..., None] ** k, "q": q.contiguous()}
 
 
 def expected_clipped_command(command: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -406,43 +409,70 @@ def greybox_step(theta: torch.Tensor, observation: torch.Tensor, action: torch.T
     return out.to(dtype), s_next.to(dtype)
 
 
-def _greybox_step_loop(theta: torch.Tensor, observation: torch.Tensor, action: torch.Tensor,
-                 actuator: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig(),
-                 q: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """The sub-step loop ``greybox_step`` vectorises (kept as its reference in the tests)."""
+def greybox_step_unrolled(theta: torch.Tensor | None, observation: torch.Tensor, action: torch.Tensor,
+                          actuator: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig(),
+                          q: torch.Tensor | None = None, coefficients: dict | None = None
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``greybox_step`` as the sub-step loop itself (the same car, equal to float rounding).
+
+    Every operation is on whole rows (no sub-step dimension): many more small kernels than
+    ``greybox_step`` in eager mode, but the form ``torch.compile`` vectorises across the rows
+    of a rollout (the stacked form's innermost dimension is the 5 sub-steps, a fifth of a SIMD
+    register), so the compiled rollouts run this one (``GreyBoxModelSet.compiled_forward``).
+    Also the reference the vectorised step is tested against. Arguments as ``greybox_step``;
+    it computes in the coefficients' dtype (float64 from ``step_coefficients``).
+    """
     dtype = observation.dtype
-    t = clamp_theta(theta.to(torch.float64))
-    obs = observation.to(torch.float64)
-    c = expected_clipped_command(action.to(torch.float64), config.command_noise)
-    s = actuator.to(torch.float64)
-    if q is None:
-        q = filter_rate(t, config)
-    q = q.to(torch.float64)
+    co = coefficients if coefficients is not None else step_coefficients(theta, config, q)
+    work = co["gain"].dtype
+    obs = observation.to(work)
+    # each channel on its own: a [..., 2] tensor in the loop would make the compiled kernel
+    # vectorise over its two channels instead of the rows
+    c = expected_clipped_command(action.to(work), config.command_noise)
+    c_acc, c_steer = c[..., 0], c[..., 1]
+    s_acc, s_steer = actuator[..., 0].to(work), actuator[..., 1].to(work)
     n, dt = config.substeps, config.dt
     h = dt / n
     v = speed_from_observation(obs)
     psi = _heading(obs)
     x, y = obs[..., 0], obs[..., 1]
-    gain = t[..., 0] + t[..., 1]
-    yaw_per_speed = t[..., 4] * _yaw_feature(c[..., 1], config) + t[..., 5] * _yaw_feature(s[..., 1], config)
-    keep, roll = 1.0 - h * t[..., 2], h * t[..., 3]
-    qk = torch.ones_like(q)
+    gain_h = h * co["gain"]
+    yaw_per_speed = co["yaw_cmd"] * _yaw_feature(c_steer, config) + co["yaw_act"] * _yaw_feature(s_steer, config)
+    turn = h * yaw_per_speed
+    keep, roll, slip = co["keep"], co["roll"], co["slip"]
     # Sub-steps as the simulator orders them: actuators, speed (drag, rolling, limits), pose.
+    q = co["q"]
+    qk = torch.ones_like(q)
     for _ in range(n):
         qk = qk * q
-        steer = c[..., 1] + (s[..., 1] - c[..., 1]) * qk
-        accel = gain * (c[..., 0] + (s[..., 0] - c[..., 0]) * qk)
-        v = v * keep + h * accel
+        steer = c_steer + (s_steer - c_steer) * qk
+        v = v * keep + gain_h * (c_acc + (s_acc - c_acc) * qk)
         v = torch.sign(v) * torch.clamp(v.abs() - roll, min=0.0)
         v = torch.clamp(v, -config.max_reverse_speed, config.max_speed)
-        direction = psi + torch.atan(t[..., 6] * _slip_feature(steer, config))
+        direction = psi + torch.atan(slip * _slip_feature(steer, config))
         x = x + h * v * torch.cos(direction)
         y = y + h * v * torch.sin(direction)
-        psi = psi + h * v * yaw_per_speed
-    s_next = c + (s - c) * qk[..., None]
+        psi = psi + turn * v
+    # stacked channel-first and returned as [..., C] views: each channel stays one dense row
+    # vector, so the next step's loads are contiguous too
+    s_next = torch.stack([c_acc + (s_acc - c_acc) * qk, c_steer + (s_steer - c_steer) * qk], 0)
     vx, vy = v * torch.cos(direction), v * torch.sin(direction)
-    out = torch.stack([x, y, vx, vy, torch.cos(psi), torch.sin(psi)], -1)
-    return out.to(dtype), s_next.to(dtype)
+    out = torch.stack([x, y, vx, vy, torch.cos(psi), torch.sin(psi)], 0)
+    return torch.movedim(out.to(dtype), 0, -1), torch.movedim(s_next.to(dtype), 0, -1)
+
+
+PACKED_COEFFICIENTS = ("gain", "yaw_cmd", "yaw_act", "keep", "roll", "slip", "q")
+"""The ``step_coefficients`` ``greybox_step_unrolled`` reads, in the order ``greybox_step_packed`` takes them."""
+
+
+def greybox_step_packed(coefficients: torch.Tensor, observation: torch.Tensor, action: torch.Tensor,
+                        actuator: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig()
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``greybox_step_unrolled`` with its coefficients stacked in one tensor ``[7, ...]``
+    (``PACKED_COEFFICIENTS``): what the compiled rollouts call, one input to guard instead of
+    seven (a compiled call's fixed cost, ~60 us on a CPU, is most of a step for one lot)."""
+    co = dict(zip(PACKED_COEFFICIENTS, coefficients.unbind(0), strict=True))
+    return greybox_step_unrolled(None, observation, action, actuator, config, coefficients=co)
 
 
 # --------------------------------------------------------------------------------------------
@@ -662,6 +692,14 @@ def one_step_errors(theta: torch.Tensor, episodes: dict[str, torch.Tensor],
 # --------------------------------------------------------------------------------------------
 # The model set (Ensemble convention)
 # --------------------------------------------------------------------------------------------
+def _channel_major(x: torch.Tensor) -> torch.Tensor:
+    """``x [..., C]`` as a view of a channel-first copy (each channel one dense vector), or ``x``
+    itself where it already is one."""
+    if x[..., 0].is_contiguous() and x.stride(-1) == x[..., 0].numel():
+        return x
+    return torch.movedim(torch.movedim(x, -1, 0).contiguous(), 0, -1)
+
+
 class GreyBoxModelSet(nn.Module):
     """K grey-box cars per env row, in the ``Ensemble`` convention of ``models.ensemble``.
 
@@ -691,7 +729,7 @@ class GreyBoxModelSet(nn.Module):
         if actuator is not None:
             self.set_actuator(actuator)
         self._memory: torch.Tensor | None = None
-        self._coefficients: tuple[int, dict] | None = None
+        self._coefficients: tuple[int, dict, torch.Tensor] | None = None
 
     def set_actuator(self, actuator: torch.Tensor) -> None:
         """The actuator state ``[B, 2]`` each env row's rollouts start from."""
@@ -712,8 +750,8 @@ class GreyBoxModelSet(nn.Module):
     def step(self, state: torch.Tensor, action: torch.Tensor, actuator: torch.Tensor, kernel=None
              ) -> tuple[torch.Tensor, torch.Tensor]:
         """``state [N, 6] | [K, N, 6]``, ``action [N, 2]``, ``actuator [N, 2] | [K, N, 2]`` ->
-        ``([K, N, 6], [K, N, 2])``; ``kernel``: the step function (``greybox_step``, or its
-        compiled form)."""
+        ``([K, N, 6], [K, N, 2])``; ``kernel``: None for the eager ``greybox_step``, or a
+        compiled ``greybox_step_packed``."""
         if state.shape[-1] != 6 or state.dim() not in (2, 3):
             raise ValueError(f"state must be [N, 6] or [K, N, 6], got {tuple(state.shape)}")
         if state.dim() == 3 and state.shape[0] != self.num_members:
@@ -724,12 +762,25 @@ class GreyBoxModelSet(nn.Module):
         if self._coefficients is None or self._coefficients[0] != n:
             theta = self._rows(n, self.theta)
             q = self._rows(n, self.q[..., None])[..., 0]
-            self._coefficients = (n, step_coefficients(theta, self.config, q))
+            co = step_coefficients(theta, self.config, q)
+            self._coefficients = (n, co, torch.stack([co[name] for name in PACKED_COEFFICIENTS]))
         k = self.num_members
         state = state.expand(k, n, 6)
         actuator = actuator.to(state.dtype).expand(k, n, 2)
-        return (kernel or greybox_step)(None, state, action.expand(k, n, 2), actuator, self.config,
-                                        coefficients=self._coefficients[1])
+        if kernel is None:
+            return greybox_step(None, state, action.expand(k, n, 2), actuator, self.config,
+                                coefficients=self._coefficients[1])
+        # A compiled kernel computes in the rollout's own dtype (float32 states: float32
+        # arithmetic, twice the SIMD lanes; the eager step's float64 result is rounded to the
+        # states' dtype after every step anyway) and gets each channel as a dense row vector
+        # (see greybox_step_unrolled; its outputs already are, so only a rollout's first step
+        # and its actions are copied).
+        packed = self._coefficients[2]
+        if packed.dtype != state.dtype:
+            packed = packed.to(state.dtype)
+            self._coefficients = (*self._coefficients[:2], packed)
+        return kernel(packed, _channel_major(state), _channel_major(action).expand(k, n, 2),
+                      _channel_major(actuator), self.config)
 
     def forward(self, state: torch.Tensor, action: torch.Tensor, kernel=None) -> torch.Tensor:
         n = state.shape[-2]
@@ -739,10 +790,11 @@ class GreyBoxModelSet(nn.Module):
         return out
 
     def compiled_forward(self, state: torch.Tensor, action: torch.Tensor, compile_fn) -> torch.Tensor:
-        """``forward`` with only the pure step kernel compiled (``compile_fn(greybox_step)``):
-        the actuator state the set carries between calls and its per-row coefficients stay
-        eager, so one graph serves every set and batch size (``planning.compiled``)."""
-        return self.forward(state, action, kernel=compile_fn(greybox_step))
+        """``forward`` with only the pure step kernel compiled, in its unrolled form
+        (``compile_fn(greybox_step_packed)``, vectorised across the rows): the actuator state the
+        set carries between calls and its per-row coefficients stay eager, so one graph serves
+        every set and batch size (``planning.compiled``)."""
+        return self.forward(state, action, kernel=compile_fn(greybox_step_packed))
 
 
 # --------------------------------------------------------------------------------------------

@@ -164,6 +164,12 @@ class CEMPlanner(PlannerBase):
         self._generator.manual_seed(self.config.seed)
         self._prev_plan: torch.Tensor | None = None
         self._prev_goal: torch.Tensor | None = None
+        self.track_plan_states = False
+        """Keep the predicted states of the plan a decision returns (``plan_states``), where the
+        objective reports its rollouts (``scored_states``) and ``return_best`` is on: the plan
+        is then a candidate already rolled out, so its prediction costs no second rollout."""
+        self.plan_states: torch.Tensor | None = None
+        self.scored_states: torch.Tensor | None = None
 
     def reset(self, seed: int | None = None) -> None:
         """Drop every warm start; with ``seed``, also re-seed the sampling generator."""
@@ -212,6 +218,9 @@ class CEMPlanner(PlannerBase):
         best_plan = mean.clone()
         best_score = obs.new_full((b,), -math.inf)
         idx_shape = (b, cfg.top_k, h, K.ACTION_DIM)
+        track = self.track_plan_states and cfg.return_best
+        best_states, rows = None, torch.arange(b, device=obs.device)
+        self.plan_states = None
         for iteration in range(cfg.iterations):
             noise = self._noise(b).to(obs.dtype)
             actions = (mean[:, None] + std[:, None] * noise).clamp_(-1.0, 1.0)
@@ -219,12 +228,17 @@ class CEMPlanner(PlannerBase):
                 actions[:, 0] = mean.clamp(-1.0, 1.0)
                 if iteration > 0:
                     actions[:, 1] = best_plan
+            self.scored_states = None
             scores = self.objective.score(self, obs, goal, obstacles, mask, actions)
             scores = torch.where(torch.isnan(scores), torch.full_like(scores, -math.inf), scores)
             top_scores, top_idx = scores.topk(cfg.top_k, dim=1)
             elites = actions.gather(1, top_idx[:, :, None, None].expand(idx_shape))
             improved = top_scores[:, 0] > best_score
             best_plan = torch.where(improved[:, None, None], elites[:, 0], best_plan)
+            if track and self.scored_states is not None:
+                top_states = self.scored_states[:, rows, top_idx[:, 0]]  # [K', B, H, 6]
+                best_states = top_states if best_states is None else torch.where(
+                    improved[None, :, None, None], top_states, best_states)
             best_score = torch.where(improved, top_scores[:, 0], best_score)
             finite = torch.isfinite(top_scores)
             if bool(finite.all()):  # the common case: a plain refit (population std, as the notebook)
@@ -248,6 +262,9 @@ class CEMPlanner(PlannerBase):
         if obstacles is not None and self.cost.collision and math.isfinite(self.cost.reward_floor):
             # every candidate it scored crashes: say so (the car acts on the least bad one)
             self._no_safe_plan = ok & (best_score < self.cost.crash_threshold(h))
+        if track and best_states is not None and bool(ok.all()):
+            self.plan_states = best_states  # every row's plan is a scored candidate
+        self.scored_states = None
         plan = best_plan if cfg.return_best else mean.clamp(-1.0, 1.0)
         if cfg.warm_start:
             self._prev_plan = torch.where(ok[:, None, None], plan, torch.zeros_like(plan))

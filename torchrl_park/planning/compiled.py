@@ -9,7 +9,13 @@ What is compiled is the model class's own ``forward`` as a free function of ``(m
 action)``: one graph serves every instance of a class (the robust-adaptive planner builds a new
 model set every decision) and, with dynamic shapes, every batch size (``evaluate_policy`` hands
 the planner only the episodes still running). A class gets two graphs, one for a rollout's
-shared start state ``[N, 6]`` and one for per-member states ``[K, N, 6]``. The first decision
+shared start state ``[N, 6]`` and one for per-member states ``[K, N, 6]``; the grey-box set of
+the robust-adaptive planner compiles its own kernel instead (``GreyBoxModelSet.compiled_forward``:
+one graph, the sub-step loop unrolled on channel-major rows in the states' dtype, which Inductor
+vectorises across the candidates; the stacked eager step would vectorise over its 5 sub-steps
+only). A compiled call still costs ~60 us of fixed overhead on a CPU, about a third of a
+grey-box step for one lot; compiling several steps per call would cut it but multiplies the
+compile time (4 steps: 90 s cold on 2 cores). The first decision
 pays the compile (tens of seconds on 2 cores; Inductor's on-disk cache shortens later runs);
 ``benchmarks/planner_latency.py --compile`` reports it apart from the per-decision time.
 
@@ -18,7 +24,10 @@ obstacle culling, the cost-to-go lookup and the interval objective's boxes stay 
 
 Off by default (``compile=False`` on every planner, ``--compile`` in the recipes): compiled
 and eager predictions agree to float rounding, not bit for bit, so a run's episodes can
-differ from the eager run's that the README quotes.
+differ from the eager run's that the README quotes; and it wins most where one lot decides
+many times: the main job's 10 batched lots gain little (its run 66 s against 77 s with
+Inductor's cache warm, which a cold compile of 15-35 s eats; there the dense compiled scores
+are no faster than the eager culled ones).
 """
 
 from __future__ import annotations

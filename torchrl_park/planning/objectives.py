@@ -168,6 +168,7 @@ class SafeNominal(Objective):
 
     def score(self, planner, obs, goal, obstacles, mask, actions):
         states = rollout_members(planner.model, obs, actions, planner.model_step)  # [K, B, N, H, 6]
+        planner.scored_states = states  # a CEMPlanner keeps its plan's prediction from these
         hull_crash = None
         if self.hull_steps and obstacles is not None and planner.cost.collision:
             hull_crash = _hull_crashes(planner, obs, actions, obstacles, mask, self.hull_steps)

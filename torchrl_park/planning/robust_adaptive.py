@@ -189,6 +189,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                              K.PLAN_STATES]
         self._init_memory()
         self._written: dict[str, torch.Tensor] = {}
+        self.track_plan_states = self.write_set
 
     def keep_rows(self, index: torch.Tensor) -> None:
         super().keep_rows(index)
@@ -251,8 +252,9 @@ class RobustAdaptivePlanner(_TransitionMemory):
         plan, ok = super()._plan(obs, goal, obstacles, mask, new_episode)
         if self.write_set:
             lo, hi = self.adaptive.parameter_box()
-            # eager: one candidate per row, and a compiled graph would specialise on a single row
-            states = rollout_members(self.model, obs, plan[:, None])[:, :, 0]  # [K, B, H, 6]
+            states = self.plan_states  # [K, B, H, 6]: the plan's own rollout, kept by the CEM
+            if states is None:  # a row fell back to the brake: roll the plan out again
+                states = rollout_members(self.model, obs, plan[:, None])[:, :, 0]
             self._written = {K.SET_THETA: self.adaptive.theta, K.SET_THETA_LO: lo, K.SET_THETA_HI: hi,
                              K.HULL_LO: states.amin(0), K.HULL_HI: states.amax(0), K.PLAN_STATES: states[0]}
         return plan, ok
