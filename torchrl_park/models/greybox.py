@@ -729,7 +729,8 @@ class GreyBoxModelSet(nn.Module):
         if actuator is not None:
             self.set_actuator(actuator)
         self._memory: torch.Tensor | None = None
-        self._coefficients: tuple[int, dict, torch.Tensor] | None = None
+        self._coefficients: tuple[int, dict] | None = None
+        self._packed: torch.Tensor | None = None  # the compiled kernel's [7, K, N] coefficients
 
     def set_actuator(self, actuator: torch.Tensor) -> None:
         """The actuator state ``[B, 2]`` each env row's rollouts start from."""
@@ -762,8 +763,8 @@ class GreyBoxModelSet(nn.Module):
         if self._coefficients is None or self._coefficients[0] != n:
             theta = self._rows(n, self.theta)
             q = self._rows(n, self.q[..., None])[..., 0]
-            co = step_coefficients(theta, self.config, q)
-            self._coefficients = (n, co, torch.stack([co[name] for name in PACKED_COEFFICIENTS]))
+            self._coefficients = (n, step_coefficients(theta, self.config, q))
+            self._packed = None
         k = self.num_members
         state = state.expand(k, n, 6)
         actuator = actuator.to(state.dtype).expand(k, n, 2)
@@ -775,11 +776,10 @@ class GreyBoxModelSet(nn.Module):
         # states' dtype after every step anyway) and gets each channel as a dense row vector
         # (see greybox_step_unrolled; its outputs already are, so only a rollout's first step
         # and its actions are copied).
-        packed = self._coefficients[2]
-        if packed.dtype != state.dtype:
-            packed = packed.to(state.dtype)
-            self._coefficients = (*self._coefficients[:2], packed)
-        return kernel(packed, _channel_major(state), _channel_major(action).expand(k, n, 2),
+        if self._packed is None or self._packed.dtype != state.dtype:
+            co = self._coefficients[1]
+            self._packed = torch.stack([co[name] for name in PACKED_COEFFICIENTS]).to(state.dtype)
+        return kernel(self._packed, _channel_major(state), _channel_major(action).expand(k, n, 2),
                       _channel_major(actuator), self.config)
 
     def forward(self, state: torch.Tensor, action: torch.Tensor, kernel=None) -> torch.Tensor:
