@@ -132,15 +132,20 @@ def timed_rows(fns: dict, repeats: int) -> dict[str, tuple[float, float]]:
 
 def floor_fn(model, members, n, h, iters, step=None):
     """The model work alone: I rollouts of H chained forwards, shared start then [K, N, 6] states;
-    ``step(model, state, action)``: how each forward is made (default: eager)."""
+    ``step(model, state, action)``: how each forward is made (default: eager), or, where the
+    step has a whole-horizon call for the model (``step.rollout``, as the planners' rollouts
+    use it), one call per rollout."""
     start = torch.zeros(n, 6)
     start[..., 4] = 1.0
     actions = torch.rand(h, n, 2) * 2 - 1
     step = step or eager_step
+    whole = getattr(step, "rollout", None)
 
     def run():
         with torch.inference_mode():
             for _ in range(iters):
+                if whole is not None and whole(model, start, actions) is not None:
+                    continue
                 state = start
                 for t in range(h):
                     state = step(model, state, actions[t])

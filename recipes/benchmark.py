@@ -111,8 +111,8 @@ class BenchmarkOptions:
         "help": "extra comma-separated modules to import that register methods"})
     progress: bool = field(default=True, metadata={"help": "tqdm bars"})
     compile: bool = field(default=False, metadata={
-        "help": "planners' rollouts through torch.compile (each worker compiles once; results agree "
-                "with eager to float rounding, not bit for bit)"})
+        "help": "planners' rollouts through torch.compile (each worker compiles once; the grey-box "
+                "planners drove the same episodes as eager, the network models agree to float rounding)"})
 
     def resolved(self) -> BenchmarkOptions:
         """Fill the mode-dependent defaults (quick vs full)."""
@@ -255,6 +255,12 @@ def timing_lines(results) -> list[str]:
     return lines
 
 
+def trajectory_figure_path(out: Path, env: str, method: str) -> Path:
+    """Where a job's trajectory figure goes: in ``out`` itself, also for a variant's name
+    (``adaptive+robust/half-radius``), whose slash is not a folder."""
+    return out / f"trajectories_{env}_{method.replace('/', '-')}.png"
+
+
 def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -> list[Path]:
     from torchrl_park.evaluation.methods import METHODS
     from torchrl_park.evaluation.metrics import to_markdown, write_csv, write_text_atomic
@@ -310,7 +316,7 @@ def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -
     for result in results:
         if result.trajectories:
             method, env = result.job.method.name, result.job.env
-            path = out / f"trajectories_{env}_{method}.png"
+            path = trajectory_figure_path(out, env, method)
             written.append(plot_trajectories({method: result.trajectories}, path,
                                              title=f"{method} on {env} (nominal)"))
     lines += ["## Timing", "", *timing_lines(results), ""]

@@ -129,10 +129,11 @@ class Options:
     (their teams spin against the other load); on an idle one 2 threads were 8% slower
     (benchmarks/threads.py; the README's threads rows)."""
     compile: bool = False
-    """Run the planner's rollouts and scores through ``torch.compile`` (``planning.compiled``):
-    ~2.6x faster decisions for one lot, ~1.6x for 10 side by side, after a one-off compile of
-    ~15-50 s. Off by default: on the main job's 10 batched episodes the compile is not paid
-    back (157 s vs 147 s, the same episodes step for step; the README's latency rows)."""
+    """Run the planner's rollouts (and the point scores) through ``torch.compile``
+    (``planning.compiled``): the default planner decides ~2.9x faster for one lot, ~2x for 10
+    side by side, after a one-off compile of ~15-20 s per process. Off by default: on the
+    main job's 10 batched episodes the compile is not paid back (47 s vs 46 s, the same
+    episodes; the README's latency rows)."""
     rerun: bool = True
     """Log every evaluation episode to rollouts.rrd (headless)."""
     progress: bool = True

@@ -212,6 +212,12 @@ def test_full_mode_grid_is_the_planned_one():
     assert {range_of(j.eval_seed + j.num_episodes - 1) for j in tuning} == {"tuning"}
 
 
+def test_a_variant_s_trajectory_figure_lands_in_the_output_folder(tmp_path):
+    recipe = load_recipe()
+    path = recipe.trajectory_figure_path(tmp_path, "perpendicular", "adaptive+robust/half-radius")
+    assert path.parent == tmp_path and path.name == "trajectories_perpendicular_adaptive+robust-half-radius.png"
+
+
 def test_the_main_recipe_runs_the_benchmark_job():
     """The main job's world-model methods are catalogue methods, built by the same builder: its
     policy is the one the benchmark's job builds (same objective, presets, interval bound)."""

@@ -72,10 +72,9 @@ def _lot(b: int, m: int = 3, seed: int = 4):
 
 def test_branch_free_scores_equal_the_eager_scores():
     """The compiled path scores with the branch-free forms (every state-obstacle pair through
-    the exact test, the crash mask always applied): the same returns as the eager forms, on
-    trajectories that do and do not touch obstacles, for the point and safe-nominal scores."""
+    the exact test, the crash mask always applied): the same returns as the eager form, on
+    trajectories that do and do not touch obstacles."""
     from torchrl_park.planning.cost import CostConfig, trajectory_return, trajectory_return_dense
-    from torchrl_park.planning.objectives import safe_nominal_return, safe_nominal_return_dense
 
     cost = CostConfig(cost_to_go_weight=1.5)
     b = 3
@@ -89,11 +88,6 @@ def test_branch_free_scores_equal_the_eager_scores():
     assert torch.isfinite(eager).all() and (eager < cost.crash_threshold(5)).any()  # some crash, some not
     assert (eager > cost.crash_threshold(5)).any()
     torch.testing.assert_close(trajectory_return_dense(*args, terminal_cost=terminal), eager)
-    hull = torch.zeros(b, 6, 2, dtype=torch.bool)
-    hull[0, :2, 1] = True
-    for extra in ((), (terminal[0], hull)):
-        torch.testing.assert_close(safe_nominal_return_dense(states, goal, obstacles, mask, cost, *extra),
-                                   safe_nominal_return(states, goal, obstacles, mask, cost, *extra))
 
 
 def test_traced_rollouts_match_eager_and_reuse_one_graph_per_layout():
@@ -116,10 +110,52 @@ def test_traced_rollouts_match_eager_and_reuse_one_graph_per_layout():
             torch.testing.assert_close(rollout_members(traced, obs, actions, step), rollout_members(eager, obs, actions))
             if seed == 1:
                 graphs = counters["stats"]["unique_graphs"]
-    # the ensemble: a shared-state and a per-member graph; the grey-box set: one (its kernel
-    # always gets channel-major per-member inputs, the first step's shared state copied to them)
+    # the ensemble: a shared-state and a per-member graph; the grey-box set: one (its whole
+    # horizon as one scan over channel-major per-member rows, the shared start state copied)
     assert graphs >= 3
     assert counters["stats"]["unique_graphs"] == graphs
+
+
+def test_whole_horizon_kernel_is_its_steps_and_carries_the_actuator_on():
+    """The grey-box set's compiled rollout is one scan of its packed step: eager, the scan
+    equals H packed steps exactly; traced, the set rolled out in one call and then stepped
+    once more from per-member states predicts what H + 1 eager calls predict (the actuator
+    state after the horizon is carried, as a stepwise rollout leaves it)."""
+    from torchrl_park.models.greybox import (
+        PACKED_COEFFICIENTS,
+        greybox_rollout_packed,
+        greybox_step_packed,
+    )
+
+    b, n, h = 2, 4, 6
+    model, obs, actions = _greybox_set(b, 1.3), _start(b), _actions(b, n, h + 1)
+    flat = actions.permute(2, 0, 1, 3).reshape(h + 1, b * n, 2)
+    shared = obs[:, None].expand(b, n, 6).reshape(b * n, 6)
+    co = model._step_coefficients(b * n)
+    packed = torch.stack([co[k] for k in PACKED_COEFFICIENTS])
+    start = shared.expand(3, b * n, 6).contiguous()
+    memory = torch.full((3, b * n, 2), 0.3)
+    states, last = greybox_rollout_packed(packed, start, memory, flat[:h].transpose(1, 2).contiguous())
+    state, mem = start, memory
+    for t in range(h):
+        state, mem = greybox_step_packed(packed, state, flat[t].expand(3, b * n, 2), mem)
+        assert torch.equal(states[t], state)
+    assert torch.equal(last, mem)
+
+    step = step_function("aot_eager")
+    with torch.inference_mode():
+        traced, eager = _greybox_set(b, 1.3), _greybox_set(b, 1.3)
+        whole = step.rollout(traced, shared, flat[:h])
+        stepwise = [eager(shared, flat[0])]
+        for t in range(1, h + 1):
+            stepwise.append(eager(stepwise[-1], flat[t]))
+        torch.testing.assert_close(whole, torch.stack(stepwise[:h]))
+        torch.testing.assert_close(traced(whole[-1], flat[h]), stepwise[h])
+        with pytest.raises(ValueError, match="actions must be"):
+            step.rollout(traced, shared, flat[:h, :3])
+        with pytest.raises(ValueError, match="shared"):
+            step.rollout(traced, whole[-1], flat[:h])
+    assert not hasattr(step_function(False), "rollout")  # eager rollouts stay stepwise
 
 
 def _lot_state(b: int) -> TensorDict:

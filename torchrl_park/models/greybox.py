@@ -60,7 +60,7 @@ __all__ = [
     "theta_from_dynamics", "lag_weight", "lag_from_weight", "filter_rate", "clamp_theta", "physical_parameters",
     "bicycle_turn", "lattice_wheelbase", "physical_theta",
     "transition_features", "actuator_states", "one_step_errors", "calibrate_step_error", "episodes_from_dataset", "fit_greybox",
-    "greybox_step", "greybox_step_unrolled", "greybox_step_packed", "PACKED_COEFFICIENTS", "expected_clipped_command",
+    "greybox_step", "greybox_step_unrolled", "greybox_step_packed", "greybox_rollout_packed", "PACKED_COEFFICIENTS", "expected_clipped_command",
     "GreyBoxModelSet", "interval_step", "interval_rollout",
     "GreyBoxIntervalPredictor", "lpv_interval_step", "simulate_free_motion", "dataset_from_rollouts",
     "param_boxes", "step_coefficients", "fit_to_dict", "fit_from_dict", "ExactCarSet",
@@ -475,6 +475,35 @@ def greybox_step_packed(coefficients: torch.Tensor, observation: torch.Tensor, a
     return greybox_step_unrolled(None, observation, action, actuator, config, coefficients=co)
 
 
+def greybox_rollout_packed(coefficients: torch.Tensor, observation: torch.Tensor, actuator: torch.Tensor,
+                           actions: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig()
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``greybox_step_packed`` over a whole horizon as one ``scan``: ``observation [K, N, 6]``
+    and ``actuator [K, N, 2]`` (best as channel-major views), ``actions [H, 2, N]`` (each step's
+    commands channel-first, shared by the K members) -> the states ``[H, K, N, 6]`` and the
+    last actuator state ``[K, N, 2]``.
+
+    What the compiled rollouts call: compiled, the H steps are one loop inside one generated
+    call instead of H calls, each of which costs a CPU ~40-60 us before any arithmetic (more
+    than the step itself for one lot). ``scan`` is a prototype operator of torch (its compiled
+    form is tested against the stepwise rollout on the tested torch release).
+    """
+    from torch._higher_order_ops import scan
+
+    k, n = observation.shape[0], observation.shape[1]
+    # the carry keeps the step's channel-major layout, so the loop starts in it too
+    observation, actuator = _channel_major(observation), _channel_major(actuator)
+
+    def body(carry, action):
+        state, memory = carry
+        state, memory = greybox_step_packed(coefficients, state, action.T[None].expand(k, n, 2), memory, config)
+        # scan's outputs may not alias each other or its inputs
+        return (state.clone(), memory.clone()), state.clone()
+
+    (_, memory), states = scan(body, (observation, actuator), actions)
+    return states, memory
+
+
 # --------------------------------------------------------------------------------------------
 # Offline fit from a dataset of transitions
 # --------------------------------------------------------------------------------------------
@@ -760,27 +789,35 @@ class GreyBoxModelSet(nn.Module):
         n = state.shape[-2]
         if action.shape != (n, 2):
             raise ValueError(f"action must be [{n}, 2], got {tuple(action.shape)}")
-        if self._coefficients is None or self._coefficients[0] != n:
-            theta = self._rows(n, self.theta)
-            q = self._rows(n, self.q[..., None])[..., 0]
-            self._coefficients = (n, step_coefficients(theta, self.config, q))
-            self._packed = None
         k = self.num_members
         state = state.expand(k, n, 6)
         actuator = actuator.to(state.dtype).expand(k, n, 2)
         if kernel is None:
             return greybox_step(None, state, action.expand(k, n, 2), actuator, self.config,
-                                coefficients=self._coefficients[1])
-        # A compiled kernel computes in the rollout's own dtype (float32 states: float32
-        # arithmetic, twice the SIMD lanes; the eager step's float64 result is rounded to the
-        # states' dtype after every step anyway) and gets each channel as a dense row vector
+                                coefficients=self._step_coefficients(n))
+        # A compiled kernel computes in float64 as the eager step does (float32 arithmetic
+        # inside the step was 10-15% faster, but its rounding, amplified by the closed loop,
+        # parted compiled episodes from eager ones) and gets each channel as a dense row vector
         # (see greybox_step_unrolled; its outputs already are, so only a rollout's first step
         # and its actions are copied).
-        if self._packed is None or self._packed.dtype != state.dtype:
-            co = self._coefficients[1]
-            self._packed = torch.stack([co[name] for name in PACKED_COEFFICIENTS]).to(state.dtype)
-        return kernel(self._packed, _channel_major(state), _channel_major(action).expand(k, n, 2),
-                      _channel_major(actuator), self.config)
+        return kernel(self._packed_coefficients(n), _channel_major(state),
+                      _channel_major(action).expand(k, n, 2), _channel_major(actuator), self.config)
+
+    def _step_coefficients(self, n: int) -> dict:
+        """``step_coefficients`` of the set's cars on N candidate rows, cached per N."""
+        if self._coefficients is None or self._coefficients[0] != n:
+            theta = self._rows(n, self.theta)
+            q = self._rows(n, self.q[..., None])[..., 0]
+            self._coefficients = (n, step_coefficients(theta, self.config, q))
+            self._packed = None
+        return self._coefficients[1]
+
+    def _packed_coefficients(self, n: int) -> torch.Tensor:
+        """The compiled kernels' ``[7, K, N]`` float64 coefficients (``PACKED_COEFFICIENTS``)."""
+        co = self._step_coefficients(n)
+        if self._packed is None:
+            self._packed = torch.stack([co[name] for name in PACKED_COEFFICIENTS])
+        return self._packed
 
     def forward(self, state: torch.Tensor, action: torch.Tensor, kernel=None) -> torch.Tensor:
         n = state.shape[-2]
@@ -791,10 +828,29 @@ class GreyBoxModelSet(nn.Module):
 
     def compiled_forward(self, state: torch.Tensor, action: torch.Tensor, compile_fn) -> torch.Tensor:
         """``forward`` with only the pure step kernel compiled, in its unrolled form
-        (``compile_fn(greybox_step_packed)``, vectorised across the rows): the actuator state the
+        (``compile_fn(greybox_step_packed)``, vectorised across the rows; float64 inside, the
+        states' dtype out, as the eager step): the actuator state the
         set carries between calls and its per-row coefficients stay eager, so one graph serves
         every set and batch size (``planning.compiled``)."""
         return self.forward(state, action, kernel=compile_fn(greybox_step_packed))
+
+    def compiled_rollout(self, state: torch.Tensor, actions: torch.Tensor, compile_fn) -> torch.Tensor:
+        """The predicted states ``[H, K, N, 6]`` of ``actions [H, N, 2]`` from a shared state
+        ``[N, 6]`` and the stored actuator state, in one compiled call of the whole horizon
+        (``compile_fn(greybox_rollout_packed)``; ``planning.compiled``). Leaves the actuator
+        state after the last step carried, as H ``forward`` calls would."""
+        if state.dim() != 2 or state.shape[-1] != 6:
+            raise ValueError(f"state must be a shared [N, 6], got {tuple(state.shape)}")
+        n, k = state.shape[0], self.num_members
+        if actions.dim() != 3 or actions.shape[1:] != (n, 2):
+            raise ValueError(f"actions must be [H, {n}, 2], got {tuple(actions.shape)}")
+        start = torch.movedim(state.T[:, None].expand(6, k, n).contiguous(), 0, -1)
+        memory = self._rows(n, self.actuator[None])[0].to(state.dtype)
+        memory = torch.movedim(memory.T[:, None].expand(2, k, n).contiguous(), 0, -1)
+        states, self._memory = compile_fn(greybox_rollout_packed)(
+            self._packed_coefficients(n), start, memory,
+            actions.to(state.dtype).transpose(1, 2).contiguous(), self.config)
+        return states
 
 
 # --------------------------------------------------------------------------------------------

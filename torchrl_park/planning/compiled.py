@@ -13,21 +13,27 @@ shared start state ``[N, 6]`` and one for per-member states ``[K, N, 6]``; the g
 the robust-adaptive planner compiles its own kernel instead (``GreyBoxModelSet.compiled_forward``:
 one graph, the sub-step loop unrolled on channel-major rows in the states' dtype, which Inductor
 vectorises across the candidates; the stacked eager step would vectorise over its 5 sub-steps
-only). A compiled call still costs ~60 us of fixed overhead on a CPU, about a third of a
-grey-box step for one lot; compiling several steps per call would cut it but multiplies the
-compile time (4 steps: 90 s cold on 2 cores). The first decision
+only), and rolls a whole horizon out in one call (``GreyBoxModelSet.compiled_rollout``, reached
+through ``step.rollout``: that kernel inside a ``scan``, which Inductor turns into one loop in
+its C++ wrapper). A compiled call costs ~40-60 us of fixed overhead on a CPU, more than a
+grey-box step's arithmetic for one lot, so one call per horizon instead of one per step halves
+a rollout for one lot; unrolling several steps into one graph instead multiplies the compile
+time (4 steps: 90 s cold on 2 cores), the scan's body is compiled once. The first decision
 pays the compile (tens of seconds on 2 cores; Inductor's on-disk cache shortens later runs);
 ``benchmarks/planner_latency.py --compile`` reports it apart from the per-decision time.
 
-The scores of point rollouts are compiled in branch-free forms (``score_functions``); the
-obstacle culling, the cost-to-go lookup and the interval objective's boxes stay eager.
+The point scores of ``Nominal`` / ``WorstCase`` are compiled in a branch-free form
+(``score_functions``); the safe-nominal scores of the robust-adaptive planner, the obstacle
+culling, the cost-to-go lookup and the interval objective's boxes stay eager.
 
-Off by default (``compile=False`` on every planner, ``--compile`` in the recipes): compiled
-and eager predictions agree to float rounding, not bit for bit, so a run's episodes can
-differ from the eager run's that the README quotes; and it wins most where one lot decides
-many times: the main job's 10 batched lots gain little (its run 66 s against 77 s with
-Inductor's cache warm, which a cold compile of 15-35 s eats; there the dense compiled scores
-are no faster than the eager culled ones).
+Off by default (``compile=False`` on every planner, ``--compile`` in the recipes): it wins
+where one lot decides many times (the robust-adaptive planner 15 against 44 ms a decision),
+while the main job's 10 batched episodes do not earn back the compile (47 s against 46 s:
+the rollout scan is not kept in Inductor's disk cache, which refuses higher-order operators,
+so each process compiles it, 13-19 s on 2 cores). The network models' compiled predictions
+agree with eager to float rounding, not bit for bit, so their episodes can differ from an
+eager run's; the robust-adaptive planner's grey-box kernel computes in float64 as eager does,
+and its compiled runs drove the same episodes as eager (``--quick``, the main job).
 """
 
 from __future__ import annotations
@@ -75,6 +81,27 @@ def compiled_function(fn, backend: str):
     return torch.compile(fn, dynamic=True, backend=backend)
 
 
+@functools.cache
+def compiled_loop(fn, backend: str):
+    """``compiled_function`` for a function built on ``scan`` (a whole rollout in one graph).
+
+    Inductor lowers the scan to a loop in the generated code; its C++ wrapper
+    (``cpp_wrapper``) runs that loop without a Python call per iteration, and its lowering
+    reads the loop counter as a scalar, which dynamo traces only with
+    ``capture_scalar_outputs`` (set for these calls alone, not globally)."""
+    config = torch._dynamo.config
+    config.recompile_limit = max(config.recompile_limit, RECOMPILE_LIMIT)
+    options = {"cpp_wrapper": True} if backend == "inductor" else None
+    compiled = torch.compile(fn, dynamic=True, backend=backend, options=options)
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        with config.patch(capture_scalar_outputs=True):
+            return compiled(*args, **kwargs)
+
+    return call
+
+
 def _at_least_two(obstacles, mask):
     """Pad culled obstacles ``[B, (1,) M', 6]`` to M' >= 2 with masked-out rows: a compiled
     graph specialises on a size of 1, and M' = 1 is common (one obstacle in reach)."""
@@ -95,6 +122,7 @@ def compiled_step(backend: str):
     pure kernel compiled."""
     compile_backend(backend)
     compile_fn = functools.partial(compiled_function, backend=backend)
+    loop_fn = functools.partial(compiled_loop, backend=backend)
 
     def step(model: nn.Module, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         own = getattr(model, "compiled_forward", None)
@@ -102,6 +130,13 @@ def compiled_step(backend: str):
             return own(state, action, compile_fn)
         return compiled_function(type(model).forward, backend)(model, state, action)
 
+    def rollout(model: nn.Module, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor | None:
+        """A whole rollout ``[H, K, N, 6]`` in one compiled call where the model has one
+        (``compiled_rollout(state, actions, compile_fn)``, as ``GreyBoxModelSet``), else None."""
+        own = getattr(model, "compiled_rollout", None)
+        return None if own is None else own(state, actions, loop_fn)
+
+    step.rollout = rollout
     return step
 
 
@@ -113,17 +148,24 @@ def step_function(compile):
 
 def score_functions(compile) -> dict:
     """The scoring of point rollouts for a planner's ``compile`` option: ``trajectory_score``
-    (``Nominal`` / ``WorstCase``) and ``safe_nominal_score`` (``SafeNominal``). Compiled, they
-    are the branch-free forms (every state-obstacle pair through the exact overlap test: the
-    same values, one fused graph); the obstacle culling and the cost-to-go lookup before them
-    stay eager."""
+    (``Nominal`` / ``WorstCase``) and ``safe_nominal_score`` (``SafeNominal``).
+
+    Compiled, ``trajectory_score`` is the branch-free form (every state-obstacle pair through
+    the exact overlap test: the same values to float rounding, one fused graph); the obstacle
+    culling and the cost-to-go lookup before it stay eager. ``safe_nominal_score`` (the
+    robust-adaptive planner's) stays eager: for one lot its culled form is as fast as the
+    compiled dense one (14.9 against 15.7 ms per decision), and the compiled one's rounding
+    reordered the CEM's ranking where many candidates score alike, so compiled and eager
+    episodes parted (one cell of 8 of ``--quick``). With it eager and the grey-box kernel in
+    float64, the compiled robust-adaptive planner drove the same episodes as eager (``--quick``,
+    the main job). On 10 lots side by side that costs ~20% of a decision (147 against 120 ms)."""
     from torchrl_park.planning.cost import footprint, trajectory_return, trajectory_return_dense
-    from torchrl_park.planning.objectives import safe_nominal_return, safe_nominal_return_dense
+    from torchrl_park.planning.objectives import safe_nominal_return
 
     backend = compile_backend(compile)
     if backend is None:
         return {"trajectory_score": trajectory_return, "safe_nominal_score": safe_nominal_return}
-    point, safe = compiled_function(trajectory_return_dense, backend), compiled_function(safe_nominal_return_dense, backend)
+    point = compiled_function(trajectory_return_dense, backend)
 
     # The footprint goes in as tensors and the obstacles padded to >= 2 rows: no recompile when
     # a planner grows its margin or one obstacle is in reach.
@@ -131,8 +173,4 @@ def score_functions(compile) -> dict:
         obstacles, mask = _at_least_two(obstacles, mask)
         return point(states, goal, obstacles, mask, config, terminal_cost, size=footprint(config, states))
 
-    def safe_nominal_score(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None):
-        obstacles, mask = _at_least_two(obstacles, mask)
-        return safe(states, goal, obstacles, mask, cost, terminal, hull_crash, size=footprint(cost, states))
-
-    return {"trajectory_score": trajectory_score, "safe_nominal_score": safe_nominal_score}
+    return {"trajectory_score": trajectory_score, "safe_nominal_score": safe_nominal_return}

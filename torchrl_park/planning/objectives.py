@@ -205,30 +205,22 @@ def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None)
     return score(states, goal, obstacles, mask, cost, terminal, hull_crash)
 
 
-def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None,
-                        dense: bool = False, size=None) -> torch.Tensor:
+def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None) -> torch.Tensor:
     """The arithmetic of :func:`safe_nominal_scores` on already culled ``obstacles`` and the
-    nominal member's cost-to-go ``terminal [B, N]``; ``dense``: every pair through the exact
-    overlap test and no data-dependent branch (the form ``torch.compile`` fuses), with the
-    footprint ``size`` (length, width; default ``cost.footprint(cost)``)."""
+    nominal member's cost-to-go ``terminal [B, N]``. Eager also on the compiled path
+    (``planning.compiled.score_functions``)."""
     nominal = states[0]  # [B, N, H, 6]
     rewards = step_reward(nominal, goal[:, None, None, :], cost)  # [B, N, H]
     crashed = None
     if obstacles is not None and cost.collision:
-        hit = collides(states, obstacles[:, None, None], None if mask is None else mask[:, None, None], cost,
-                       dense=dense, size=size)
+        hit = collides(states, obstacles[:, None, None], None if mask is None else mask[:, None, None], cost)
         crashed = hit.any(0)  # [B, N, H]: any member touching is a crash
     if hull_crash is not None:
         m = hull_crash.shape[-1]
         if crashed is None:
             crashed = torch.zeros(rewards.shape, dtype=torch.bool, device=rewards.device)
         crashed = torch.cat([crashed[..., :m] | hull_crash, crashed[..., m:]], -1)
-    return discounted_return(rewards, crashed, cost, terminal_cost=terminal, branch_free=dense)
-
-
-def safe_nominal_return_dense(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None, size=None):
-    """``safe_nominal_return(..., dense=True)``: what the compiled path compiles."""
-    return safe_nominal_return(states, goal, obstacles, mask, cost, terminal, hull_crash, dense=True, size=size)
+    return discounted_return(rewards, crashed, cost, terminal_cost=terminal)
 
 
 OBJECTIVES["safe_nominal"] = SafeNominal

@@ -50,18 +50,22 @@ def rollout_members(model: nn.Module, observation: torch.Tensor, actions: torch.
 
     ``K' = num_members`` for a model set (each member rolls out its own trajectory for the
     whole horizon), 1 for a single model. One model call per step on ``[K, B*N, 6]``, made by
-    ``step(model, state, action)`` (``planning.compiled``: eager, or the compiled forward).
+    ``step(model, state, action)`` (``planning.compiled``: eager, or the compiled forward), or
+    one call for the whole horizon where ``step.rollout`` has one for the model.
     """
     b, n, h, _ = actions.shape
     flat_actions = actions.permute(2, 0, 1, 3).reshape(h, b * n, actions.shape[-1])
     # Step 0 feeds the shared state (a set returns [K, B*N, 6]); later steps feed per-member
     # states [K, B*N, 6] with the shared actions [B*N, 2] (the Ensemble's open-loop convention).
     state = observation[:, None, :].expand(b, n, observation.shape[-1]).reshape(b * n, -1)
-    steps = []
-    for action_t in flat_actions.unbind(0):
-        state = step(model, state, action_t)
-        steps.append(state)
-    out = torch.stack(steps)  # one copy kernel instead of H indexed writes
+    whole = getattr(step, "rollout", None)  # a compiled step may roll a model out in one call
+    out = whole(model, state, flat_actions) if whole is not None else None
+    if out is None:
+        steps = []
+        for action_t in flat_actions.unbind(0):
+            state = step(model, state, action_t)
+            steps.append(state)
+        out = torch.stack(steps)  # one copy kernel instead of H indexed writes
     if out.dim() == 3:
         out = out.unsqueeze(1)
     kk = out.shape[1]
