@@ -40,7 +40,11 @@ from torchrl_park.models.greybox import (
 from torchrl_park.planning.cem import CEMConfig
 from torchrl_park.planning.cost import CostConfig, discounted_return, goal_reward, trajectory_return
 from torchrl_park.planning.objectives import SafeNominal
-from torchrl_park.planning.robust_adaptive import OraclePlanner, RobustAdaptivePlanner
+from torchrl_park.planning.robust_adaptive import (
+    MARGIN_SIGMAS,
+    OraclePlanner,
+    RobustAdaptivePlanner,
+)
 from torchrl_park.planning.rollout import rollout_members
 
 SMALL_CEM = CEMConfig.improved(population=16, top_k=4, iterations=1, horizon=8)
@@ -260,6 +264,9 @@ def test_methods_prepare_build_and_pickle():
     assert planner.adapt_cost_to_go and planner.adaptive.physical_members
     assert planner.noisy_speed_limit == am.NOISY_SPEED_LIMIT == 1.5
     assert am.build_adaptive_half_radius(dataclasses.replace(ctx, artifact=artifact)).noisy_speed_limit == 1.5
+    assert planner.margin_sigmas == MARGIN_SIGMAS == 2.0
+    wide = am.build_adaptive_half_radius_wide_margin(dataclasses.replace(ctx, artifact=artifact))
+    assert wide.margin_sigmas == am.WIDE_MARGIN_SIGMAS == 3.0 and wide.adaptive.radius_scale == am.HALF_RADIUS
     for build in (am.build_adaptive_full_speed, am.build_adaptive_quiet_half_radius):  # 0.5's planners
         assert build(dataclasses.replace(ctx, artifact=artifact)).noisy_speed_limit is None
     raw = am.build_adaptive_raw_members(dataclasses.replace(ctx, artifact=artifact))
@@ -306,6 +313,9 @@ def test_arguments_are_checked(prior):
     for bad in (0.0, math.inf, True, "slow"):
         with pytest.raises(ValueError, match="noisy_speed_limit"):
             _planner(prior, noisy_speed_limit=bad)
+    for bad in (-1.0, math.inf, math.nan, True, "wide"):
+        with pytest.raises(ValueError, match="margin_sigmas"):
+            _planner(prior, margin_sigmas=bad)
 
 
 def test_rerun_logger_draws_the_set(tmp_path, prior):
@@ -379,6 +389,7 @@ def test_observation_noise_grows_the_margin_and_clean_runs_keep_it(prior):
         planned_from = planner.adaptive.filtered(seen)
         if noisy:
             assert margin > 0.05 and bool((planner.adaptive.observation_noise()[:, :2] > 0).all())
+            assert margin == pytest.approx(MARGIN_SIGMAS * float(planner.adaptive.position_std().max()))
             assert planner.cost.speed_limit == 1.5 and math.isinf(planner.base_cost.speed_limit)
             assert not torch.equal(planned_from, seen)
             assert (planned_from[:, 4:].norm(dim=-1) - 1).abs().max() < 1e-6  # a unit heading

@@ -19,6 +19,9 @@ adaptive+robust/raw-members  adaptive+robust without the members' projection    
 adaptive+robust/half-radius  adaptive+robust with the set's radius halved        the same
                              (``RADIUS_SCALE`` study: members nearer the
                              estimate)
+adaptive+robust/half-radius  the same as half-radius                           the same, margin under
+/wide-margin                                                                    observation noise 3
+                                                                                sigma (not 2)
 adaptive+robust/quiet-half-  half-radius where no observation noise is seen,     the same
 radius                       the full radius where the noise test fires
 adaptive+robust/fixed-noise  0.2's version with the offline noise scales and    the same, plain margin
@@ -127,6 +130,10 @@ tuned value (see the module docstring; ``adaptive+robust/full-speed`` plans with
 RADIUS_SCALE = 1.0
 """Factor on the self-normalised radius (1: the theorem's; ``adaptive+robust/half-radius``: 0.5)."""
 HALF_RADIUS = 0.5
+WIDE_MARGIN_SIGMAS = 3.0
+"""``adaptive+robust/half-radius/wide-margin``: the footprint margin under observation noise in
+standard deviations of the filtered position. A disc of 2 sigma holds only 86% of a 2-D
+Gaussian position error, one of 3 sigma 99% (the planner's default: 2)."""
 SET_KIND, NUM_AXES = "axes", 2
 """Members: the estimate and both ends of the 2 longest semi-axes (5 members; see the report
 for the latency that sets this)."""
@@ -198,7 +205,7 @@ def _check_artifact(ctx: MethodContext, method: str, keys=("fit",)) -> None:
 def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter_state: bool = FILTER_STATE,
                    adapt_cost_to_go: bool = ADAPT_COST_TO_GO, physical_members: bool = PHYSICAL_MEMBERS,
                    radius_scale: float = RADIUS_SCALE, noisy_radius_scale: float | None = None,
-                   noisy_speed_limit: float | None = NOISY_SPEED_LIMIT):
+                   noisy_speed_limit: float | None = NOISY_SPEED_LIMIT, margin_sigmas: float | None = None):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car)."""
@@ -213,7 +220,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  online_noise=online_noise, filter_state=filter_state,
                                  adapt_cost_to_go=adapt_cost_to_go, physical_members=physical_members,
                                  radius_scale=radius_scale, noisy_radius_scale=noisy_radius_scale,
-                                 noisy_speed_limit=noisy_speed_limit, compile=ctx.compile)
+                                 noisy_speed_limit=noisy_speed_limit, compile=ctx.compile,
+                                 **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}))
 
 
 def build_adaptive_full_speed(ctx: MethodContext):
@@ -234,6 +242,12 @@ def build_adaptive_raw_members(ctx: MethodContext):
 def build_adaptive_half_radius(ctx: MethodContext):
     """``build_adaptive`` with the set's radius halved (``HALF_RADIUS``)."""
     return build_adaptive(ctx, radius_scale=HALF_RADIUS)
+
+
+def build_adaptive_half_radius_wide_margin(ctx: MethodContext):
+    """``build_adaptive_half_radius`` with the footprint margin under observation noise at
+    ``WIDE_MARGIN_SIGMAS`` standard deviations of the filtered position."""
+    return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS)
 
 
 def build_adaptive_quiet_half_radius(ctx: MethodContext):
@@ -382,6 +396,9 @@ ADAPTIVE_METHODS = (
     Method("adaptive+robust/half-radius", "adaptive+robust with the confidence set's self-normalised radius halved "
            "(members and boxes at half the worst-case bound's distance)",
            build=build_adaptive_half_radius, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin", "adaptive+robust/half-radius with the footprint margin "
+           "under observation noise at 3 instead of 2 standard deviations of the filtered position",
+           build=build_adaptive_half_radius_wide_margin, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/quiet-half-radius", "adaptive+robust/half-radius on rows where no observation noise is "
            "seen, the full radius where the noise test fires",
            build=build_adaptive_quiet_half_radius, prepare=prepare_adaptive, env_kinds=("parking",)),

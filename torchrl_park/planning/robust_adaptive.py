@@ -150,6 +150,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
             theorem's worst-case radius).
         noisy_radius_scale: the factor on rows whose observation-noise test fires (None:
             ``radius_scale`` on every row).
+        margin_sigmas: standard deviations of the filtered position added to the footprint
+            margin where observation noise is seen (``MARGIN_SIGMAS``).
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -160,7 +162,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  fallback: BrakePolicy | None = None, write_set: bool = True, seed: int = 0,
                  recentre: bool = True, online_noise: bool = True, filter_state: bool = True,
                  adapt_cost_to_go: bool = True, physical_members: bool = True, radius_scale: float = 1.0,
-                 noisy_radius_scale: float | None = None, noisy_speed_limit: float | None = None, compile=False):
+                 noisy_radius_scale: float | None = None, noisy_speed_limit: float | None = None,
+                 margin_sigmas: float = MARGIN_SIGMAS, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -175,6 +178,10 @@ class RobustAdaptivePlanner(_TransitionMemory):
                 noisy_speed_limit, (int, float)) or not 0.0 < noisy_speed_limit < math.inf):
             raise ValueError(f"noisy_speed_limit must be None or a finite number > 0 (m/s), got {noisy_speed_limit!r}")
         self.noisy_speed_limit = None if noisy_speed_limit is None else float(noisy_speed_limit)
+        if isinstance(margin_sigmas, bool) or not isinstance(margin_sigmas, (int, float)) or not (
+                0.0 <= margin_sigmas < math.inf):
+            raise ValueError(f"margin_sigmas must be a finite number >= 0, got {margin_sigmas!r}")
+        self.margin_sigmas = float(margin_sigmas)
         super().__init__(adaptive.model_set(), config, cost, objective=objective or SafeNominal(),
                          device=device, fallback=fallback, compile=compile)
         if str(self.device) != "cpu":
@@ -240,9 +247,9 @@ class RobustAdaptivePlanner(_TransitionMemory):
         self.model = self.adaptive.model_set()
         obs = self.adaptive.filtered(obs.to(torch.float64)).to(obs.dtype)
         # The current state is itself a set under observation noise: every footprint check of
-        # this decision grows by MARGIN_SIGMAS standard deviations of the filtered position.
+        # this decision grows by margin_sigmas standard deviations of the filtered position.
         std = float(self.adaptive.position_std().max()) if self.adaptive.filter_state else 0.0
-        changes = {"safety_margin": self.base_cost.safety_margin + MARGIN_SIGMAS * std} if std > 0.0 else {}
+        changes = {"safety_margin": self.base_cost.safety_margin + self.margin_sigmas * std} if std > 0.0 else {}
         if self.noisy_speed_limit is not None and std > NOISY_POSITION_STD:
             # ... and the car drives slower there: the pose error grows with speed (the filter
             # lags a fast car), and a lower speed also keeps the filter off the car's top speed,
