@@ -11,8 +11,8 @@ model set every decision) and, with dynamic shapes, every batch size (``evaluate
 the planner only the episodes still running). A class gets two graphs, one for a rollout's
 shared start state ``[N, 6]`` and one for per-member states ``[K, N, 6]``; the grey-box set of
 the robust-adaptive planner compiles its own kernel instead (``GreyBoxModelSet.compiled_forward``:
-one graph, the sub-step loop unrolled on channel-major rows in the states' dtype, which Inductor
-vectorises across the candidates; the stacked eager step would vectorise over its 5 sub-steps
+one graph, the sub-step loop unrolled on channel-major rows in float64 as the eager step, which
+Inductor vectorises across the candidates; the stacked eager step would vectorise over its 5 sub-steps
 only), and rolls a whole horizon out in one call (``GreyBoxModelSet.compiled_rollout``, reached
 through ``step.rollout``: that kernel inside a ``scan``, which Inductor turns into one loop in
 its C++ wrapper). A compiled call costs ~40-60 us of fixed overhead on a CPU, more than a
