@@ -418,7 +418,8 @@ def greybox_step_unrolled(theta: torch.Tensor | None, observation: torch.Tensor,
     Every operation is on whole rows (no sub-step dimension): many more small kernels than
     ``greybox_step`` in eager mode, but the form ``torch.compile`` vectorises across the rows
     of a rollout (the stacked form's innermost dimension is the 5 sub-steps, a fifth of a SIMD
-    register), so the compiled rollouts run this one (``GreyBoxModelSet.compiled_forward``).
+    register), so the compiled rollouts run this one (``GreyBoxModelSet.compiled_rollout`` and
+    ``compiled_forward``).
     Also the reference the vectorised step is tested against. Arguments as ``greybox_step``;
     it computes in the coefficients' dtype (float64 from ``step_coefficients``).
     """
@@ -844,12 +845,11 @@ class GreyBoxModelSet(nn.Module):
         n, k = state.shape[0], self.num_members
         if actions.dim() != 3 or actions.shape[1:] != (n, 2):
             raise ValueError(f"actions must be [H, {n}, 2], got {tuple(actions.shape)}")
-        start = torch.movedim(state.T[:, None].expand(6, k, n).contiguous(), 0, -1)
         memory = self._rows(n, self.actuator[None])[0].to(state.dtype)
-        memory = torch.movedim(memory.T[:, None].expand(2, k, n).contiguous(), 0, -1)
         states, self._memory = compile_fn(greybox_rollout_packed)(
-            self._packed_coefficients(n), start, memory,
-            actions.to(state.dtype).transpose(1, 2).contiguous(), self.config)
+            self._packed_coefficients(n), _channel_major(state.expand(k, n, 6)),
+            _channel_major(memory.expand(k, n, 2)), actions.to(state.dtype).transpose(1, 2).contiguous(),
+            self.config)
         return states
 
 
