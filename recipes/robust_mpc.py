@@ -1,6 +1,6 @@
 """The main job: one method of the catalogue on one env: collect, fit, plan, park, report.
 
-    python recipes/robust_mpc.py                      # defaults: adaptive+robust/half-radius/wide-margin on perpendicular
+    python recipes/robust_mpc.py                      # defaults: adaptive+robust/.../safe-stop on perpendicular
     python recipes/robust_mpc.py --perturbation unknown_car   # a car no model was fitted on
     python recipes/robust_mpc.py --method interval --ensemble-size 3
     python recipes/robust_mpc.py --env parking-v0 --method notebook
@@ -61,15 +61,18 @@ if TYPE_CHECKING:  # pragma: no cover
     from torchrl_park.evaluation.experiment import ExperimentSpec
     from torchrl_park.evaluation.methods import Method
 
-DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius/wide-margin", "highway": "ensemble+robust"}
+DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius/wide-margin/safe-stop", "highway": "ensemble+robust"}
 """The main job's method per env kind (README, "Robust-adaptive control on unknown cars"): on
 ParkingEnv lots the online confidence set with its self-normalised radius halved -- chosen on
 tuning episodes only (12 cells x 30, env seeds from 700,000: as many collisions as the full
 radius, 7 in 360, and 292 parks against 276) -- and, since 0.9, its footprint margin under
 observation noise at 3 rather than 2 standard deviations of the filtered position, chosen by a
 rule stated before the run on fresh tuning episodes (3 noisy cells x 30 from 720,000: 3
-collisions and 45 parks in 90 against 5 and 43; the evaluation episodes show no gain, README).
-On clean observations the two are the same planner. On highway-env ensemble+robust: the
+collisions and 45 parks in 90 against 5 and 43; the evaluation episodes show no gain, README);
+since 0.10, a row that every candidate crashes at that grown margin is planned again at 1 sigma
+and at the plain margin, then brakes to a stop where that scores better (``/safe-stop``; by
+the same kind of rule on fresh tuning episodes, 7 cells x 30 from 760,000: 0 collisions and
+153 parks in 210 against 6 and 154). On clean observations the margin never grows. On highway-env ensemble+robust: the
 grey-box car models ParkingEnv's car, and its calibration drives random cars, which
 highway-env cannot."""
 
@@ -79,7 +82,7 @@ class Options:
     method: str | None = None
     """A method of the catalogue (torchrl_park.evaluation.catalogue), e.g. adaptive+robust,
     ensemble+robust, prior+cem, interval, drop, notebook, oracle+cem, rs+tracker, nmpc, sac+her;
-    None = adaptive+robust/half-radius/wide-margin on a ParkingEnv lot, ensemble+robust on parking-v0."""
+    None = adaptive+robust/half-radius/wide-margin/safe-stop on a ParkingEnv lot, ensemble+robust on parking-v0."""
     env: str = "perpendicular"
     """Where to park: a ParkingEnv scenario (empty, parallel, perpendicular, pillars) or
     parking-v0 (highway-env's parking task through HighwayParkingEnv)."""

@@ -816,3 +816,53 @@ def test_a_boxed_in_car_sets_the_no_safe_plan_flag():
     far[..., :2] *= 20.0  # the same walls, far away
     out = planner(td.clone().set("obstacles", far))
     assert not out["planner_no_safe_plan"].any()
+
+
+def test_the_brake_plan_stops_the_car_and_does_not_reverse():
+    """``BrakePolicy.plan``: full braking for as many decisions as the car needs, then a
+    fraction, then zero; its first step is the policy's action. Rolled out on a drag-free car
+    of the acceleration it was sized for, the car stands still at the end without backing up;
+    with drag (ParkingEnv's 0.1/s) it stops a little early and the last braking backs it up by
+    a few cm/s, never more than 0.1 m/s."""
+    from torchrl_park.planning.fallback import BrakePolicy
+
+    brake = BrakePolicy.to_stop(CarDynamics().max_acceleration, 0.1)
+    obs = torch.cat([state(speed=2.0), state(speed=-0.45), state(speed=0.0), state(speed=1.2, heading=2.0)])
+    plan = brake.plan(obs, 12)
+    assert plan.shape == (4, 12, 2) and torch.equal(plan[..., 1], torch.zeros(4, 12))
+    assert torch.allclose(plan[:, 0], brake.action(obs))
+    assert torch.equal(plan[0, :6, 0], -torch.ones(6)) and plan[0, 6, 0] == pytest.approx(-2 / 3, abs=1e-5)
+    assert torch.equal(plan[0, 7:, 0], torch.zeros(5)) and torch.equal(plan[2], torch.zeros(12, 2))
+    assert plan[1, 0, 0] == 1.0 and plan[1, 1, 0] == pytest.approx(0.5, abs=1e-5)
+    direction = torch.sign(speed_from_observation(obs))[:, None]
+    for car, tolerance in ((CarDynamics(drag=0.0), 1e-4), (CarDynamics(), 0.1)):
+        model, states, x = KinematicBicycleModel(car), [], obs
+        for t in range(plan.shape[1]):
+            x = model(x, plan[:, t])
+            states.append(x)
+        speed = speed_from_observation(torch.stack(states, 1))
+        assert speed[:, -1].abs().max() < tolerance
+        assert (speed * direction >= -tolerance).all()
+    with pytest.raises(ValueError, match="horizon"):
+        brake.plan(obs, 0)
+
+
+def test_a_boxed_in_planner_brakes_to_a_stop_where_that_is_safe():
+    """A car running at a wall: every sampled candidate of a small population crashes within the
+    horizon, braking does not. With ``stop_when_boxed`` the planner scores the stop too, acts on
+    it and has a safe plan; without, it acts on a crashing one. Far from the wall both plan alike."""
+    wall = torch.tensor([[[3.5, 0.0, 0.2, 6.0, 1.0, 0.0]]])
+    td = TensorDict({"observation": state(speed=2.0)[None], "desired_goal": state(x=12.0)[None],
+                     "obstacles": wall, "obstacles_mask": torch.ones(1, 1, dtype=torch.bool)}, [1])
+    cost = CostConfig(cost_to_go_weight=0.0)
+    config = CEMConfig(horizon=20, population=6, top_k=2, iterations=1, init_std=0.3, return_best=True, seed=3)
+    stopping = CEMConfig(**{**config.__dict__, "stop_when_boxed": True})
+    plain = CEMPlanner(KinematicBicycleModel(), config, cost)(td.clone())
+    assert plain["planner_no_safe_plan"].all()
+    out = CEMPlanner(KinematicBicycleModel(), stopping, cost)(td.clone())
+    assert not out["planner_no_safe_plan"].any() and out["action"].reshape(-1).tolist() == [-1.0, 0.0]
+    far = td.clone().set("obstacles", wall + torch.tensor([40.0, 0, 0, 0, 0, 0]))
+    a, b = (CEMPlanner(KinematicBicycleModel(), c, cost)(far.clone()) for c in (config, stopping))
+    assert torch.equal(a["plan"], b["plan"]) and not a["planner_no_safe_plan"].any()
+    with pytest.raises(ValueError, match="stop_when_boxed needs return_best"):
+        CEMConfig(stop_when_boxed=True)

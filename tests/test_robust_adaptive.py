@@ -436,3 +436,40 @@ def test_lattice_follows_the_estimated_turning_circle(prior):
         td = env.step(planner(td))["next"].clone()
     assert planner.cost_to_go.recomputed == 2
     assert torch.allclose(planner.cost_to_go.wheelbase, torch.full((2,), start, dtype=torch.float64))
+
+
+def test_a_row_boxed_in_by_the_grown_margin_is_planned_again_at_the_plain_margin(prior, monkeypatch):
+    """A parked car 0.6 m beside row 0's car, none near row 1's. With a filtered-position std of
+    0.25 m the grown margin (0.05 + 3 x 0.25 m) touches it from the first step, so every candidate
+    of row 0 crashes. ``relax_margin`` plans that row again at the cost's own 5 cm margin, where
+    standing still is safe; row 1 keeps the plan of its first pass exactly."""
+    from torchrl_park.planning.adaptive import AdaptiveCarSet
+
+    monkeypatch.setattr(AdaptiveCarSet, "position_std",
+                        lambda self: torch.full((self.batch_size,), 0.25, dtype=torch.float64))
+    car = CarDynamics()
+    gap = 0.6
+    parked = [0.0, car.width / 2 + gap + 0.5, 6.0, 1.0, 1.0, 0.0]
+    obs = torch.tensor([[0.0, 0.0, 0.0, 0.0, 1.0, 0.0]] * 2)
+    td = TensorDict({K.OBSERVATION: obs, K.DESIRED_GOAL: torch.tensor([[8.0, -3.0, 0.0, 0.0, 1.0, 0.0]] * 2),
+                     K.OBSTACLES: torch.tensor([[parked], [[0.0, 30.0, 6.0, 1.0, 1.0, 0.0]]]),
+                     K.OBSTACLES_MASK: torch.ones(2, 1, dtype=torch.bool)}, [2])
+    outs = {}
+    for relax in (False, True):
+        planner = _planner(prior, margin_sigmas=3.0, relax_margin=relax)
+        outs[relax] = planner(td.clone())
+        assert planner.cost.safety_margin == pytest.approx(planner.base_cost.safety_margin + 0.75)
+    assert outs[False][K.PLANNER_NO_SAFE_PLAN].reshape(-1).tolist() == [True, False]
+    assert outs[True][K.PLANNER_NO_SAFE_PLAN].reshape(-1).tolist() == [False, False]
+    assert torch.equal(outs[True][K.PLAN][1], outs[False][K.PLAN][1])
+    assert not torch.equal(outs[True][K.PLAN][0], outs[False][K.PLAN][0])
+    # Braking scored as the last resort (through the set's SafeNominal scores): at the grown
+    # margin the stop touches from the first step too, so row 0 stays boxed in; row 1 is untouched.
+    stopping = RobustAdaptivePlanner(prior, dataclasses.replace(SMALL_CEM, stop_when_boxed=True),
+                                     CostConfig.for_env(env_spec("perpendicular"), cost_to_go_weight=0.0),
+                                     margin_sigmas=3.0)
+    out = stopping(td.clone())
+    assert out[K.PLANNER_NO_SAFE_PLAN].reshape(-1).tolist() == [True, False]
+    assert torch.equal(out[K.PLAN][1], outs[False][K.PLAN][1])
+    with pytest.raises(TypeError, match="relax_margin"):
+        _planner(prior, relax_margin=1)

@@ -22,6 +22,13 @@ adaptive+robust/half-radius  adaptive+robust with the set's radius halved       
 adaptive+robust/half-radius  the same as half-radius                           the same, margin under
 /wide-margin                                                                    observation noise 3
                                                                                 sigma (not 2)
+adaptive+robust/half-radius  the same as half-radius                           wide-margin; where
+/wide-margin/safe-stop                                                          every candidate crashes
+                                                                                planned again at 1
+                                                                                sigma and the plain
+                                                                                margin, then a brake-
+                                                                                to-stop if it scores
+                                                                                better
 adaptive+robust/quiet-half-  half-radius where no observation noise is seen,     the same
 radius                       the full radius where the noise test fires
 adaptive+robust/fixed-noise  0.2's version with the offline noise scales and    the same, plain margin
@@ -183,11 +190,11 @@ def prepare_adaptive(ctx: MethodContext) -> dict:
             "prepare_seconds": time.perf_counter() - started}
 
 
-def _cem(ctx: MethodContext):
+def _cem(ctx: MethodContext, **overrides):
     from torchrl_park.evaluation.experiment import QUICK_CEM
     from torchrl_park.planning.factory import default_cem
 
-    return default_cem("cem", seed=ctx.seed, dt=ctx.dt, **(QUICK_CEM if ctx.quick else {}))
+    return default_cem("cem", seed=ctx.seed, dt=ctx.dt, **{**(QUICK_CEM if ctx.quick else {}), **overrides})
 
 
 def _fallback(ctx: MethodContext):
@@ -205,22 +212,27 @@ def _check_artifact(ctx: MethodContext, method: str, keys=("fit",)) -> None:
 def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter_state: bool = FILTER_STATE,
                    adapt_cost_to_go: bool = ADAPT_COST_TO_GO, physical_members: bool = PHYSICAL_MEMBERS,
                    radius_scale: float = RADIUS_SCALE, noisy_radius_scale: float | None = None,
-                   noisy_speed_limit: float | None = NOISY_SPEED_LIMIT, margin_sigmas: float | None = None):
+                   noisy_speed_limit: float | None = NOISY_SPEED_LIMIT, margin_sigmas: float | None = None,
+                   safe_stop: bool = False):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
-    plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car)."""
+    plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
+    rows boxed in by the grown margin planned again at smaller ones (``relax_margin``), and a row
+    that every candidate still crashes brakes to a stop where that scores better
+    (``CEMConfig.stop_when_boxed``)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
 
     _check_artifact(ctx, "adaptive+robust")
-    return RobustAdaptivePlanner(fit_from_dict(ctx.artifact["fit"]), _cem(ctx), CostConfig.for_env(ctx.env),
+    cem = _cem(ctx, stop_when_boxed=True) if safe_stop else _cem(ctx)
+    return RobustAdaptivePlanner(fit_from_dict(ctx.artifact["fit"]), cem, CostConfig.for_env(ctx.env),
                                  delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND, num_axes=NUM_AXES,
                                  device=ctx.device, fallback=_fallback(ctx), seed=ctx.seed,
                                  online_noise=online_noise, filter_state=filter_state,
                                  adapt_cost_to_go=adapt_cost_to_go, physical_members=physical_members,
                                  radius_scale=radius_scale, noisy_radius_scale=noisy_radius_scale,
-                                 noisy_speed_limit=noisy_speed_limit, compile=ctx.compile,
+                                 noisy_speed_limit=noisy_speed_limit, relax_margin=safe_stop, compile=ctx.compile,
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}))
 
 
@@ -248,6 +260,13 @@ def build_adaptive_half_radius_wide_margin(ctx: MethodContext):
     """``build_adaptive_half_radius`` with the footprint margin under observation noise at
     ``WIDE_MARGIN_SIGMAS`` standard deviations of the filtered position."""
     return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS)
+
+
+def build_adaptive_safe_stop(ctx: MethodContext):
+    """``build_adaptive_half_radius_wide_margin`` with ``safe_stop``: a row that the grown margin
+    boxes in is planned again at smaller margins, and one boxed in still brakes where that
+    scores better than every candidate."""
+    return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS, safe_stop=True)
 
 
 def build_adaptive_quiet_half_radius(ctx: MethodContext):
@@ -399,6 +418,10 @@ ADAPTIVE_METHODS = (
     Method("adaptive+robust/half-radius/wide-margin", "adaptive+robust/half-radius with the footprint margin "
            "under observation noise at 3 instead of 2 standard deviations of the filtered position",
            build=build_adaptive_half_radius_wide_margin, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop", "adaptive+robust/half-radius/wide-margin where every "
+           "candidate crashes: planned again at 1 sigma and at the plain margin, then braking to a stop if that "
+           "scores better",
+           build=build_adaptive_safe_stop, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/quiet-half-radius", "adaptive+robust/half-radius on rows where no observation noise is "
            "seen, the full radius where the noise test fires",
            build=build_adaptive_quiet_half_radius, prepare=prepare_adaptive, env_kinds=("parking",)),

@@ -56,6 +56,13 @@ class CEMConfig:
     """Re-inject the current mean and best-so-far plan as candidates each iteration (iCEM)."""
     return_best: bool = False
     """Act on the best candidate seen (True) or on the final mean (False, notebook)."""
+    stop_when_boxed: bool = False
+    """Where every candidate scored crashes, score the fallback's brake-to-stop sequence too
+    (``BrakePolicy.plan``) and act on it if it scores better (no crash, or a later one). Why:
+    near an obstacle the sampled candidates may all crash while braking would not (a car with
+    weak brakes or noisy actuators on a 5 cm margin); the least bad sampled plan then drives on.
+    Only boxed-in rows are touched: elsewhere the plans are those without it. Needs
+    ``return_best`` (the stop replaces the best candidate, not the mean)."""
     seed: int = 0
     """Seed of the planner's own generator (same seed, same actions)."""
 
@@ -69,6 +76,9 @@ class CEMConfig:
             )
         if self.top_k > self.population:
             raise ValueError(f"CEMConfig.top_k ({self.top_k}) must be <= population ({self.population})")
+        if self.stop_when_boxed and not self.return_best:
+            raise ValueError("CEMConfig.stop_when_boxed needs return_best=True (the stop replaces the best "
+                             "candidate the planner acts on)")
         if not 0.0 <= self.momentum < 1.0:
             raise ValueError(f"CEMConfig.momentum must be in [0, 1), got {self.momentum}")
         if self.init_std <= 0 or self.warm_start_std <= 0 or self.min_std < 0:
@@ -201,6 +211,21 @@ class CEMPlanner(PlannerBase):
         std = torch.where(keep[:, None, None], torch.full_like(std, cfg.warm_start_std), std)
         return mean, std
 
+    def _stop_if_better(self, obs, goal, obstacles, mask, best_plan, best_score, best_states):
+        """``stop_when_boxed``: the brake-to-stop sequence scored as one more candidate of every
+        row; a boxed-in row acts on it where it beats the best (it may not crash at all)."""
+        stop = self.fallback.plan(obs, self.config.horizon).to(best_plan.dtype)
+        self.scored_states = None
+        score = self.objective.score(self, obs, goal, obstacles, mask, stop[:, None])[:, 0]
+        take = self._no_safe_plan & (score > best_score)
+        best_plan = torch.where(take[:, None, None], stop, best_plan)
+        safe = score >= self.cost.crash_threshold(self.config.horizon)
+        self._no_safe_plan = self._no_safe_plan & ~(take & safe)
+        if best_states is not None and self.scored_states is not None:
+            best_states = torch.where(take[None, :, None, None], self.scored_states[:, :, 0], best_states)
+        self.scored_states = None
+        return best_plan, best_states
+
     def _noise(self, b: int) -> torch.Tensor:
         cfg = self.config
         knots = -(-cfg.horizon // cfg.action_repeat)
@@ -262,6 +287,9 @@ class CEMPlanner(PlannerBase):
         if obstacles is not None and self.cost.collision and math.isfinite(self.cost.reward_floor):
             # every candidate it scored crashes: say so (the car acts on the least bad one)
             self._no_safe_plan = ok & (best_score < self.cost.crash_threshold(h))
+            if cfg.stop_when_boxed and bool(self._no_safe_plan.any()):
+                best_plan, best_states = self._stop_if_better(obs, goal, obstacles, mask, best_plan, best_score,
+                                                              best_states if track else None)
         if track and best_states is not None and bool(ok.all()):
             self.plan_states = best_states  # every row's plan is a scored candidate
         self.scored_states = None

@@ -44,6 +44,23 @@ class BrakePolicy(TensorDictModuleBase):
         accel = (-self.gain * speed_from_observation(obs)).clamp(-1.0, 1.0)
         return torch.stack([accel, torch.zeros_like(accel)], dim=-1)
 
+    def plan(self, observation: torch.Tensor, horizon: int) -> torch.Tensor:
+        """``[..., horizon, 2]``: this brake held until the car stands, then a zero command.
+
+        Step t commands ``-sign(v) clip(gain |v| - t, 0, 1)``: with ``to_stop``'s gain,
+        ``gain |v|`` is how many full-brake decisions the car needs, so the braking is full for
+        that many steps, a fraction in the last, and zero after (held longer, a full brake would
+        drive the car backwards). The first step is :meth:`action`. What a boxed-in planner scores
+        as its last resort (``CEMConfig.stop_when_boxed``).
+        """
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
+        obs = torch.nan_to_num(observation, nan=0.0, posinf=0.0, neginf=0.0)
+        speed = speed_from_observation(obs)
+        steps = torch.arange(horizon, dtype=obs.dtype, device=obs.device)
+        accel = -torch.sign(speed)[..., None] * (self.gain * speed.abs()[..., None] - steps).clamp(0.0, 1.0)
+        return torch.stack([accel, torch.zeros_like(accel)], dim=-1)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(K.ACTION, self.action(tensordict.get(K.OBSERVATION)).to(torch.float32))
         return tensordict

@@ -14,7 +14,10 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
    estimate first, then the set's points, each carrying the row's actuator state);
 3. CEM plans against it with ``SafeNominal`` by default: a candidate crashes when *any*
    member's footprint touches an obstacle, while its progress (goal reward and terminal
-   cost-to-go) is scored on the nominal member (the estimate);
+   cost-to-go) is scored on the nominal member (the estimate); with ``relax_margin`` a row
+   that the grown margin leaves no safe candidate is planned again at smaller margins
+   (``RELAX_SIGMAS``), and with ``CEMConfig.stop_when_boxed`` a row still boxed in brakes to a
+   stop where that scores better;
 4. with ``adapt_cost_to_go`` (default) the cost-to-go's lattice arcs follow the estimate's
    turning circle (``greybox.lattice_wheelbase``): a row's table is rebuilt when its estimate
    is identified (``LATTICE_IDENTIFIED``) and has moved more than ``LATTICE_TOLERANCE`` from
@@ -60,11 +63,15 @@ from torchrl_park.planning.objectives import Objective, SafeNominal, WorstCase
 from torchrl_park.planning.rollout import rollout_members
 
 __all__ = ["LATTICE_IDENTIFIED", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS", "NOISY_POSITION_STD",
-           "RobustAdaptivePlanner", "OraclePlanner"]
+           "RELAX_SIGMAS", "RobustAdaptivePlanner", "OraclePlanner"]
 
 MARGIN_SIGMAS = 2.0
 """``filter_state``: the footprint margin grows by this many standard deviations of the
 filtered position where the innovations show observation noise (unchanged without noise)."""
+RELAX_SIGMAS = (1.0, 0.0)
+"""``relax_margin``: where every candidate crashes at the grown margin, the row is planned again
+at these margins in turn (standard deviations of the filtered position over the cost's own):
+one sigma first, then the plain margin."""
 NOISY_POSITION_STD = 0.02
 """``noisy_speed_limit`` applies once the filtered position's standard deviation exceeds this (m):
 the noise test also fires, with a tiny estimate, in some action-noise episodes."""
@@ -152,6 +159,9 @@ class RobustAdaptivePlanner(_TransitionMemory):
             ``radius_scale`` on every row).
         margin_sigmas: standard deviations of the filtered position added to the footprint
             margin where observation noise is seen (``MARGIN_SIGMAS``).
+        relax_margin: where every candidate crashes at that grown margin, plan the row again at
+            the smaller margins of ``RELAX_SIGMAS`` (``_plan_boxed_rows_again``); False acts on
+            the least bad candidate.
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -163,7 +173,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  recentre: bool = True, online_noise: bool = True, filter_state: bool = True,
                  adapt_cost_to_go: bool = True, physical_members: bool = True, radius_scale: float = 1.0,
                  noisy_radius_scale: float | None = None, noisy_speed_limit: float | None = None,
-                 margin_sigmas: float = MARGIN_SIGMAS, compile=False):
+                 margin_sigmas: float = MARGIN_SIGMAS, relax_margin: bool = False, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -182,6 +192,9 @@ class RobustAdaptivePlanner(_TransitionMemory):
                 0.0 <= margin_sigmas < math.inf):
             raise ValueError(f"margin_sigmas must be a finite number >= 0, got {margin_sigmas!r}")
         self.margin_sigmas = float(margin_sigmas)
+        if not isinstance(relax_margin, bool):
+            raise TypeError(f"relax_margin must be a bool, got {type(relax_margin).__name__}")
+        self.relax_margin = relax_margin
         super().__init__(adaptive.model_set(), config, cost, objective=objective or SafeNominal(),
                          device=device, fallback=fallback, compile=compile)
         if str(self.device) != "cpu":
@@ -256,7 +269,12 @@ class RobustAdaptivePlanner(_TransitionMemory):
             # where its clamped prediction biases the estimated speed low.
             changes["speed_limit"] = min(self.base_cost.speed_limit, self.noisy_speed_limit)
         self.cost = dataclasses.replace(self.base_cost, **changes) if changes else self.base_cost
+        warm = (self._prev_plan, self._prev_goal)
         plan, ok = super()._plan(obs, goal, obstacles, mask, new_episode)
+        if self.relax_margin and "safety_margin" in changes and self._no_safe_plan is not None \
+                and bool(self._no_safe_plan.any()):
+            plan, ok = self._plan_boxed_rows_again(obs, goal, obstacles, mask, new_episode, plan, ok, warm,
+                                                   changes, std)
         if self.write_set:
             lo, hi = self.adaptive.parameter_box()
             states = self.plan_states  # [K, B, H, 6]: the plan's own rollout, kept by the CEM
@@ -264,6 +282,43 @@ class RobustAdaptivePlanner(_TransitionMemory):
                 states = rollout_members(self.model, obs, plan[:, None])[:, :, 0]
             self._written = {K.SET_THETA: self.adaptive.theta, K.SET_THETA_LO: lo, K.SET_THETA_HI: hi,
                              K.HULL_LO: states.amin(0), K.HULL_HI: states.amax(0), K.PLAN_STATES: states[0]}
+        return plan, ok
+
+    def _plan_boxed_rows_again(self, obs, goal, obstacles, mask, new_episode, plan, ok, warm, changes, std):
+        """``relax_margin``: the rows where every candidate crashed at the grown margin, planned
+        again from the same warm start at the smaller margins of ``RELAX_SIGMAS`` in turn (each
+        rung only for the rows still boxed in).
+
+        Why: once the car is within the grown margin of an obstacle (3 standard deviations of
+        the filtered position are ~0.15-0.4 m at observation noise 0.15), every candidate,
+        braking included, crashes at the first step, all score the same, and the least bad one
+        is any one: on tuning episodes of the combined condition every contact followed several
+        such decisions, with the filtered pose well within the margin of the true one. At a
+        smaller margin the ranking sees the obstacle again. Rows boxed in at the last rung act on
+        their least bad candidate, as before.
+        """
+        grown = self.cost
+        for sigmas in (k for k in RELAX_SIGMAS if k < self.margin_sigmas):
+            boxed = self._no_safe_plan.clone()
+            if not bool(boxed.any()):
+                break
+            first = (plan, ok, self._prev_plan, self._prev_goal, self.plan_states)
+            self._prev_plan, self._prev_goal = warm
+            self.cost = dataclasses.replace(self.base_cost, **{
+                **changes, "safety_margin": self.base_cost.safety_margin + sigmas * std})
+            again, ok_again = super()._plan(obs, goal, obstacles, mask, new_episode)
+            still = self._no_safe_plan if self._no_safe_plan is not None else torch.zeros_like(boxed)
+            self._no_safe_plan = boxed & still
+            plan = torch.where(boxed[:, None, None], again, first[0])
+            ok = torch.where(boxed, ok_again, first[1])
+            if first[2] is not None and self._prev_plan is not None:
+                self._prev_plan = torch.where(boxed[:, None, None], self._prev_plan, first[2])
+                self._prev_goal = torch.where(boxed[:, None], self._prev_goal, first[3])
+            if first[4] is not None and self.plan_states is not None:
+                self.plan_states = torch.where(boxed[None, :, None, None], self.plan_states, first[4])
+            else:
+                self.plan_states = None
+        self.cost = grown
         return plan, ok
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
