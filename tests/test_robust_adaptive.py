@@ -438,11 +438,12 @@ def test_lattice_follows_the_estimated_turning_circle(prior):
     assert torch.allclose(planner.cost_to_go.wheelbase, torch.full((2,), start, dtype=torch.float64))
 
 
-def test_a_row_boxed_in_by_the_grown_margin_is_planned_again_at_the_plain_margin(prior, monkeypatch):
+def test_a_row_boxed_in_by_the_grown_margin_is_planned_again_at_smaller_margins(prior, monkeypatch):
     """A parked car 0.6 m beside row 0's car, none near row 1's. With a filtered-position std of
     0.25 m the grown margin (0.05 + 3 x 0.25 m) touches it from the first step, so every candidate
-    of row 0 crashes. ``relax_margin`` plans that row again at the cost's own 5 cm margin, where
-    standing still is safe; row 1 keeps the plan of its first pass exactly."""
+    of row 0 crashes. ``relax_margin`` plans that row again at the smaller margins of
+    ``RELAX_SIGMAS`` (1 sigma: 0.3 m, then 5 cm), where it has a safe plan; row 1 keeps the
+    plan of its first pass exactly."""
     from torchrl_park.planning.adaptive import AdaptiveCarSet
 
     monkeypatch.setattr(AdaptiveCarSet, "position_std",
