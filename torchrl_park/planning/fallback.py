@@ -39,10 +39,9 @@ class BrakePolicy(TensorDictModuleBase):
         return cls(gain=1.0 / (float(max_acceleration) * float(dt)))
 
     def action(self, observation: torch.Tensor) -> torch.Tensor:
-        """``[..., 2]`` actions for observations ``[..., 6]`` (non-finite entries read as 0)."""
-        obs = torch.nan_to_num(observation, nan=0.0, posinf=0.0, neginf=0.0)
-        accel = (-self.gain * speed_from_observation(obs)).clamp(-1.0, 1.0)
-        return torch.stack([accel, torch.zeros_like(accel)], dim=-1)
+        """``[..., 2]`` actions for observations ``[..., 6]`` (non-finite entries read as 0):
+        ``(-gain * speed, 0)`` clipped, the first step of :meth:`plan`."""
+        return self.plan(observation, 1)[..., 0, :]
 
     def plan(self, observation: torch.Tensor, horizon: int) -> torch.Tensor:
         """``[..., horizon, 2]``: this brake held until the car stands, then a zero command.
@@ -50,7 +49,7 @@ class BrakePolicy(TensorDictModuleBase):
         Step t commands ``-sign(v) clip(gain |v| - t, 0, 1)``: with ``to_stop``'s gain,
         ``gain |v|`` is how many full-brake decisions the car needs, so the braking is full for
         that many steps, a fraction in the last, and zero after (held longer, a full brake would
-        drive the car backwards). The first step is :meth:`action`. What a boxed-in planner scores
+        drive the car backwards). Its first step is :meth:`action`. What a boxed-in planner scores
         as its last resort (``CEMConfig.stop_when_boxed``).
         """
         if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:

@@ -295,29 +295,28 @@ class RobustAdaptivePlanner(_TransitionMemory):
         is any one: on tuning episodes of the combined condition every contact followed several
         such decisions, with the filtered pose well within the margin of the true one. At a
         smaller margin the ranking sees the obstacle again. Rows boxed in at the last rung act on
-        their least bad candidate, as before.
+        their least bad candidate, as before. A rung plans every row and keeps the boxed rows'
+        results (the per-row lattice tables and model-set rows have no temporary sub-batch);
+        it runs only on decisions where some row is boxed in.
         """
         grown = self.cost
         for sigmas in (k for k in RELAX_SIGMAS if k < self.margin_sigmas):
             boxed = self._no_safe_plan.clone()
             if not bool(boxed.any()):
                 break
-            first = (plan, ok, self._prev_plan, self._prev_goal, self.plan_states)
+            kept_plan, kept_goal, kept_states = self._prev_plan, self._prev_goal, self.plan_states
             self._prev_plan, self._prev_goal = warm
             self.cost = dataclasses.replace(self.base_cost, **{
                 **changes, "safety_margin": self.base_cost.safety_margin + sigmas * std})
             again, ok_again = super()._plan(obs, goal, obstacles, mask, new_episode)
-            still = self._no_safe_plan if self._no_safe_plan is not None else torch.zeros_like(boxed)
-            self._no_safe_plan = boxed & still
-            plan = torch.where(boxed[:, None, None], again, first[0])
-            ok = torch.where(boxed, ok_again, first[1])
-            if first[2] is not None and self._prev_plan is not None:
-                self._prev_plan = torch.where(boxed[:, None, None], self._prev_plan, first[2])
-                self._prev_goal = torch.where(boxed[:, None], self._prev_goal, first[3])
-            if first[4] is not None and self.plan_states is not None:
-                self.plan_states = torch.where(boxed[None, :, None, None], self.plan_states, first[4])
-            else:
-                self.plan_states = None
+            self._no_safe_plan = boxed & self._no_safe_plan
+            plan = torch.where(boxed[:, None, None], again, plan)
+            ok = torch.where(boxed, ok_again, ok)
+            if kept_plan is not None and self._prev_plan is not None:  # warm_start on
+                self._prev_plan = torch.where(boxed[:, None, None], self._prev_plan, kept_plan)
+                self._prev_goal = torch.where(boxed[:, None], self._prev_goal, kept_goal)
+            both = kept_states is not None and self.plan_states is not None
+            self.plan_states = torch.where(boxed[None, :, None, None], self.plan_states, kept_states) if both else None
         self.cost = grown
         return plan, ok
 
