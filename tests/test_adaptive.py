@@ -314,5 +314,13 @@ def test_noisy_radius_scale_follows_each_rows_noise_test(offline):
     torch.testing.assert_close(mixed.widths()[0], full.widths()[1])
     mixed.reset()  # a fresh row has seen no noise yet: the half radius
     assert mixed.estimator.radius_scale.tolist() == [0.5]
-    with pytest.raises(ValueError, match="noisy_radius_scale"):
-        AdaptiveCarSet(offline, 1, noisy_radius_scale=0.0)
+    # 0 on the noisy row: the estimate alone there (a point set), the clean row's set untouched.
+    point = _run(offline, obs, actions, **options, radius_scale=0.5, noisy_radius_scale=0.0)
+    torch.testing.assert_close(point.widths()[0], half.widths()[0])
+    assert bool((point.widths()[1] == 0).all())
+    members = point.member_parameters()  # [K, B, 7]
+    assert torch.equal(members[:, 1], point.theta[1].expand_as(members[:, 1]))
+    assert not torch.equal(members[:, 0], point.theta[0].expand_as(members[:, 0]))
+    for bad in (-0.1, 1.5, True):
+        with pytest.raises(ValueError, match="noisy_radius_scale"):
+            AdaptiveCarSet(offline, 1, noisy_radius_scale=bad)

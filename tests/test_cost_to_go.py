@@ -151,6 +151,33 @@ def test_per_row_lattice_car_equals_its_own_table_and_recomputes_only_that_row()
             ctg.update(goals, wall, mask, wheelbase=bad)
 
 
+def test_margin_growth_is_the_table_of_the_grown_footprint_and_recomputes_only_that_row():
+    # A planner whose collision margin grows (observation noise) grows the lattice car too: the
+    # row's table is the one of a config with those margins, it marks more poses beside an
+    # obstacle infeasible (never fewer), and changing one row's growth recomputes that row only.
+    goals = torch.stack([pose(0, 0, 0), pose(0, 0, 0)])
+    wall = box(0.0, 2.4, 8.0, 1.0)[None, None].expand(2, 1, 6)  # a long obstacle beside the goal
+    mask = torch.ones(2, 1, dtype=torch.bool)
+    ctg = CostToGo(SMALL)
+    growth = torch.tensor([0.0, 0.3], dtype=torch.float64)
+    assert bool(ctg.update(goals, wall, mask, margin_growth=growth).all())
+    for row, grow in enumerate(growth.tolist()):
+        own = CostToGo(dataclasses.replace(SMALL, margin=SMALL.margin + grow))
+        own.update(goals[row:row + 1], wall[row:row + 1], mask[row:row + 1])
+        assert torch.equal(ctg.values[row], own.values[0]) and torch.equal(ctg.feasible[row], own.feasible[0]), row
+    slim, grown = ctg.feasible[0], ctg.feasible[1]
+    assert bool((grown <= slim).all()) and int(slim.sum()) > int(grown.sum())
+    near = pose(0.0, 1.0, 0.0)  # 0.9 m from the obstacle's edge: free for the slim car only
+    slim_value, grown_value = ctg.lookup(torch.stack([near, near])[:, None])[:, 0].tolist()
+    assert slim_value < grown_value
+    assert not bool(ctg.update(goals, wall, mask, margin_growth=growth.clone()).any())
+    assert ctg.update(goals, wall, mask, margin_growth=torch.tensor([0.0, 0.1])).tolist() == [False, True]
+    assert ctg.update(goals, wall, mask).tolist() == [False, True]  # None = no growth
+    for bad in (torch.ones(3), torch.tensor([0.1, float("nan")]), torch.tensor([0.1, -0.2]), [0.1, 0.1]):
+        with pytest.raises(ValueError, match="margin_growth"):
+            ctg.update(goals, wall, mask, margin_growth=bad)
+
+
 def test_non_finite_states_get_the_worst_value_and_outside_grows():
     ctg = table(pose(0, 0, 0))
     bad = pose(0, 0, 0)

@@ -316,6 +316,8 @@ def test_arguments_are_checked(prior):
     for bad in (-1.0, math.inf, math.nan, True, "wide"):
         with pytest.raises(ValueError, match="margin_sigmas"):
             _planner(prior, margin_sigmas=bad)
+    with pytest.raises(TypeError, match="lattice_margin"):
+        _planner(prior, lattice_margin=1)
 
 
 def test_rerun_logger_draws_the_set(tmp_path, prior):
@@ -436,6 +438,46 @@ def test_lattice_follows_the_estimated_turning_circle(prior):
         td = env.step(planner(td))["next"].clone()
     assert planner.cost_to_go.recomputed == 2
     assert torch.allclose(planner.cost_to_go.wheelbase, torch.full((2,), start, dtype=torch.float64))
+
+
+def test_lattice_footprint_grows_with_the_margin_under_observation_noise(prior):
+    # lattice_margin: once the noise test fires, each row's table is rebuilt for the footprint
+    # the planner checks (the margin grown by margin_sigmas sigma), once, and kept while the
+    # growth stays within the tolerance; clean observations and the option off keep the
+    # config's lattice car. With noisy_radius_scale=0 (the estimate alone under noise) the
+    # lattice still stays the prior's car: identification is judged at the quiet radius.
+    from torchrl_park.evaluation.mismatch import default_suite, select
+    from torchrl_park.planning.robust_adaptive import LATTICE_MARGIN_TOLERANCE
+
+    spec = env_spec("perpendicular")
+    cost = CostConfig.for_env(spec, cost_to_go=dataclasses.replace(CostConfig().cost_to_go, extent=10.0))
+    noisy = select(default_suite(), "obs_noise_severe")[0]
+    growth = {}
+    for name, options, condition in (("on", dict(lattice_margin=True, noisy_radius_scale=0.0), noisy),
+                                     ("off", {}, noisy), ("clean", dict(lattice_margin=True), None)):
+        planner = RobustAdaptivePlanner(prior, SMALL_CEM, cost, margin_sigmas=3.0, **options)
+        env = (spec.factory(condition, seed=TUNING_SEED_BASE + 3, batch_size=2)() if condition is not None
+               else ParkingEnv(batch_size=(2,), seed=TUNING_SEED_BASE + 3, config=spec.config))
+        td = env.reset()
+        for _ in range(25):
+            td = env.step(planner(td))["next"].clone()
+        growth[name] = planner.cost_to_go.margin_growth.clone()
+        if name == "on":
+            assert planner.cost_to_go.recomputed == 4  # the first build, and one for the grown footprint
+            wanted = planner._margin_growth()
+            assert wanted > 0.05 and bool(((growth[name] - wanted).abs() <= LATTICE_MARGIN_TOLERANCE).all())
+            members = planner.adaptive.member_parameters()  # [K, B, 7]: the (projected) estimate alone
+            assert torch.equal(members, members[:1].expand_as(members))
+            start = planner.adaptive.prior.theta[:1]
+            from torchrl_park.models.greybox import lattice_wheelbase
+            assert torch.allclose(planner.cost_to_go.wheelbase,
+                                  lattice_wheelbase(start, prior.config).expand(2).to(torch.float64))
+        if name == "off":  # the full (half-radius) set: members spread
+            members = planner.adaptive.member_parameters()
+            assert not torch.equal(members, members[:1].expand_as(members))
+    assert bool((growth["on"] > 0).all())
+    assert torch.equal(growth["off"], torch.zeros(2, dtype=torch.float64))
+    assert torch.equal(growth["clean"], torch.zeros(2, dtype=torch.float64))
 
 
 def test_a_row_boxed_in_by_the_grown_margin_is_planned_again_at_smaller_margins(prior, monkeypatch):

@@ -29,6 +29,11 @@ adaptive+robust/half-radius  the same as half-radius                           w
                                                                                 margin, then a brake-
                                                                                 to-stop if it scores
                                                                                 better
+adaptive+robust/half-radius  the same as half-radius                           safe-stop; the lattice
+/wide-margin/safe-stop/                                                         footprint grown with
+lattice-margin                                                                  the collision margin
+.../lattice-margin/noisy-    lattice-margin's; the estimate alone (no members)  lattice-margin
+centre                       where observation noise is seen
 adaptive+robust/quiet-half-  half-radius where no observation noise is seen,     the same
 radius                       the full radius where the noise test fires
 adaptive+robust/fixed-noise  0.2's version with the offline noise scales and    the same, plain margin
@@ -213,13 +218,14 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    adapt_cost_to_go: bool = ADAPT_COST_TO_GO, physical_members: bool = PHYSICAL_MEMBERS,
                    radius_scale: float = RADIUS_SCALE, noisy_radius_scale: float | None = None,
                    noisy_speed_limit: float | None = NOISY_SPEED_LIMIT, margin_sigmas: float | None = None,
-                   safe_stop: bool = False):
+                   safe_stop: bool = False, lattice_margin: bool = False):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
     rows boxed in by the grown margin planned again at smaller ones (``relax_margin``), and a row
     that every candidate still crashes brakes to a stop where that scores better
-    (``CEMConfig.stop_when_boxed``)."""
+    (``CEMConfig.stop_when_boxed``). ``lattice_margin``: the cost-to-go lattice's footprint grows
+    with the collision margin (``RobustAdaptivePlanner(lattice_margin=True)``)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
@@ -232,7 +238,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  online_noise=online_noise, filter_state=filter_state,
                                  adapt_cost_to_go=adapt_cost_to_go, physical_members=physical_members,
                                  radius_scale=radius_scale, noisy_radius_scale=noisy_radius_scale,
-                                 noisy_speed_limit=noisy_speed_limit, relax_margin=safe_stop, compile=ctx.compile,
+                                 noisy_speed_limit=noisy_speed_limit, relax_margin=safe_stop,
+                                 lattice_margin=lattice_margin, compile=ctx.compile,
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}))
 
 
@@ -267,6 +274,21 @@ def build_adaptive_safe_stop(ctx: MethodContext):
     boxes in is planned again at smaller margins, and one boxed in still brakes where that
     scores better than every candidate."""
     return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS, safe_stop=True)
+
+
+def build_adaptive_lattice_margin(ctx: MethodContext):
+    """``build_adaptive_safe_stop`` with the cost-to-go lattice's footprint grown with the
+    collision margin where observation noise grows it (``lattice_margin``)."""
+    return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS, safe_stop=True,
+                          lattice_margin=True)
+
+
+def build_adaptive_noisy_centre(ctx: MethodContext):
+    """``build_adaptive_lattice_margin`` planning on the estimate alone where observation noise
+    is seen (``noisy_radius_scale=0``): there the set's width is the noise in the regressors, not
+    what the car may do, and its members' fan blocks the bays."""
+    return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS, safe_stop=True,
+                          lattice_margin=True, noisy_radius_scale=0.0)
 
 
 def build_adaptive_quiet_half_radius(ctx: MethodContext):
@@ -422,6 +444,14 @@ ADAPTIVE_METHODS = (
            "candidate crashes: planned again at 1 sigma and at the plain margin, then braking to a stop if that "
            "scores better",
            build=build_adaptive_safe_stop, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/lattice-margin", "adaptive+robust/half-radius/"
+           "wide-margin/safe-stop with the cost-to-go lattice's footprint grown with the collision margin (the "
+           "lattice plans for the car the planner checks)",
+           build=build_adaptive_lattice_margin, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/lattice-margin/noisy-centre", "adaptive+robust/"
+           "half-radius/wide-margin/safe-stop/lattice-margin planning on the estimate alone (no set members) where "
+           "observation noise is seen; the margin still covers the pose",
+           build=build_adaptive_noisy_centre, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/quiet-half-radius", "adaptive+robust/half-radius on rows where no observation noise is "
            "seen, the full radius where the noise test fires",
            build=build_adaptive_quiet_half_radius, prepare=prepare_adaptive, env_kinds=("parking",)),

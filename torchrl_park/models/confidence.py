@@ -203,12 +203,13 @@ class ConfidenceEllipsoid:
         """The regularised least-squares estimate ``[B, p]``."""
         return self.prior_mean + (self.gram_inv @ self.moment[..., None])[..., 0]
 
-    def radius(self, delta: float) -> torch.Tensor:
-        """``beta(delta) [B]``: the ellipsoid radius in the ``||.||_G`` norm (times ``radius_scale``)."""
+    def radius(self, delta: float, scale=None) -> torch.Tensor:
+        """``beta(delta) [B]``: the ellipsoid radius in the ``||.||_G`` norm, times ``scale``
+        (a float or ``[B]``; None: ``radius_scale``)."""
         delta = _check_delta(delta)
         log_ratio = 0.5 * (self.logdet - self.dim * math.log(self.lam))
         beta = self.sigma * torch.sqrt(2.0 * (log_ratio - math.log(delta))) + math.sqrt(self.lam) * self.bound
-        scale = self.radius_scale
+        scale = self.radius_scale if scale is None else scale
         return beta * (scale.to(beta) if torch.is_tensor(scale) else scale)
 
     def contains(self, theta: torch.Tensor, delta: float) -> torch.Tensor:
@@ -232,15 +233,16 @@ class ConfidenceEllipsoid:
         theta = self.theta
         return theta - half, theta + half
 
-    def prediction_width(self, features: torch.Tensor, delta: float) -> torch.Tensor:
-        """Half-width ``beta ||phi||_{G^-1}`` of ``phi^T theta`` over the set, ``features [B, ..., p]``."""
+    def prediction_width(self, features: torch.Tensor, delta: float, scale=None) -> torch.Tensor:
+        """Half-width ``beta ||phi||_{G^-1}`` of ``phi^T theta`` over the set, ``features [B, ..., p]``
+        (``scale`` on ``beta`` as in :meth:`radius`)."""
         if features.shape[0] != self.batch_size or features.shape[-1] != self.dim:
             raise ValueError(f"features must be [B={self.batch_size}, ..., p={self.dim}], got "
                              f"{tuple(features.shape)}")
         phi = features.to(self.dtype)
         flat = phi.reshape(self.batch_size, -1, self.dim)
         quad = torch.einsum("bnp,bpq,bnq->bn", flat, self.gram_inv, flat).clamp(min=0.0)
-        return (self.radius(delta)[:, None] * torch.sqrt(quad)).reshape(phi.shape[:-1])
+        return (self.radius(delta, scale)[:, None] * torch.sqrt(quad)).reshape(phi.shape[:-1])
 
     def axes(self, delta: float) -> torch.Tensor:
         """Semi-axes of the ellipsoid as rows ``[B, p, p]``: ``beta / sqrt(eig_i) * u_i``."""

@@ -96,10 +96,12 @@ class AdaptiveCarSet:
                             ("physical_members", physical_members)):
             if not isinstance(value, bool):
                 raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
-        for name, value in (("radius_scale", radius_scale), ("noisy_radius_scale", noisy_radius_scale)):
-            if (value is not None or name == "radius_scale") and (
-                    isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 < value <= 1.0):
-                raise ValueError(f"{name} must be a number in (0, 1], got {value!r}")
+        if isinstance(radius_scale, bool) or not isinstance(radius_scale, (int, float)) or not 0.0 < radius_scale <= 1.0:
+            raise ValueError(f"radius_scale must be a number in (0, 1], got {radius_scale!r}")
+        if noisy_radius_scale is not None and (isinstance(noisy_radius_scale, bool) or not isinstance(
+                noisy_radius_scale, (int, float)) or not 0.0 <= noisy_radius_scale <= 1.0):
+            raise ValueError(f"noisy_radius_scale must be None or a number in [0, 1] (0: the estimate alone), "
+                             f"got {noisy_radius_scale!r}")
         if isinstance(noise_prior_count, bool) or not isinstance(noise_prior_count, (int, float)) \
                 or not noise_prior_count > 0:
             raise ValueError(f"noise_prior_count must be a number > 0, got {noise_prior_count!r}")

@@ -65,6 +65,11 @@ class PlannerBase(TensorDictModuleBase):
         a planner that learns the car overrides it."""
         return None
 
+    def _lattice_margin_growth(self, obs: torch.Tensor, goal: torch.Tensor, new_episode: torch.Tensor):
+        """Per-row metres ``[B]`` added to the lattice footprint's margins, or None (none); a
+        planner whose collision margin grows overrides it."""
+        return None
+
     def reset(self) -> None:
         """Forget any state carried between decisions (warm starts)."""
 
@@ -110,7 +115,8 @@ class PlannerBase(TensorDictModuleBase):
             slot = None if slot is None else slot.reshape(flat, K.BOX_DIM).to(self.device, obs.dtype)
             with torch.inference_mode():
                 self.cost_to_go.update(goal, obstacles, mask, slot,
-                                       wheelbase=self._lattice_wheelbase(obs, goal, new_episode))
+                                       wheelbase=self._lattice_wheelbase(obs, goal, new_episode),
+                                       margin_growth=self._lattice_margin_growth(obs, goal, new_episode))
         # inference_mode skips autograd bookkeeping on the many small ops of a decision; the
         # outputs are cloned out of it so callers may modify them in place.
         self._no_safe_plan = None

@@ -180,6 +180,7 @@ class CostToGo:
         self._key: torch.Tensor | None = None
         self._goal: torch.Tensor | None = None
         self.wheelbase: torch.Tensor | None = None  # [B] float64: the lattice car each row's table was built for
+        self.margin_growth: torch.Tensor | None = None  # [B] float64: metres added to the footprint margins
         self.recomputed = 0  # batch elements computed so far (diagnostics / tests)
         self.last_iterations = 0
         self._primitives = motion_primitives(self.config)
@@ -201,17 +202,19 @@ class CostToGo:
     def keep_rows(self, index: torch.Tensor) -> None:
         """Keep the tables of batch rows ``index`` only (their new order), so a caller that
         stops planning for finished episodes does not trigger a recomputation."""
-        for name in ("values", "feasible", "_key", "_goal", "wheelbase"):
+        for name in ("values", "feasible", "_key", "_goal", "wheelbase", "margin_growth"):
             value = getattr(self, name)
             if value is not None:
                 setattr(self, name, value[index.to(value.device)])
 
     def update(self, goal: torch.Tensor, obstacles: torch.Tensor | None = None,
                obstacles_mask: torch.Tensor | None = None, slot: torch.Tensor | None = None,
-               wheelbase: torch.Tensor | None = None) -> torch.Tensor:
+               wheelbase: torch.Tensor | None = None, margin_growth: torch.Tensor | None = None) -> torch.Tensor:
         """Make the tables match ``goal [B, 6]``, ``obstacles [B, M, 6]``, ``slot [B, 6]`` and
         the lattice car: ``wheelbase [B]`` per row (None: the config's), so a planner that
-        learns the car's turning circle can have each row's arcs follow it.
+        learns the car's turning circle can have each row's arcs follow it, and
+        ``margin_growth [B]`` (m, >= 0; None: 0) added to the config's footprint margins, so a
+        planner whose collision margin grows can have the lattice plan for that footprint.
 
         Returns the ``[B]`` bool of the elements that were recomputed.
         """
@@ -220,10 +223,12 @@ class CostToGo:
         b = goal.shape[0]
         key = self._cache_key(goal, obstacles, obstacles_mask, slot)
         wheelbase = self._check_wheelbase(wheelbase, b)
+        growth = self._check_growth(margin_growth, b)
         if self._key is None or self._key.shape != key.shape or self.values is None:
             stale = torch.ones(b, dtype=torch.bool)
         else:
-            stale = ((self._key - key).abs().amax(-1) > 1e-6).cpu() | ((self.wheelbase - wheelbase).abs() > 1e-6)
+            stale = ((self._key - key).abs().amax(-1) > 1e-6).cpu() | ((self.wheelbase - wheelbase).abs() > 1e-6) \
+                | ((self.margin_growth - growth).abs() > 1e-9)
         if bool(stale.any()):
             if self.values is None or self.values.shape[0] != b:
                 self.values = torch.empty(b, 2, self.config.headings, self.config.size, self.config.size,
@@ -233,19 +238,20 @@ class CostToGo:
             elif self.values.is_inference() and not torch.is_inference_mode_enabled():
                 # tables built under a planner's inference_mode, updated outside it: a normal copy
                 self.values, self.feasible = self.values.clone(), self.feasible.clone()
-            # Rows of one lattice car share their motion primitives: one batched solve per car.
-            for car in torch.unique(wheelbase[stale]).tolist():
-                idx = (stale & (wheelbase == car)).nonzero().squeeze(-1).to(goal.device)
+            # Rows of one lattice car and footprint share their primitives: one batched solve each.
+            for car, grow in torch.unique(torch.stack([wheelbase, growth], -1)[stale], dim=0).tolist():
+                idx = (stale & (wheelbase == car) & (growth == grow)).nonzero().squeeze(-1).to(goal.device)
                 sub = lambda t, idx=idx: None if t is None else t.index_select(0, idx)  # noqa: E731
                 primitives = self._primitives if abs(car - self.config.wheelbase) <= 1e-6 else motion_primitives(
                     dataclasses.replace(self.config, wheelbase=car))
                 values, feasible = self.compute(sub(goal), sub(obstacles), sub(obstacles_mask), sub(slot),
-                                                primitives=primitives)
+                                                primitives=primitives, margin_growth=grow)
                 self.values[idx.to(self.device)] = values
                 self.feasible[idx.to(self.device)] = feasible
             self.recomputed += int(stale.sum())
         self._key = key
         self.wheelbase = wheelbase
+        self.margin_growth = growth
         self._goal = goal.to(self.device, self.dtype).clone()
         return stale
 
@@ -260,6 +266,18 @@ class CostToGo:
             raise ValueError(f"wheelbase must be finite and > 0, got {wheelbase.tolist()}")
         return wheelbase
 
+    @staticmethod
+    def _check_growth(growth, b: int) -> torch.Tensor:
+        if growth is None:
+            return torch.zeros(b, dtype=torch.float64)
+        if not torch.is_tensor(growth) or growth.shape != (b,):
+            raise ValueError(f"margin_growth must be a tensor [{b}] (metres per row) or None, got "
+                             f"{type(growth).__name__} {tuple(getattr(growth, 'shape', ()))}")
+        growth = growth.detach().to("cpu", torch.float64)
+        if not (torch.isfinite(growth).all() and (growth >= 0).all()):
+            raise ValueError(f"margin_growth must be finite and >= 0, got {growth.tolist()}")
+        return growth
+
     # ---------------------------------------------------------------- table
 
     def lattice_poses(self) -> torch.Tensor:
@@ -271,8 +289,9 @@ class CostToGo:
         hh, yy, xx = torch.meshgrid(headings, coords, coords, indexing="ij")
         return torch.stack([xx, yy, hh], dim=-1)
 
-    def _feasibility(self, obstacles, mask) -> torch.Tensor:
-        """``[B, H, n, n]``: the margin-grown footprint at the cell pose touches no obstacle."""
+    def _feasibility(self, obstacles, mask, margin_growth: float = 0.0) -> torch.Tensor:
+        """``[B, H, n, n]``: the margin-grown footprint at the cell pose touches no obstacle
+        (the config's margins plus ``margin_growth``)."""
         cfg = self.config
         poses = self.lattice_poses()  # [H, n, n, 3]
         b = obstacles.shape[0] if obstacles is not None else 1
@@ -280,10 +299,11 @@ class CostToGo:
         free = torch.ones(b, cfg.headings, n, n, dtype=torch.bool, device=self.device)
         if obstacles is None or obstacles.shape[1] == 0:
             return free
-        length_margin = cfg.margin if cfg.length_margin is None else cfg.length_margin
+        margin = cfg.margin + margin_growth
+        length_margin = (cfg.margin if cfg.length_margin is None else cfg.length_margin) + margin_growth
         real = torch.ones(obstacles.shape[:2], dtype=torch.bool, device=self.device) if mask is None else mask
         small = obstacles[..., 2:4].amax(-1) < cfg.small_obstacle
-        groups = [(real & ~small, length_margin, cfg.margin), (real & small, max(length_margin, 0.0), max(cfg.margin, 0.0))]
+        groups = [(real & ~small, length_margin, margin), (real & small, max(length_margin, 0.0), max(margin, 0.0))]
         for h in range(cfg.headings):  # a loop over headings only; cells are one tensor
             p = poses[h].reshape(-1, 3)
             hit = torch.zeros(b, p.shape[0], dtype=torch.bool, device=self.device)
@@ -321,9 +341,11 @@ class CostToGo:
 
     def compute(self, goal: torch.Tensor, obstacles: torch.Tensor | None = None,
                 obstacles_mask: torch.Tensor | None = None,
-                slot: torch.Tensor | None = None, primitives=None) -> tuple[torch.Tensor, torch.Tensor]:
+                slot: torch.Tensor | None = None, primitives=None,
+                margin_growth: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         """Value iteration for ``goal [B, 6]``; returns ``V [B, 2, H, n, n]`` and feasibility
-        ``[B, H, n, n]``. ``primitives``: ``motion_primitives`` of another lattice car (default: the config's)."""
+        ``[B, H, n, n]``. ``primitives``: ``motion_primitives`` of another lattice car (default:
+        the config's); ``margin_growth``: metres added to the footprint margins."""
         cfg = self.config
         primitives = self._primitives if primitives is None else primitives
         goal = goal.to(self.device, self.dtype)
@@ -332,7 +354,7 @@ class CostToGo:
         if obstacles is not None and obstacles.shape[-2] > 0:
             local_obs = boxes_to_goal_frame(obstacles.to(self.device, self.dtype), goal)
             obstacles_mask = None if obstacles_mask is None else obstacles_mask.to(self.device, torch.bool)
-        free = self._feasibility(local_obs, obstacles_mask)
+        free = self._feasibility(local_obs, obstacles_mask, float(margin_growth))
         if free.shape[0] != b:
             free = free.expand(b, -1, -1, -1).clone()
         slot_local = None if slot is None else boxes_to_goal_frame(slot.to(self.device, self.dtype)[:, None], goal)[:, 0]

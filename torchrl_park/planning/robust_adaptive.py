@@ -25,7 +25,8 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
    turns wider (longer wheelbase, weaker steering) along arcs it cannot follow, and it
    shuffles at the bay's mouth until the episode ends (wheelbase +25%, first 10 evaluation
    episodes: 5/10 parked with the nominal lattice, 9/10 with the learned one, 10/10 with the
-   true car's).
+   true car's); with ``lattice_margin`` the lattice's footprint also grows with the collision
+   margin (up to the real footprint), so that it routes the car the planner checks.
 
 It follows ``keep_rows(index)`` (finished episodes dropped by ``evaluate_policy``) in its
 estimators and remembered transitions, and writes the set into the TensorDict for the Rerun
@@ -62,7 +63,7 @@ from torchrl_park.planning.fallback import BrakePolicy
 from torchrl_park.planning.objectives import Objective, SafeNominal, WorstCase
 from torchrl_park.planning.rollout import rollout_members
 
-__all__ = ["LATTICE_IDENTIFIED", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS", "NOISY_POSITION_STD",
+__all__ = ["LATTICE_IDENTIFIED", "LATTICE_MARGIN_TOLERANCE", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS", "NOISY_POSITION_STD",
            "RELAX_SIGMAS", "RobustAdaptivePlanner", "OraclePlanner"]
 
 MARGIN_SIGMAS = 2.0
@@ -82,6 +83,10 @@ LATTICE_IDENTIFIED = 0.1
 """``adapt_cost_to_go``: the lattice follows the estimate only once the set's half-width of the
 yaw gain is below this fraction of it (on clean data within ~2 s; never at observation noise
 0.15, where single-step yaw rows are biased and uninformative and the lattice stays the prior's)."""
+LATTICE_MARGIN_TOLERANCE = 0.05
+"""``lattice_margin``: a row's lattice is rebuilt for the grown footprint when the planner's margin
+growth differs from the table's by more than this (m): the filtered position's standard
+deviation wanders by ~0.01 m under observation noise 0.15, and a rebuild costs ~0.4-0.9 s."""
 LATTICE_RANGE = (0.5, 2.0)
 """The lattice wheelbase is kept within these multiples of the nominal lattice's (an estimate
 outside is not a car the lattice should be built for)."""
@@ -156,12 +161,15 @@ class RobustAdaptivePlanner(_TransitionMemory):
         radius_scale: factor on the set's self-normalised radius (``AdaptiveCarSet``; 1 = the
             theorem's worst-case radius).
         noisy_radius_scale: the factor on rows whose observation-noise test fires (None:
-            ``radius_scale`` on every row).
+            ``radius_scale`` on every row; 0: the estimate alone there). The lattice's
+            identification test keeps the quiet rows' radius.
         margin_sigmas: standard deviations of the filtered position added to the footprint
             margin where observation noise is seen (``MARGIN_SIGMAS``).
         relax_margin: where every candidate crashes at that grown margin, plan the row again at
             the smaller margins of ``RELAX_SIGMAS`` (``_plan_boxed_rows_again``); False acts on
             the least bad candidate.
+        lattice_margin: grow the cost-to-go lattice's footprint with that margin
+            (``_lattice_margin_growth``); False keeps the lattice car of ``CostConfig``.
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -173,7 +181,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  recentre: bool = True, online_noise: bool = True, filter_state: bool = True,
                  adapt_cost_to_go: bool = True, physical_members: bool = True, radius_scale: float = 1.0,
                  noisy_radius_scale: float | None = None, noisy_speed_limit: float | None = None,
-                 margin_sigmas: float = MARGIN_SIGMAS, relax_margin: bool = False, compile=False):
+                 margin_sigmas: float = MARGIN_SIGMAS, relax_margin: bool = False, lattice_margin: bool = False,
+                 compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -195,6 +204,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
         if not isinstance(relax_margin, bool):
             raise TypeError(f"relax_margin must be a bool, got {type(relax_margin).__name__}")
         self.relax_margin = relax_margin
+        if not isinstance(lattice_margin, bool):
+            raise TypeError(f"lattice_margin must be a bool, got {type(lattice_margin).__name__}")
         super().__init__(adaptive.model_set(), config, cost, objective=objective or SafeNominal(),
                          device=device, fallback=fallback, compile=compile)
         if str(self.device) != "cpu":
@@ -203,6 +214,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         self.adaptive = adaptive
         self.base_cost = self.cost
         self.adapt_cost_to_go = adapt_cost_to_go and self.cost_to_go is not None
+        self.lattice_margin = lattice_margin and self.cost_to_go is not None
         self.write_set = bool(write_set)
         if self.write_set:
             self.out_keys = [*self.out_keys, K.SET_THETA, K.SET_THETA_LO, K.SET_THETA_HI, K.HULL_LO, K.HULL_HI,
@@ -236,10 +248,45 @@ class RobustAdaptivePlanner(_TransitionMemory):
         yaw = torch.zeros(b, 1, est.dim, dtype=est.dtype)
         yaw[..., 4:6] = 1.0  # the yaw gain theta_4 + theta_5 sets the turning circle
         gain = (est.theta[:, 4] + est.theta[:, 5]).abs()
-        identified = est.prediction_width(yaw, self.adaptive.delta).reshape(b) <= LATTICE_IDENTIFIED * gain
+        # Identified at the quiet rows' radius (or the row's own, where larger): a set shrunk
+        # under observation noise (noisy_radius_scale) has not pinned the car down any better.
+        scale = torch.as_tensor(est.radius_scale, dtype=torch.float64).clamp(min=self.adaptive.radius_scale)
+        width = est.prediction_width(yaw, self.adaptive.delta, scale.expand(b))
+        identified = width.reshape(b) <= LATTICE_IDENTIFIED * gain
         wanted = _in_lattice_range(wheelbase(est.theta), lattice.wheelbase)
         moved = identified & ((wanted / table).log().abs() > math.log1p(LATTICE_TOLERANCE))
         return torch.where(starts.cpu(), prior, torch.where(moved, wanted, table))
+
+    def _margin_growth(self) -> float:
+        """Metres the footprint margin grows by this decision: ``margin_sigmas`` standard
+        deviations of the filtered position (the largest over the rows), 0 without the filter."""
+        std = float(self.adaptive.position_std().max()) if self.adaptive.filter_state else 0.0
+        return self.margin_sigmas * std
+
+    def _lattice_margin_growth(self, obs, goal, new_episode):
+        """``lattice_margin``: the lattice footprint grows with the collision margin, each row's
+        table kept while within ``LATTICE_MARGIN_TOLERANCE`` of it. Why: the lattice car is
+        0.2 m slimmer than the real one (``CostToGoConfig.margin``) so that its coarse paths fit
+        the bays; the planner's car under observation noise 0.15 is ~0.15 m fatter. The lattice
+        then routes the car along paths only a car 0.35 m slimmer could drive, and at a bay's
+        mouth the car stops where that path is blocked to it (on tuning episodes of the
+        observation-noise condition most timeouts ended standing 1-2 m before the mouth with
+        safe plans available, none of which got closer within the horizon). The growth stops at
+        the real footprint (lattice margin 0): the slimmer lattice car is the coarse grid's
+        allowance, and the filter's deviation starts high when the noise test fires (0.1-0.16 m
+        for ~1.5 s, margins of 0.3-0.5 m), which would otherwise rebuild the tables several times."""
+        if not self.lattice_margin:
+            return None
+        b = goal.shape[0]
+        cap = max(-self.cost_to_go.config.margin, 0.0)
+        growth = min(self._margin_growth(), cap) if self.adaptive.batch_size == b else 0.0
+        wanted = torch.full((b,), growth, dtype=torch.float64)
+        table = self.cost_to_go.margin_growth
+        starts = self._starts(obs, goal, new_episode)
+        if starts is None or table is None or table.shape != (b,):
+            return wanted
+        moved = (wanted - table).abs() > LATTICE_MARGIN_TOLERANCE
+        return torch.where(starts.cpu() | moved, wanted, table)
 
     def interval_model(self):
         """The current parameter box as a sound interval predictor (``SafeNominal(hull_steps)``)."""
@@ -262,7 +309,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         # The current state is itself a set under observation noise: every footprint check of
         # this decision grows by margin_sigmas standard deviations of the filtered position.
         std = float(self.adaptive.position_std().max()) if self.adaptive.filter_state else 0.0
-        changes = {"safety_margin": self.base_cost.safety_margin + self.margin_sigmas * std} if std > 0.0 else {}
+        changes = {"safety_margin": self.base_cost.safety_margin + self._margin_growth()} if std > 0.0 else {}
         if self.noisy_speed_limit is not None and std > NOISY_POSITION_STD:
             # ... and the car drives slower there: the pose error grows with speed (the filter
             # lags a fast car), and a lower speed also keeps the filter off the car's top speed,
