@@ -285,8 +285,8 @@ def build_adaptive_lattice_margin(ctx: MethodContext):
 
 def build_adaptive_noisy_centre(ctx: MethodContext):
     """``build_adaptive_lattice_margin`` planning on the estimate alone where observation noise
-    is seen (``noisy_radius_scale=0``): there the set's width is the noise in the regressors, not
-    what the car may do, and its members' fan blocks the bays."""
+    is seen (``noisy_radius_scale=0``): there the set's width is mostly the noise in the
+    regressors, not what the car may do, and its members' fan blocks the bays."""
     return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS, safe_stop=True,
                           lattice_margin=True, noisy_radius_scale=0.0)
 

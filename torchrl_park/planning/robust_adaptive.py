@@ -63,8 +63,8 @@ from torchrl_park.planning.fallback import BrakePolicy
 from torchrl_park.planning.objectives import Objective, SafeNominal, WorstCase
 from torchrl_park.planning.rollout import rollout_members
 
-__all__ = ["LATTICE_IDENTIFIED", "LATTICE_MARGIN_TOLERANCE", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS", "NOISY_POSITION_STD",
-           "RELAX_SIGMAS", "RobustAdaptivePlanner", "OraclePlanner"]
+__all__ = ["LATTICE_IDENTIFIED", "LATTICE_MARGIN_TOLERANCE", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS",
+           "NOISY_POSITION_STD", "RELAX_SIGMAS", "RobustAdaptivePlanner", "OraclePlanner"]
 
 MARGIN_SIGMAS = 2.0
 """``filter_state``: the footprint margin grows by this many standard deviations of the
@@ -86,7 +86,8 @@ yaw gain is below this fraction of it (on clean data within ~2 s; never at obser
 LATTICE_MARGIN_TOLERANCE = 0.05
 """``lattice_margin``: a row's lattice is rebuilt for the grown footprint when the planner's margin
 growth differs from the table's by more than this (m): the filtered position's standard
-deviation wanders by ~0.01 m under observation noise 0.15, and a rebuild costs ~0.4-0.9 s."""
+deviation wanders by ~0.01 m under observation noise 0.15 (~0.04 m at 3 sigma), and a rebuild
+costs ~0.4-0.9 s."""
 LATTICE_RANGE = (0.5, 2.0)
 """The lattice wheelbase is kept within these multiples of the nominal lattice's (an estimate
 outside is not a car the lattice should be built for)."""
@@ -269,9 +270,10 @@ class RobustAdaptivePlanner(_TransitionMemory):
         0.2 m slimmer than the real one (``CostToGoConfig.margin``) so that its coarse paths fit
         the bays; the planner's car under observation noise 0.15 is ~0.15 m fatter. The lattice
         then routes the car along paths only a car 0.35 m slimmer could drive, and at a bay's
-        mouth the car stops where that path is blocked to it (on tuning episodes of the
-        observation-noise condition most timeouts ended standing 1-2 m before the mouth with
-        safe plans available, none of which got closer within the horizon). The growth stops at
+        mouth the car stalls where that path is blocked to it (on tuning episodes of the
+        observation-noise condition most timeouts ended at the mouth 20 degrees or more off the
+        bay, with safe plans available and none closer within the horizon). Measured in 0.11 and
+        not adopted (the README's table: one more contact, 2-3 more parks of 180). The growth stops at
         the real footprint (lattice margin 0): the slimmer lattice car is the coarse grid's
         allowance, and the filter's deviation starts high when the noise test fires (0.1-0.16 m
         for ~1.5 s, margins of 0.3-0.5 m), which would otherwise rebuild the tables several times."""
