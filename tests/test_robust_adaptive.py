@@ -318,6 +318,9 @@ def test_arguments_are_checked(prior):
             _planner(prior, margin_sigmas=bad)
     with pytest.raises(TypeError, match="lattice_margin"):
         _planner(prior, lattice_margin=1)
+    for bad in (0.0, -1.0, math.inf, True, "far"):
+        with pytest.raises(ValueError, match="staging_distance"):
+            _planner(prior, staging_distance=bad)
 
 
 def test_rerun_logger_draws_the_set(tmp_path, prior):
@@ -516,3 +519,55 @@ def test_a_row_boxed_in_by_the_grown_margin_is_planned_again_at_smaller_margins(
     assert torch.equal(out[K.PLAN][1], outs[False][K.PLAN][1])
     with pytest.raises(TypeError, match="relax_margin"):
         _planner(prior, relax_margin=1)
+
+
+def test_staging_pose_first_under_observation_noise_and_the_switch_is_no_new_episode(prior):
+    # staging_distance: a noisy row plans to a pose that far out from the goal along its heading
+    # until it is there (or nearer the goal), then to the goal; a clean row plans to the goal;
+    # a new episode stages again. Through env steps the TensorDict keeps the env's goal and the
+    # estimator is never restarted by the switch.
+    from torchrl_park.evaluation.mismatch import default_suite, select
+    from torchrl_park.planning.adaptive import AdaptiveCarSet
+    from torchrl_park.planning.robust_adaptive import STAGING_REACHED
+
+    planner = _planner(prior, staging_distance=6.0)
+    goal = torch.tensor([[0.0, 10.0, 0.0, 0.0, 0.0, 1.0]] * 2)  # nose-in, heading +y
+    stage_xy = torch.tensor([0.0, 4.0])
+    far = torch.tensor([[8.0, -2.0, 0.0, 0.0, 1.0, 0.0]] * 2)
+    planner.adaptive = AdaptiveCarSet(prior, 2, **planner._set_options)
+    planner.adaptive.position_std = lambda: torch.tensor([0.05, 0.0], dtype=torch.float64)  # row 0 noisy
+    # the memory of a running episode (else every call is a first decision, which stages)
+    planner._last_obs, planner._last_goal = far.double(), goal.clone()
+    planner._last_action = torch.zeros(2, 2, dtype=torch.float64)
+    planned = planner._staging_goal(far, goal, torch.zeros(2, dtype=torch.bool))
+    assert torch.allclose(planned[0, :2], stage_xy) and torch.equal(planned[0, 4:], goal[0, 4:])
+    assert torch.equal(planned[1], goal[1])  # clean row: the goal
+    askew = torch.tensor([[0.3, 4.2, 0.0, 0.0, 0.5, 0.866]] * 2)  # at the pose, 30 degrees off
+    assert torch.allclose(planner._staging_goal(askew, goal, torch.zeros(2, dtype=torch.bool))[0, :2], stage_xy)
+    there = torch.tensor([[0.3, 4.2, 0.0, 0.0, 0.0, 1.0]] * 2)
+    assert (0.3 ** 2 + 0.2 ** 2) ** 0.5 < STAGING_REACHED[0]
+    assert torch.equal(planner._staging_goal(there, goal, torch.zeros(2, dtype=torch.bool))[0], goal[0])
+    assert torch.equal(planner._staging_goal(far, goal, torch.zeros(2, dtype=torch.bool))[0], goal[0])  # stays released
+    again = planner._staging_goal(far, goal, torch.tensor([True, False]))  # a new episode stages again
+    assert torch.allclose(again[0, :2], stage_xy)
+    planner._real_goal = goal  # as during a staged decision: the planned goal is not the env's
+    assert not bool(planner._starts(far, again, torch.zeros(2, dtype=torch.bool)).any())
+    planner._real_goal = None
+    assert bool(planner._starts(far, again, torch.zeros(2, dtype=torch.bool))[0])  # without it: a "new" goal
+
+    spec = env_spec("perpendicular")
+    planner = RobustAdaptivePlanner(prior, SMALL_CEM, CostConfig.for_env(spec), staging_distance=6.1)
+    env = spec.factory(select(default_suite(), "obs_noise_severe")[0], seed=TUNING_SEED_BASE + 3, batch_size=2)()
+    td = env.reset()
+    counts = []
+    for _ in range(20):
+        goal_before = td[K.DESIRED_GOAL].clone()
+        td = planner(td)
+        assert torch.equal(td[K.DESIRED_GOAL], goal_before)
+        counts.append(planner.adaptive.estimator.count.clone())
+        td = env.step(td)["next"].clone()
+    assert bool(planner._staged.all())  # 20 decisions in, both rows still on their way to the pose
+    heading = goal_before[:, 4:6].double()
+    assert torch.allclose(planner.cost_to_go._goal[:, :2].double(), goal_before[:, :2].double() - 6.1 * heading, atol=1e-5)
+    steps = torch.stack(counts).diff(dim=0)
+    assert bool((steps > 0).all()), steps.T  # the set grows every step: no restart while staged

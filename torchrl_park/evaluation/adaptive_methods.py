@@ -34,6 +34,9 @@ adaptive+robust/half-radius  the same as half-radius                           s
 lattice-margin                                                                  the collision margin
 .../lattice-margin/noisy-    lattice-margin's; the estimate alone (no members)  lattice-margin
 centre                       where observation noise is seen
+.../safe-stop/staged         the same as half-radius                           safe-stop; under noise
+                                                                                first to a pose 6.1 m
+                                                                                out, square to the goal
 adaptive+robust/quiet-half-  half-radius where no observation noise is seen,     the same
 radius                       the full radius where the noise test fires
 adaptive+robust/fixed-noise  0.2's version with the offline noise scales and    the same, plain margin
@@ -218,14 +221,15 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    adapt_cost_to_go: bool = ADAPT_COST_TO_GO, physical_members: bool = PHYSICAL_MEMBERS,
                    radius_scale: float = RADIUS_SCALE, noisy_radius_scale: float | None = None,
                    noisy_speed_limit: float | None = NOISY_SPEED_LIMIT, margin_sigmas: float | None = None,
-                   safe_stop: bool = False, lattice_margin: bool = False):
+                   safe_stop: bool = False, lattice_margin: bool = False, staging_distance: float | None = None):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
     rows boxed in by the grown margin planned again at smaller ones (``relax_margin``), and a row
     that every candidate still crashes brakes to a stop where that scores better
     (``CEMConfig.stop_when_boxed``). ``lattice_margin``: the cost-to-go lattice's footprint grows
-    with the collision margin (``RobustAdaptivePlanner(lattice_margin=True)``)."""
+    with the collision margin (``RobustAdaptivePlanner(lattice_margin=True)``); ``staging_distance``:
+    under observation noise, plan to a pose square in front of the goal first."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
@@ -239,7 +243,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  adapt_cost_to_go=adapt_cost_to_go, physical_members=physical_members,
                                  radius_scale=radius_scale, noisy_radius_scale=noisy_radius_scale,
                                  noisy_speed_limit=noisy_speed_limit, relax_margin=safe_stop,
-                                 lattice_margin=lattice_margin, compile=ctx.compile,
+                                 lattice_margin=lattice_margin, staging_distance=staging_distance,
+                                 compile=ctx.compile,
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}))
 
 
@@ -289,6 +294,18 @@ def build_adaptive_noisy_centre(ctx: MethodContext):
     regressors, not what the car may do, and its members' fan blocks the bays."""
     return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS, safe_stop=True,
                           lattice_margin=True, noisy_radius_scale=0.0)
+
+
+STAGING_DISTANCE = 6.1
+"""``.../safe-stop/staged``: the staging pose's distance from the goal (m): half a 5.5 m bay's
+depth, half the car's length and 1 m clear of the bay's mouth (chosen so, not tuned)."""
+
+
+def build_adaptive_staged(ctx: MethodContext):
+    """``build_adaptive_safe_stop`` planning first to a pose ``STAGING_DISTANCE`` out from the goal,
+    square to it, where observation noise is seen (``RobustAdaptivePlanner(staging_distance=...)``)."""
+    return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS, safe_stop=True,
+                          staging_distance=STAGING_DISTANCE)
 
 
 def build_adaptive_quiet_half_radius(ctx: MethodContext):
@@ -452,6 +469,9 @@ ADAPTIVE_METHODS = (
            "half-radius/wide-margin/safe-stop/lattice-margin planning on the estimate alone (no set members) where "
            "observation noise is seen; the margin still covers the pose",
            build=build_adaptive_noisy_centre, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged", "adaptive+robust/half-radius/wide-margin/"
+           "safe-stop planning first to a pose square in front of the goal where observation noise is seen",
+           build=build_adaptive_staged, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/quiet-half-radius", "adaptive+robust/half-radius on rows where no observation noise is "
            "seen, the full radius where the noise test fires",
            build=build_adaptive_quiet_half_radius, prepare=prepare_adaptive, env_kinds=("parking",)),

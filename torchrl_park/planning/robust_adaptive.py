@@ -26,7 +26,9 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
    shuffles at the bay's mouth until the episode ends (wheelbase +25%, first 10 evaluation
    episodes: 5/10 parked with the nominal lattice, 9/10 with the learned one, 10/10 with the
    true car's); with ``lattice_margin`` the lattice's footprint also grows with the collision
-   margin (up to the real footprint), so that it routes the car the planner checks.
+   margin (up to the real footprint), so that it routes the car the planner checks;
+5. with ``staging_distance``, a row under observation noise plans first to a pose that far out
+   from its goal along the goal's heading (square in front of a bay), then to the goal.
 
 It follows ``keep_rows(index)`` (finished episodes dropped by ``evaluate_policy``) in its
 estimators and remembered transitions, and writes the set into the TensorDict for the Rerun
@@ -64,7 +66,7 @@ from torchrl_park.planning.objectives import Objective, SafeNominal, WorstCase
 from torchrl_park.planning.rollout import rollout_members
 
 __all__ = ["LATTICE_IDENTIFIED", "LATTICE_MARGIN_TOLERANCE", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS",
-           "NOISY_POSITION_STD", "RELAX_SIGMAS", "RobustAdaptivePlanner", "OraclePlanner"]
+           "NOISY_POSITION_STD", "RELAX_SIGMAS", "STAGING_REACHED", "RobustAdaptivePlanner", "OraclePlanner"]
 
 MARGIN_SIGMAS = 2.0
 """``filter_state``: the footprint margin grows by this many standard deviations of the
@@ -88,6 +90,10 @@ LATTICE_MARGIN_TOLERANCE = 0.05
 growth differs from the table's by more than this (m): the filtered position's standard
 deviation wanders by ~0.01 m under observation noise 0.15 (~0.04 m at 3 sigma), and a rebuild
 costs ~0.4-0.9 s."""
+STAGING_REACHED = (0.75, 0.96)
+"""``staging_distance``: the staging pose counts as reached within this distance (m) and with the
+cosine of the heading difference above this (~16 degrees); the raw observation is tested, whose
+noise (0.15 per component at the suite's severe level) is well inside both."""
 LATTICE_RANGE = (0.5, 2.0)
 """The lattice wheelbase is kept within these multiples of the nominal lattice's (an estimate
 outside is not a car the lattice should be built for)."""
@@ -104,6 +110,7 @@ class _TransitionMemory(CEMPlanner):
         self._last_obs: torch.Tensor | None = None
         self._last_goal: torch.Tensor | None = None
         self._last_action: torch.Tensor | None = None
+        self._real_goal: torch.Tensor | None = None  # [B, 6] the env's goal while a staged one is planned to
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
@@ -122,6 +129,7 @@ class _TransitionMemory(CEMPlanner):
         b = obs.shape[0]
         if self._last_obs is None or self._last_obs.shape[0] != b or self._last_action is None:
             return None
+        goal = goal if self._real_goal is None else self._real_goal  # a staged goal is no new episode
         moved_goal = (self._last_goal - goal).abs().amax(-1) > 1e-6
         return new_episode.to(obs.device) | moved_goal
 
@@ -171,6 +179,9 @@ class RobustAdaptivePlanner(_TransitionMemory):
             the least bad candidate.
         lattice_margin: grow the cost-to-go lattice's footprint with that margin
             (``_lattice_margin_growth``); False keeps the lattice car of ``CostConfig``.
+        staging_distance: where observation noise has been seen this episode, plan first to a
+            staging pose this many metres out from the goal along its heading (square in front
+            of a bay), then to the goal (``_staging_goal``); None plans to the goal throughout.
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -183,7 +194,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  adapt_cost_to_go: bool = True, physical_members: bool = True, radius_scale: float = 1.0,
                  noisy_radius_scale: float | None = None, noisy_speed_limit: float | None = None,
                  margin_sigmas: float = MARGIN_SIGMAS, relax_margin: bool = False, lattice_margin: bool = False,
-                 compile=False):
+                 staging_distance: float | None = None, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -207,6 +218,12 @@ class RobustAdaptivePlanner(_TransitionMemory):
         self.relax_margin = relax_margin
         if not isinstance(lattice_margin, bool):
             raise TypeError(f"lattice_margin must be a bool, got {type(lattice_margin).__name__}")
+        if staging_distance is not None and (isinstance(staging_distance, bool) or not isinstance(
+                staging_distance, (int, float)) or not 0.0 < staging_distance < math.inf):
+            raise ValueError(f"staging_distance must be None or a finite number > 0 (m), got {staging_distance!r}")
+        self.staging_distance = None if staging_distance is None else float(staging_distance)
+        self._staged: torch.Tensor | None = None  # [B] still on the way to the staging pose
+        self._noise_seen: torch.Tensor | None = None  # [B] observation noise seen this episode
         super().__init__(adaptive.model_set(), config, cost, objective=objective or SafeNominal(),
                          device=device, fallback=fallback, compile=compile)
         if str(self.device) != "cpu":
@@ -229,6 +246,41 @@ class RobustAdaptivePlanner(_TransitionMemory):
         index = torch.as_tensor(index, dtype=torch.long)
         if self.adaptive.batch_size != len(index) or not torch.equal(index, torch.arange(len(index))):
             self.adaptive.keep_rows(index)
+        if self._staged is not None:
+            self._staged, self._noise_seen = self._staged[index], self._noise_seen[index]
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self._staged = self._noise_seen = None
+
+    def _staging_goal(self, obs: torch.Tensor, goal: torch.Tensor, new_episode: torch.Tensor) -> torch.Tensor:
+        """``staging_distance``: the goal each row plans to ``[B, 6]``: a pose that distance out
+        from the goal along its heading (at rest, the goal's heading) until the car has reached it
+        (``STAGING_REACHED``) or is nearer the goal than it (by 0.5 m), then the goal; only on rows
+        where observation noise has been seen this episode (the filtered position's deviation > 0
+        at some decision: latched, since the noise test can flicker, and each switch of the
+        planned goal rebuilds the row's lattice), the goal elsewhere.
+        Why: under observation noise the car checked for contact is 0.15-0.2 m fatter than the
+        real one, and most timeouts ended at a bay's mouth on a diagonal the car could not
+        straighten from (see the README's 0.11 section); square in front of the bay first, it
+        drives straight in. The switch is not a new episode (``_starts`` keeps the env's goal)."""
+        b = goal.shape[0]
+        starts = self._starts(obs, goal, new_episode)
+        if self._staged is None or self._staged.shape != (b,) or starts is None:
+            self._staged = torch.ones(b, dtype=torch.bool)
+            self._noise_seen = torch.zeros(b, dtype=torch.bool)
+        else:
+            self._staged = self._staged | starts.cpu()
+            self._noise_seen = self._noise_seen & ~starts.cpu()
+        heading = goal[:, 4:6]
+        stage = torch.cat([goal[:, :2] - self.staging_distance * heading, torch.zeros_like(heading), heading], -1)
+        near, aligned = STAGING_REACHED
+        reached = ((obs[:, :2] - stage[:, :2]).norm(dim=-1) < near) & ((obs[:, 4:6] * heading).sum(-1) > aligned)
+        past = (obs[:, :2] - goal[:, :2]).norm(dim=-1) < self.staging_distance - 0.5
+        self._staged = self._staged & ~(reached | past).cpu()
+        if self.adaptive.batch_size == b:
+            self._noise_seen = self._noise_seen | (self.adaptive.position_std() > 0.0)
+        return torch.where((self._staged & self._noise_seen)[:, None].to(goal.device), stage, goal)
 
     def _lattice_wheelbase(self, obs, goal, new_episode):
         """The estimate's lattice car per row once the set pins its yaw gain down to
@@ -370,12 +422,36 @@ class RobustAdaptivePlanner(_TransitionMemory):
         return plan, ok
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.staging_distance is not None:
+            return self._forward_staged(tensordict)
+        return self._forward_to_goal(tensordict)
+
+    def _forward_to_goal(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = super().forward(tensordict)
         if self.write_set and self._written:
             batch = tensordict.get(K.OBSERVATION).shape[:-1]
             device = tensordict.device or self.device
             for key, value in self._written.items():
                 out.set(key, value.detach().clone().reshape(*batch, *value.shape[1:]).to(device, torch.float32))
+        return out
+
+
+    def _forward_staged(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """``forward`` planning to ``_staging_goal``; the TensorDict keeps the env's goal."""
+        goal = tensordict.get(K.DESIRED_GOAL)
+        obs = tensordict.get(K.OBSERVATION)
+        flat = int(math.prod(obs.shape[:-1]))
+        real = goal.reshape(flat, K.STATE_DIM).to(self.device, obs.dtype)
+        self._real_goal = real
+        try:
+            staged = self._staging_goal(obs.reshape(flat, K.STATE_DIM).to(self.device), real,
+                                        self._episode_starts(tensordict, flat))
+            tensordict.set(K.DESIRED_GOAL, staged.reshape(goal.shape).to(goal.device, goal.dtype))
+            out = self._forward_to_goal(tensordict)
+        finally:
+            self._real_goal = None
+            tensordict.set(K.DESIRED_GOAL, goal)
+        self._last_goal = real.clone()  # the next decision's new-episode test compares env goals
         return out
 
 
