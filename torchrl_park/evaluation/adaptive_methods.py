@@ -274,26 +274,25 @@ def build_adaptive_half_radius_wide_margin(ctx: MethodContext):
     return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS)
 
 
-def build_adaptive_safe_stop(ctx: MethodContext):
+def build_adaptive_safe_stop(ctx: MethodContext, **options):
     """``build_adaptive_half_radius_wide_margin`` with ``safe_stop``: a row that the grown margin
     boxes in is planned again at smaller margins, and one boxed in still brakes where that
-    scores better than every candidate."""
-    return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS, safe_stop=True)
+    scores better than every candidate. ``options``: more ``build_adaptive`` options (its
+    ablations below)."""
+    return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS, safe_stop=True, **options)
 
 
 def build_adaptive_lattice_margin(ctx: MethodContext):
     """``build_adaptive_safe_stop`` with the cost-to-go lattice's footprint grown with the
     collision margin where observation noise grows it (``lattice_margin``)."""
-    return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS, safe_stop=True,
-                          lattice_margin=True)
+    return build_adaptive_safe_stop(ctx, lattice_margin=True)
 
 
 def build_adaptive_noisy_centre(ctx: MethodContext):
     """``build_adaptive_lattice_margin`` planning on the estimate alone where observation noise
     is seen (``noisy_radius_scale=0``): there the set's width is mostly the noise in the
     regressors, not what the car may do, and its members' fan blocks the bays."""
-    return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS, safe_stop=True,
-                          lattice_margin=True, noisy_radius_scale=0.0)
+    return build_adaptive_safe_stop(ctx, lattice_margin=True, noisy_radius_scale=0.0)
 
 
 STAGING_DISTANCE = 6.1
@@ -304,8 +303,7 @@ depth, half the car's length and 1 m clear of the bay's mouth (chosen so, not tu
 def build_adaptive_staged(ctx: MethodContext):
     """``build_adaptive_safe_stop`` planning first to a pose ``STAGING_DISTANCE`` out from the goal,
     square to it, where observation noise is seen (``RobustAdaptivePlanner(staging_distance=...)``)."""
-    return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=WIDE_MARGIN_SIGMAS, safe_stop=True,
-                          staging_distance=STAGING_DISTANCE)
+    return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE)
 
 
 def build_adaptive_quiet_half_radius(ctx: MethodContext):

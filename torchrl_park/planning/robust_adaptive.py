@@ -310,11 +310,14 @@ class RobustAdaptivePlanner(_TransitionMemory):
         moved = identified & ((wanted / table).log().abs() > math.log1p(LATTICE_TOLERANCE))
         return torch.where(starts.cpu(), prior, torch.where(moved, wanted, table))
 
-    def _margin_growth(self) -> float:
+    def _position_std(self) -> float:
+        """The filtered position's standard deviation, the largest over the rows (0 without the filter)."""
+        return float(self.adaptive.position_std().max()) if self.adaptive.filter_state else 0.0
+
+    def _margin_growth(self, std: float | None = None) -> float:
         """Metres the footprint margin grows by this decision: ``margin_sigmas`` standard
-        deviations of the filtered position (the largest over the rows), 0 without the filter."""
-        std = float(self.adaptive.position_std().max()) if self.adaptive.filter_state else 0.0
-        return self.margin_sigmas * std
+        deviations of the filtered position (``std``, default ``_position_std()``)."""
+        return self.margin_sigmas * (self._position_std() if std is None else std)
 
     def _lattice_margin_growth(self, obs, goal, new_episode):
         """``lattice_margin``: the lattice footprint grows with the collision margin, each row's
@@ -362,8 +365,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
         obs = self.adaptive.filtered(obs.to(torch.float64)).to(obs.dtype)
         # The current state is itself a set under observation noise: every footprint check of
         # this decision grows by margin_sigmas standard deviations of the filtered position.
-        std = float(self.adaptive.position_std().max()) if self.adaptive.filter_state else 0.0
-        changes = {"safety_margin": self.base_cost.safety_margin + self._margin_growth()} if std > 0.0 else {}
+        std = self._position_std()
+        changes = {"safety_margin": self.base_cost.safety_margin + self._margin_growth(std)} if std > 0.0 else {}
         if self.noisy_speed_limit is not None and std > NOISY_POSITION_STD:
             # ... and the car drives slower there: the pose error grows with speed (the filter
             # lags a fast car), and a lower speed also keeps the filter off the car's top speed,
