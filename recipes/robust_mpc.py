@@ -1,6 +1,6 @@
 """The main job: one method of the catalogue on one env: collect, fit, plan, park, report.
 
-    python recipes/robust_mpc.py                      # defaults: adaptive+robust/.../safe-stop on perpendicular
+    python recipes/robust_mpc.py                      # defaults: adaptive+robust/.../safe-stop/staged on perpendicular
     python recipes/robust_mpc.py --perturbation unknown_car   # a car no model was fitted on
     python recipes/robust_mpc.py --method interval --ensemble-size 3
     python recipes/robust_mpc.py --env parking-v0 --method notebook
@@ -61,7 +61,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from torchrl_park.evaluation.experiment import ExperimentSpec
     from torchrl_park.evaluation.methods import Method
 
-DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius/wide-margin/safe-stop", "highway": "ensemble+robust"}
+DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius/wide-margin/safe-stop/staged", "highway": "ensemble+robust"}
 """The main job's method per env kind (README, "Robust-adaptive control on unknown cars"): on
 ParkingEnv lots the online confidence set with its self-normalised radius halved -- chosen on
 tuning episodes only (12 cells x 30, env seeds from 700,000: as many collisions as the full
@@ -72,7 +72,11 @@ collisions and 45 parks in 90 against 5 and 43; the evaluation episodes show no 
 since 0.10, a row that every candidate crashes at that grown margin is planned again at 1 sigma
 and at the plain margin, then brakes to a stop where that scores better (``/safe-stop``; by
 the same kind of rule on fresh tuning episodes, 7 cells x 30 from 760,000: 0 collisions and
-153 parks in 210 against 6 and 154). On clean observations the margin never grows. On highway-env ensemble+robust: the
+153 parks in 210 against 6 and 154); since 0.12, a row under observation noise plans first to a
+pose square in front of the bay and drives in once on the bay's axis (``/staged``; by the same
+kind of rule, 6 cells x 30 from 800,000: 1 collision and 93 parks in 180 against 2 and 91, then
+once on the evaluation episodes, 1 and 107 in 240 against 2 and 104). On clean observations the
+margin never grows and nothing is staged. On highway-env ensemble+robust: the
 grey-box car models ParkingEnv's car, and its calibration drives random cars, which
 highway-env cannot."""
 
@@ -82,7 +86,7 @@ class Options:
     method: str | None = None
     """A method of the catalogue (torchrl_park.evaluation.catalogue), e.g. adaptive+robust,
     ensemble+robust, prior+cem, interval, drop, notebook, oracle+cem, rs+tracker, nmpc, sac+her;
-    None = adaptive+robust/half-radius/wide-margin/safe-stop on a ParkingEnv lot, ensemble+robust on parking-v0."""
+    None = adaptive+robust/half-radius/wide-margin/safe-stop/staged on a ParkingEnv lot, ensemble+robust on parking-v0."""
     env: str = "perpendicular"
     """Where to park: a ParkingEnv scenario (empty, parallel, perpendicular, pillars) or
     parking-v0 (highway-env's parking task through HighwayParkingEnv)."""

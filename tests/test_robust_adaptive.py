@@ -523,8 +523,10 @@ def test_a_row_boxed_in_by_the_grown_margin_is_planned_again_at_smaller_margins(
 
 def test_staging_pose_first_under_observation_noise_and_the_switch_is_no_new_episode(prior):
     # staging_distance: a noisy row plans to a pose that far out from the goal along its heading
-    # until it is there (or nearer the goal), then to the goal; a clean row plans to the goal;
-    # a new episode stages again. Through env steps the TensorDict keeps the env's goal and the
+    # until it is on the goal's axis at or inside the pose, square to it, then to the goal (a
+    # car nearer the goal but askew is not released); a clean row, a row whose noise test fired
+    # with a tiny deviation, and a row whose staging pose is occupied plan to the goal; a new
+    # episode stages again. Through env steps the TensorDict keeps the env's goal and the
     # estimator is never restarted by the switch.
     from torchrl_park.evaluation.mismatch import default_suite, select
     from torchrl_park.planning.adaptive import AdaptiveCarSet
@@ -544,12 +546,29 @@ def test_staging_pose_first_under_observation_noise_and_the_switch_is_no_new_epi
     assert torch.equal(planned[1], goal[1])  # clean row: the goal
     askew = torch.tensor([[0.3, 4.2, 0.0, 0.0, 0.5, 0.866]] * 2)  # at the pose, 30 degrees off
     assert torch.allclose(planner._staging_goal(askew, goal, torch.zeros(2, dtype=torch.bool))[0, :2], stage_xy)
-    there = torch.tensor([[0.3, 4.2, 0.0, 0.0, 0.0, 1.0]] * 2)
-    assert (0.3 ** 2 + 0.2 ** 2) ** 0.5 < STAGING_REACHED[0]
+    inside_askew = torch.tensor([[1.0, 6.5, 0.0, 0.0, 0.34, 0.94]] * 2)  # 3.5 m nearer the goal, 20 degrees off
+    assert torch.allclose(planner._staging_goal(inside_askew, goal, torch.zeros(2, dtype=torch.bool))[0, :2], stage_xy)
+    beside = torch.tensor([[1.0, 4.0, 0.0, 0.0, 0.0, 1.0]] * 2)  # square, but 1 m off the goal's axis
+    assert STAGING_REACHED[0] < 1.0
+    assert torch.allclose(planner._staging_goal(beside, goal, torch.zeros(2, dtype=torch.bool))[0, :2], stage_xy)
+    there = torch.tensor([[0.3, 6.5, 0.0, 0.0, 0.0, 1.0]] * 2)  # on the axis inside the pose, square
+    assert 0.3 < STAGING_REACHED[0]
     assert torch.equal(planner._staging_goal(there, goal, torch.zeros(2, dtype=torch.bool))[0], goal[0])
     assert torch.equal(planner._staging_goal(far, goal, torch.zeros(2, dtype=torch.bool))[0], goal[0])  # stays released
     again = planner._staging_goal(far, goal, torch.tensor([True, False]))  # a new episode stages again
     assert torch.allclose(again[0, :2], stage_xy)
+    # The noise test's false alarms on clean cars (deviations under 0.01 m) do not stage; nor
+    # does a staging pose a parked car stands on.
+    planner.adaptive.position_std = lambda: torch.tensor([0.009, 0.05], dtype=torch.float64)
+    starts = torch.ones(2, dtype=torch.bool)
+    fresh = planner._staging_goal(far, goal, starts)
+    assert torch.equal(fresh[0], goal[0]) and torch.allclose(fresh[1, :2], stage_xy)
+    neighbour = torch.tensor([0.0, 4.0, 2.4, 0.9, 0.0, 1.0])  # a parked car on the staging pose
+    fresh = planner._staging_goal(far, goal, starts, neighbour.expand(2, 1, 6), torch.ones(2, 1, dtype=torch.bool))
+    assert torch.equal(fresh[1], goal[1])
+    moved = neighbour + torch.tensor([30.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    fresh = planner._staging_goal(far, goal, starts, moved.expand(2, 1, 6), torch.ones(2, 1, dtype=torch.bool))
+    assert torch.allclose(fresh[1, :2], stage_xy)
     planner._real_goal = goal  # as during a staged decision: the planned goal is not the env's
     assert not bool(planner._starts(far, again, torch.zeros(2, dtype=torch.bool)).any())
     planner._real_goal = None

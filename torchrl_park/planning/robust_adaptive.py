@@ -28,7 +28,8 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
    true car's); with ``lattice_margin`` the lattice's footprint also grows with the collision
    margin (up to the real footprint), so that it routes the car the planner checks;
 5. with ``staging_distance``, a row under observation noise plans first to a pose that far out
-   from its goal along the goal's heading (square in front of a bay), then to the goal.
+   from its goal along the goal's heading (square in front of a bay), then, once on the goal's
+   axis and square to it, to the goal.
 
 It follows ``keep_rows(index)`` (finished episodes dropped by ``evaluate_policy``) in its
 estimators and remembered transitions, and writes the set into the TensorDict for the Rerun
@@ -60,7 +61,7 @@ from torchrl_park.models.greybox import (
 )
 from torchrl_park.planning.adaptive import AdaptiveCarSet
 from torchrl_park.planning.cem import CEMConfig, CEMPlanner
-from torchrl_park.planning.cost import CostConfig
+from torchrl_park.planning.cost import CostConfig, collides
 from torchrl_park.planning.fallback import BrakePolicy
 from torchrl_park.planning.objectives import Objective, SafeNominal, WorstCase
 from torchrl_park.planning.rollout import rollout_members
@@ -91,9 +92,12 @@ growth differs from the table's by more than this (m): the filtered position's s
 deviation wanders by ~0.01 m under observation noise 0.15 (~0.04 m at 3 sigma), and a rebuild
 costs ~0.4-0.9 s."""
 STAGING_REACHED = (0.75, 0.96)
-"""``staging_distance``: the staging pose counts as reached within this distance (m) and with the
-cosine of the heading difference above this (~16 degrees); the raw observation is tested, whose
-noise (0.15 per component at the suite's severe level) is well inside both."""
+"""``staging_distance``: the car is released to the goal once it is on the goal's axis (within
+this lateral distance, m) at or inside the staging pose (within this distance past it), square
+to the goal (the cosine of the heading difference above this, ~16 degrees). The filter's pose is
+tested, not the raw observation: at the suite's severe observation noise (0.15 on each of the
+heading's cosine and sine) a car 25 degrees askew passes the raw cosine test at roughly a third
+of its decisions."""
 LATTICE_RANGE = (0.5, 2.0)
 """The lattice wheelbase is kept within these multiples of the nominal lattice's (an estimate
 outside is not a car the lattice should be built for)."""
@@ -181,7 +185,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
             (``_lattice_margin_growth``); False keeps the lattice car of ``CostConfig``.
         staging_distance: where observation noise has been seen this episode, plan first to a
             staging pose this many metres out from the goal along its heading (square in front
-            of a bay), then to the goal (``_staging_goal``); None plans to the goal throughout.
+            of a bay; not where that pose is occupied), then, once on the goal's axis and
+            square to it, to the goal (``_staging_goal``); None plans to the goal throughout.
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -253,17 +258,24 @@ class RobustAdaptivePlanner(_TransitionMemory):
         super().reset(seed)
         self._staged = self._noise_seen = None
 
-    def _staging_goal(self, obs: torch.Tensor, goal: torch.Tensor, new_episode: torch.Tensor) -> torch.Tensor:
+    def _staging_goal(self, obs: torch.Tensor, goal: torch.Tensor, new_episode: torch.Tensor,
+                      obstacles: torch.Tensor | None = None, mask: torch.Tensor | None = None) -> torch.Tensor:
         """``staging_distance``: the goal each row plans to ``[B, 6]``: a pose that distance out
-        from the goal along its heading (at rest, the goal's heading) until the car has reached it
-        (``STAGING_REACHED``) or is nearer the goal than it (by 0.5 m), then the goal; only on rows
-        where observation noise has been seen this episode (the filtered position's deviation > 0
-        at some decision: latched, since the noise test can flicker, and each switch of the
-        planned goal rebuilds the row's lattice), the goal elsewhere.
+        from the goal along its heading (at rest, the goal's heading) until the car is on the
+        goal's axis at or inside that pose, square to it (``STAGING_REACHED``, judged on the
+        filter's pose), then the goal; only on rows where observation noise has been seen this
+        episode (the filtered position's deviation above ``NOISY_POSITION_STD`` at some
+        decision: latched, since the noise test can flicker, and each switch of the planned goal
+        rebuilds the row's lattice) and whose staging pose is free (the footprint of
+        ``base_cost`` there touches no obstacle: beside a parallel slot it stands in the
+        neighbour), the goal elsewhere.
         Why: under observation noise the car checked for contact is 0.15-0.2 m fatter than the
         real one, and most timeouts ended at a bay's mouth on a diagonal the car could not
         straighten from (see the README's 0.11 section); square in front of the bay first, it
-        drives straight in. The switch is not a new episode (``_starts`` keeps the env's goal)."""
+        drives straight in. 0.11's version also released a car nearer the goal than the pose,
+        at any heading: in both of its contacts on tuning episodes that let a car 20 degrees or
+        more askew swing in on a diagonal. The switch is not a new episode (``_starts`` keeps
+        the env's goal)."""
         b = goal.shape[0]
         starts = self._starts(obs, goal, new_episode)
         if self._staged is None or self._staged.shape != (b,) or starts is None:
@@ -274,13 +286,21 @@ class RobustAdaptivePlanner(_TransitionMemory):
             self._noise_seen = self._noise_seen & ~starts.cpu()
         heading = goal[:, 4:6]
         stage = torch.cat([goal[:, :2] - self.staging_distance * heading, torch.zeros_like(heading), heading], -1)
+        same_rows = self.adaptive.batch_size == b
+        # The filter's pose of the last decision (its update for this one comes with the plan).
+        pose = self.adaptive.filtered(obs.to(torch.float64)).to(obs.dtype) if same_rows else obs
+        offset = pose[:, :2] - goal[:, :2]
+        along = (offset * heading).sum(-1)  # < 0 in front of the goal
+        lateral = (offset[:, 0] * heading[:, 1] - offset[:, 1] * heading[:, 0]).abs()
         near, aligned = STAGING_REACHED
-        reached = ((obs[:, :2] - stage[:, :2]).norm(dim=-1) < near) & ((obs[:, 4:6] * heading).sum(-1) > aligned)
-        past = (obs[:, :2] - goal[:, :2]).norm(dim=-1) < self.staging_distance - 0.5
-        self._staged = self._staged & ~(reached | past).cpu()
-        if self.adaptive.batch_size == b:
-            self._noise_seen = self._noise_seen | (self.adaptive.position_std() > 0.0)
-        return torch.where((self._staged & self._noise_seen)[:, None].to(goal.device), stage, goal)
+        on_axis = (lateral < near) & (along > -(self.staging_distance + near))
+        square = (pose[:, 4:6] * heading).sum(-1) > aligned
+        self._staged = self._staged & ~(on_axis & square).cpu()
+        if same_rows:
+            self._noise_seen = self._noise_seen | (self.adaptive.position_std() > NOISY_POSITION_STD)
+        free = ~collides(stage, obstacles, mask, self.base_cost).cpu()
+        staged = self._staged & self._noise_seen & free
+        return torch.where(staged[:, None].to(goal.device), stage, goal)
 
     def _lattice_wheelbase(self, obs, goal, new_episode):
         """The estimate's lattice car per row once the set pins its yaw gain down to
@@ -447,8 +467,12 @@ class RobustAdaptivePlanner(_TransitionMemory):
         real = goal.reshape(flat, K.STATE_DIM).to(self.device, obs.dtype)
         self._real_goal = real
         try:
+            obstacles, mask = tensordict.get(K.OBSTACLES, None), tensordict.get(K.OBSTACLES_MASK, None)
+            if obstacles is not None:
+                obstacles = obstacles.reshape(flat, -1, K.BOX_DIM).to(self.device, obs.dtype)
+                mask = None if mask is None else mask.reshape(flat, -1).to(self.device, torch.bool)
             staged = self._staging_goal(obs.reshape(flat, K.STATE_DIM).to(self.device), real,
-                                        self._episode_starts(tensordict, flat))
+                                        self._episode_starts(tensordict, flat), obstacles, mask)
             tensordict.set(K.DESIRED_GOAL, staged.reshape(goal.shape).to(goal.device, goal.dtype))
             out = self._forward_to_goal(tensordict)
         finally:
