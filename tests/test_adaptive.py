@@ -321,6 +321,17 @@ def test_noisy_radius_scale_follows_each_rows_noise_test(offline):
     members = point.member_parameters()  # [K, B, 7]
     assert torch.equal(members[:, 1], point.theta[1].expand_as(members[:, 1]))
     assert not torch.equal(members[:, 0], point.theta[0].expand_as(members[:, 0]))
+    # noisy_min_std: the noisy factor only where the filtered position's deviation exceeds it.
+    std = float(point.position_std()[1])
+    assert std > 0.0 and float(point.position_std()[0]) == 0.0
+    below = _run(offline, obs, actions, **options, radius_scale=0.5, noisy_radius_scale=0.0, noisy_min_std=0.5 * std)
+    assert bool((below.widths()[1] == 0).all())
+    above = _run(offline, obs, actions, **options, radius_scale=0.5, noisy_radius_scale=0.0, noisy_min_std=2.0 * std)
+    assert above._ekf_on.tolist() == [False, True]
+    torch.testing.assert_close(above.widths(), half.widths())
     for bad in (-0.1, 1.5, True):
         with pytest.raises(ValueError, match="noisy_radius_scale"):
             AdaptiveCarSet(offline, 1, noisy_radius_scale=bad)
+    for bad in (-0.01, math.inf, True):
+        with pytest.raises(ValueError, match="noisy_min_std"):
+            AdaptiveCarSet(offline, 1, noisy_min_std=bad)

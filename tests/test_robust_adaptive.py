@@ -277,6 +277,14 @@ def test_methods_prepare_build_and_pickle():
     hull = am.build_adaptive_hull(dataclasses.replace(ctx, artifact=artifact))
     assert isinstance(hull.objective, SafeNominal) and hull.objective.hull_steps == am.HULL_STEPS
     assert isinstance(am.build_told(ctx), OraclePlanner)
+    from torchrl_park.planning.robust_adaptive import NOISY_POSITION_STD
+
+    staged = am.build_adaptive_staged(dataclasses.replace(ctx, artifact=artifact))  # the main job's default
+    assert staged.staging_distance == am.STAGING_DISTANCE and staged.relax_margin
+    assert staged.adaptive.noisy_radius_scale is None
+    centre = am.build_adaptive_staged_noisy_centre(dataclasses.replace(ctx, artifact=artifact))
+    assert centre.staging_distance == am.STAGING_DISTANCE and centre.adaptive.noisy_radius_scale == 0.0
+    assert centre.adaptive.noisy_min_std == NOISY_POSITION_STD == 0.02
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]
@@ -321,6 +329,9 @@ def test_arguments_are_checked(prior):
     for bad in (0.0, -1.0, math.inf, True, "far"):
         with pytest.raises(ValueError, match="staging_distance"):
             _planner(prior, staging_distance=bad)
+    for bad in (-0.01, math.nan, True, "some"):
+        with pytest.raises(ValueError, match="noisy_min_std"):
+            _planner(prior, noisy_min_std=bad)
 
 
 def test_rerun_logger_draws_the_set(tmp_path, prior):

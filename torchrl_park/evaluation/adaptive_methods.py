@@ -37,6 +37,8 @@ centre                       where observation noise is seen
 .../safe-stop/staged         the same as half-radius                           safe-stop; under noise
                                                                                 first to a pose 6.1 m
                                                                                 out, square to the goal
+.../staged/noisy-centre      staged's; the estimate alone (no members) where   staged
+                             the filtered position's deviation > 0.02 m
 adaptive+robust/quiet-half-  half-radius where no observation noise is seen,     the same
 radius                       the full radius where the noise test fires
 adaptive+robust/fixed-noise  0.2's version with the offline noise scales and    the same, plain margin
@@ -220,7 +222,7 @@ def _check_artifact(ctx: MethodContext, method: str, keys=("fit",)) -> None:
 def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter_state: bool = FILTER_STATE,
                    adapt_cost_to_go: bool = ADAPT_COST_TO_GO, physical_members: bool = PHYSICAL_MEMBERS,
                    radius_scale: float = RADIUS_SCALE, noisy_radius_scale: float | None = None,
-                   noisy_speed_limit: float | None = NOISY_SPEED_LIMIT, margin_sigmas: float | None = None,
+                   noisy_min_std: float = 0.0, noisy_speed_limit: float | None = NOISY_SPEED_LIMIT, margin_sigmas: float | None = None,
                    safe_stop: bool = False, lattice_margin: bool = False, staging_distance: float | None = None):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
@@ -242,7 +244,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  online_noise=online_noise, filter_state=filter_state,
                                  adapt_cost_to_go=adapt_cost_to_go, physical_members=physical_members,
                                  radius_scale=radius_scale, noisy_radius_scale=noisy_radius_scale,
-                                 noisy_speed_limit=noisy_speed_limit, relax_margin=safe_stop,
+                                 noisy_min_std=noisy_min_std, noisy_speed_limit=noisy_speed_limit, relax_margin=safe_stop,
                                  lattice_margin=lattice_margin, staging_distance=staging_distance,
                                  compile=ctx.compile,
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}))
@@ -304,6 +306,18 @@ def build_adaptive_staged(ctx: MethodContext):
     """``build_adaptive_safe_stop`` planning first to a pose ``STAGING_DISTANCE`` out from the goal,
     square to it, where observation noise is seen (``RobustAdaptivePlanner(staging_distance=...)``)."""
     return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE)
+
+
+def build_adaptive_staged_noisy_centre(ctx: MethodContext):
+    """``build_adaptive_staged`` planning on the estimate alone where the filtered position's
+    deviation exceeds ``NOISY_POSITION_STD`` (the staging gate's threshold): inside the bay,
+    under observation noise, the five cars' predictions spread 0.8-2.4 m along it by the
+    look-ahead's end (the set's width there is mostly the regressors' noise), and the plan
+    creeps short of the slot so that the fastest member stops before the bay's end."""
+    from torchrl_park.planning.robust_adaptive import NOISY_POSITION_STD
+
+    return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, noisy_radius_scale=0.0,
+                                    noisy_min_std=NOISY_POSITION_STD)
 
 
 def build_adaptive_quiet_half_radius(ctx: MethodContext):
@@ -470,6 +484,10 @@ ADAPTIVE_METHODS = (
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged", "adaptive+robust/half-radius/wide-margin/"
            "safe-stop planning first to a pose square in front of the goal where observation noise is seen",
            build=build_adaptive_staged, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/noisy-centre", "adaptive+robust/half-radius/"
+           "wide-margin/safe-stop/staged planning on the estimate alone where observation noise is seen; the margin "
+           "still covers the pose", build=build_adaptive_staged_noisy_centre, prepare=prepare_adaptive,
+           env_kinds=("parking",)),
     Method("adaptive+robust/quiet-half-radius", "adaptive+robust/half-radius on rows where no observation noise is "
            "seen, the full radius where the noise test fires",
            build=build_adaptive_quiet_half_radius, prepare=prepare_adaptive, env_kinds=("parking",)),

@@ -16,6 +16,8 @@ H-step trajectories inside the predicted set along held-out episodes.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDictBase
 
@@ -81,7 +83,7 @@ class AdaptiveCarSet:
                  kind: str = "vertices", num_samples: int = 16, seed: int = 0, num_axes: int = 2,
                  recentre: bool = False, online_noise: bool = False, noise_prior_count: float = 10.0,
                  filter_state: bool = False, physical_members: bool = False, radius_scale: float = 1.0,
-                 noisy_radius_scale: float | None = None):
+                 noisy_radius_scale: float | None = None, noisy_min_std: float = 0.0):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (fit_greybox), got {type(prior).__name__}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
@@ -102,6 +104,9 @@ class AdaptiveCarSet:
                 noisy_radius_scale, (int, float)) or not 0.0 <= noisy_radius_scale <= 1.0):
             raise ValueError(f"noisy_radius_scale must be None or a number in [0, 1] (0: the estimate alone), "
                              f"got {noisy_radius_scale!r}")
+        if isinstance(noisy_min_std, bool) or not isinstance(noisy_min_std, (int, float)) \
+                or not 0.0 <= noisy_min_std < math.inf:
+            raise ValueError(f"noisy_min_std must be a finite number >= 0 (m), got {noisy_min_std!r}")
         if isinstance(noise_prior_count, bool) or not isinstance(noise_prior_count, (int, float)) \
                 or not noise_prior_count > 0:
             raise ValueError(f"noise_prior_count must be a number > 0, got {noise_prior_count!r}")
@@ -119,6 +124,7 @@ class AdaptiveCarSet:
         self.generator = torch.Generator().manual_seed(int(seed))
         self.prior.radius_scale = self.radius_scale = float(radius_scale)
         self.noisy_radius_scale = None if noisy_radius_scale is None else float(noisy_radius_scale)
+        self.noisy_min_std = float(noisy_min_std)
         self.estimator = self.prior.expand(batch_size)
         self._q = filter_rate(self.estimator.theta, self.config)
         self.actuator = torch.zeros(batch_size, 2, dtype=torch.float64)
@@ -145,10 +151,14 @@ class AdaptiveCarSet:
 
     def _sync_radius(self) -> None:
         """With ``noisy_radius_scale``, each row's radius factor follows its observation-noise
-        test (``_ekf_on``): the noisy rows' factor there, ``radius_scale`` elsewhere."""
+        test (``_ekf_on``; with ``noisy_min_std``, only where the filtered position's deviation
+        also exceeds it): the noisy rows' factor there, ``radius_scale`` elsewhere."""
         if self.noisy_radius_scale is not None:
+            noisy = self._ekf_on
+            if self.noisy_min_std > 0.0:
+                noisy = noisy & (self.position_std() > self.noisy_min_std)
             self.estimator.radius_scale = torch.where(
-                self._ekf_on, torch.tensor(self.noisy_radius_scale, dtype=torch.float64),
+                noisy, torch.tensor(self.noisy_radius_scale, dtype=torch.float64),
                 torch.tensor(self.radius_scale, dtype=torch.float64))
 
     # --- online noise scales ---------------------------------------------------------------
@@ -344,13 +354,13 @@ class AdaptiveCarSet:
         self._ekf_cov = torch.where(running[:, None, None], cov, torch.diag_embed(start_var))
         use = noisy & torch.isfinite(fresh).all(-1)
         self._ekf_on = use
-        self._sync_radius()
         _, actuator_next = greybox_step(theta, nxt, act, self.actuator, self.config, q_rate)
         filtered = sf.observation_of_state(self._ekf_state, actuator_next, theta, self.config)
         self.state = torch.where(use[:, None], filtered, nxt)
         h = sf.observation_jacobian(self._ekf_state, actuator_next, theta, self.config)[..., :d]
         variance = torch.diagonal(h @ self._ekf_cov @ h.transpose(1, 2), dim1=-2, dim2=-1)
         self.state_variance = torch.where(use[:, None], variance, torch.zeros_like(variance))
+        self._sync_radius()
 
     def position_std(self) -> torch.Tensor:
         """Standard deviation ``[B]`` of the filtered position (per axis, the larger of x and y)."""
