@@ -93,7 +93,7 @@ deviation wanders by ~0.01 m under observation noise 0.15 (~0.04 m at 3 sigma), 
 costs ~0.4-0.9 s."""
 STAGING_REACHED = (0.75, 0.96)
 """``staging_distance``: the car is released to the goal once it is on the goal's axis (within
-this lateral distance, m) at or inside the staging pose (within this distance past it), square
+this lateral distance, m) at, inside or up to this distance short of the staging pose, square
 to the goal (the cosine of the heading difference above this, ~16 degrees). The filter's pose is
 tested, not the raw observation: at the suite's severe observation noise (0.15 on each of the
 heading's cosine and sine) a car 25 degrees askew passes the raw cosine test at roughly a third
