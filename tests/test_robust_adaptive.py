@@ -601,3 +601,15 @@ def test_staging_pose_first_under_observation_noise_and_the_switch_is_no_new_epi
     assert torch.allclose(planner.cost_to_go._goal[:, :2].double(), goal_before[:, :2].double() - 6.1 * heading, atol=1e-5)
     steps = torch.stack(counts).diff(dim=0)
     assert bool((steps > 0).all()), steps.T  # the set grows every step: no restart while staged
+    # The staged path checks its inputs as every planner does (named errors, not reshape errors).
+    bad = td.clone()
+    bad[K.OBSERVATION] = bad[K.OBSERVATION][..., :5]
+    with pytest.raises(ValueError, match=K.OBSERVATION):
+        planner(bad)
+    with pytest.raises(ValueError, match=K.DESIRED_GOAL):
+        planner(td.clone().exclude(K.DESIRED_GOAL))
+    broken = td.clone()
+    broken[K.OBSTACLES][0, 0, 0] = float("nan")
+    broken[K.OBSTACLES_MASK][0, 0] = True
+    with pytest.raises(ValueError, match=K.OBSTACLES):
+        planner(broken)

@@ -83,8 +83,9 @@ class PlannerBase(TensorDictModuleBase):
         """Return ``plan [B, H, 2]`` and ``ok [B]`` (False where no finite candidate was found)."""
         raise NotImplementedError
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        start = time.perf_counter()
+    def _read_inputs(self, tensordict: TensorDictBase):
+        """The checked, flattened inputs: ``batch``, ``flat``, ``obs [F, 6]``, ``goal [F, 6]``,
+        ``obstacles [F, M, 6]`` and ``mask [F, M]`` (both None on open road)."""
         obs = tensordict.get(K.OBSERVATION)
         if obs.shape[-1] != K.STATE_DIM:
             raise ValueError(f"{K.OBSERVATION!r} must have last dim {K.STATE_DIM}, got {tuple(obs.shape)}")
@@ -106,6 +107,11 @@ class PlannerBase(TensorDictModuleBase):
                 row, index = (int(i) for i in bad.nonzero()[0])
                 raise ValueError(f"{K.OBSTACLES!r} has {int(bad.sum())} real (masked-in) row(s) with NaN/inf, "
                                  f"the first at batch row {row}, obstacle {index}: {obstacles[row, index].tolist()}")
+        return batch, flat, obs, goal, obstacles, mask
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        start = time.perf_counter()
+        batch, flat, obs, goal, obstacles, mask = self._read_inputs(tensordict)
         new_episode = self._episode_starts(tensordict, flat)
         # Open road (no obstacles key, as highway-env's parking-v0): the plain goal reward; the
         # lattice's full-lock arcs would only make small lateral corrections look expensive.

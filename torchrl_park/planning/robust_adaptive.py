@@ -465,18 +465,11 @@ class RobustAdaptivePlanner(_TransitionMemory):
 
     def _forward_staged(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``forward`` planning to ``_staging_goal``; the TensorDict keeps the env's goal."""
+        _, flat, obs, real, obstacles, mask = self._read_inputs(tensordict)  # checked as forward checks them
         goal = tensordict.get(K.DESIRED_GOAL)
-        obs = tensordict.get(K.OBSERVATION)
-        flat = int(math.prod(obs.shape[:-1]))
-        real = goal.reshape(flat, K.STATE_DIM).to(self.device, obs.dtype)
         self._real_goal = real
         try:
-            obstacles, mask = tensordict.get(K.OBSTACLES, None), tensordict.get(K.OBSTACLES_MASK, None)
-            if obstacles is not None:
-                obstacles = obstacles.reshape(flat, -1, K.BOX_DIM).to(self.device, obs.dtype)
-                mask = None if mask is None else mask.reshape(flat, -1).to(self.device, torch.bool)
-            staged = self._staging_goal(obs.reshape(flat, K.STATE_DIM).to(self.device), real,
-                                        self._episode_starts(tensordict, flat), obstacles, mask)
+            staged = self._staging_goal(obs, real, self._episode_starts(tensordict, flat), obstacles, mask)
             tensordict.set(K.DESIRED_GOAL, staged.reshape(goal.shape).to(goal.device, goal.dtype))
             out = self._forward_to_goal(tensordict)
         finally:
