@@ -31,7 +31,8 @@ cost-to-go rebuild for a learned turning circle (``adapt_cost_to_go``), which th
 that rebuilds pays on top (the episode's max).
 
 ``--compile`` times each planner (nominal CEM, ``ensemble+robust``'s worst case, DROP, the
-robust-adaptive planner with its online update, at the main job's settings, the interval
+robust-adaptive planner with its online update, at the main job's settings, and again with
+members that follow the estimate's plan (``.../staged/tracking``'s feedback), the interval
 planner, whose boxes are not compiled) eager and compiled (``planning.compiled``: rollouts and
 scores), interleaved on the same real lots, for one lot and 10 side by side, beside the eager
 and compiled model floors (the 0.6 ensemble's and the robust-adaptive planner's grey-box set's,
@@ -393,6 +394,7 @@ def compiled_latency(args) -> None:
         NUM_AXES,
         PRIOR_WEIGHT,
         SET_KIND,
+        TRACKING_GAINS,
         greybox_config,
     )
     from torchrl_park.evaluation.episodes import TUNING_SEED_BASE
@@ -432,6 +434,11 @@ def compiled_latency(args) -> None:
             fit, CEMConfig.improved(), cost, delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND,
             num_axes=NUM_AXES, radius_scale=HALF_RADIUS, noisy_speed_limit=NOISY_SPEED_LIMIT, fallback=fallback,
             compile=c),
+        # the same with members that follow the estimate's plan (.../staged/tracking's feedback)
+        "robust-adaptive tracking (K=5)": lambda c: RobustAdaptivePlanner(
+            fit, CEMConfig.improved(), cost, delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND,
+            num_axes=NUM_AXES, radius_scale=HALF_RADIUS, noisy_speed_limit=NOISY_SPEED_LIMIT, fallback=fallback,
+            tracking=TRACKING_GAINS, compile=c),
         "interval (K=5; boxes not compiled)": lambda c: make_planner(
             "interval", ensemble(5), cem=default_cem("interval", dt=spec.dt), cost=cost,
             interval=IntervalConfig(state_epsilon=0.01), fallback=fallback, compile=c),

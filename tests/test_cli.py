@@ -3,6 +3,7 @@ and before creating anything; the validator's light name lists equal the real re
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import os
 import subprocess
@@ -153,6 +154,25 @@ def test_validation_imports_no_heavy_module(recipe, tmp_path):
         script = script.replace("'--seed', '-1'", "'--seeds', '-1'")
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
+
+
+@pytest.mark.parametrize("recipe", sorted(BAD))
+def test_help_prints_every_option_as_written(recipe):
+    """``--help`` shows each field's text verbatim: argparse %-formats help strings, so an
+    unescaped "8% slower" (robust_mpc's --threads) printed argparse's parameter dict instead."""
+    module = load_recipe(recipe)
+    options = {"robust_mpc": "Options", "benchmark": "BenchmarkOptions", "collect": "CollectOptions",
+               "coverage": "CoverageOptions", "train_world_model": "Args"}[recipe]
+    options = getattr(module, options)
+    result = subprocess.run([sys.executable, str(RECIPES / f"{recipe}.py"), "--help"], capture_output=True,
+                            text=True, timeout=60, cwd=REPO)
+    assert result.returncode == 0, result.stderr
+    assert "option_strings" not in result.stdout
+    flat = " ".join(result.stdout.split())
+    for f in dataclasses.fields(options):
+        assert "--" + f.name.replace("_", "-") in flat
+    if recipe == "robust_mpc":
+        assert "2 threads were 8% slower" in flat
 
 
 def test_good_options_pass_every_recipe(tmp_path):

@@ -3,6 +3,7 @@ per model class and rollout layout, and a clear error for a bad ``compile`` opti
 
 from __future__ import annotations
 
+import functools
 import shutil
 
 import pytest
@@ -156,6 +157,25 @@ def test_whole_horizon_kernel_is_its_steps_and_carries_the_actuator_on():
         with pytest.raises(ValueError, match="shared"):
             step.rollout(traced, whole[-1], flat[:h])
     assert not hasattr(step_function(False), "rollout")  # eager rollouts stay stepwise
+
+
+def test_traced_tracking_rollout_matches_eager():
+    """Members that follow member 0 (``tracking``): the traced whole-horizon scan and the traced
+    per-step kernel predict what the eager set predicts."""
+    b, n, h = 2, 4, 6
+    obs, actions = _start(b), _actions(b, n, h)
+    step = step_function("aot_eager")
+    with torch.inference_mode():
+        sets = []
+        for _ in range(3):
+            model = _greybox_set(b, 1.3)
+            model.tracking = (0.5, 0.5, 1.0)
+            sets.append(model)
+        eager = rollout_members(sets[0], obs, actions)
+        torch.testing.assert_close(rollout_members(sets[1], obs, actions, step), eager)
+        stepwise = functools.partial(step)  # the per-step path: a step without its whole-horizon hook
+        torch.testing.assert_close(rollout_members(sets[2], obs, actions, stepwise), eager)
+        assert not torch.allclose(eager, rollout_members(_greybox_set(b, 1.3), obs, actions))  # feedback acts
 
 
 def _lot_state(b: int) -> TensorDict:

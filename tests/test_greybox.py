@@ -30,6 +30,7 @@ from torchrl_park.models.greybox import (
     physical_parameters,
     physical_theta,
     theta_from_dynamics,
+    tracking_actions,
 )
 
 LAGGED = CarDynamics(actuation_lag=0.2, max_acceleration=2.2, drag=0.35, rolling_resistance=0.15,
@@ -167,6 +168,72 @@ def test_model_set_rows_belong_to_env_rows_and_memory_is_carried():
     # A new shared state restarts from the stored actuator state.
     again = model(state, actions[:, 0])
     assert torch.allclose(again, traj[:, :, 0])
+
+
+def _members_apart(accel_scale: float, brake: bool = False):
+    """A set of three cars with the nominal one first and ``accel_scale`` weaker / stronger
+    acceleration (and drag) after it, a shared start, and 40 steps of commands: a second of
+    gentle acceleration, turning, then coasting; or, from 2 m/s, full braking throughout."""
+    base = theta_from_dynamics(CarDynamics())
+    theta = base[None, None].repeat(3, 1, 1)
+    theta[1, 0, :2] /= accel_scale
+    theta[2, 0, :2] *= accel_scale
+    theta[1, 0, 2] *= accel_scale
+    start = torch.tensor([[0.0, 0.0, 2.0 if brake else 0.0, 0.0, 1.0, 0.0]], dtype=torch.float64)
+    actions = torch.tensor([[0.3, 0.3]] * 10 + [[0.0, 0.0]] * 30, dtype=torch.float64)
+    if brake:
+        actions = torch.tensor([-1.0, 0.3], dtype=torch.float64).expand(40, 2)
+    return theta, start, actions
+
+
+def _roll(model, start, actions):
+    state, out = start, []
+    for a in actions:
+        state = model(state, a[None])
+        out.append(state)
+    return torch.stack(out, 2)[:, 0]  # [K, H, 6]
+
+
+def test_tracking_members_follow_the_nominal_and_keep_what_saturation_keeps():
+    """With ``tracking`` the members follow member 0's trajectory: member 0 predicts exactly as
+    open loop, the others end far nearer it than open loop (cars 40% apart in acceleration); zero gains are open loop exactly; and where the nominal plan already brakes
+    at full command the feedback has nothing left to add: the weaker car stops exactly where it
+    stops open loop (the stopping distance the set must keep)."""
+    theta, start, actions = _members_apart(1.4)
+    open_loop = _roll(GreyBoxModelSet(theta), start, actions)
+    tracked = _roll(GreyBoxModelSet(theta, tracking=(1 / 3, 2 / 3, 2.0)), start, actions)
+    torch.testing.assert_close(tracked[0], open_loop[0], rtol=0, atol=0)
+    gap = lambda traj: (traj[1:, -1, :2] - traj[:1, -1, :2]).norm(dim=-1)  # noqa: E731
+    assert (gap(open_loop) > 0.8).all()  # the cars do part open loop
+    assert (gap(tracked) < 0.35 * gap(open_loop)).all()
+    torch.testing.assert_close(_roll(GreyBoxModelSet(theta, tracking=(0.0, 0.0, 0.0)), start, actions), open_loop,
+                               rtol=0, atol=0)
+    theta, start, actions = _members_apart(1.4, brake=True)
+    open_loop = _roll(GreyBoxModelSet(theta), start, actions)
+    tracked = _roll(GreyBoxModelSet(theta, tracking=(1 / 3, 2 / 3, 0.0)), start, actions)
+    torch.testing.assert_close(tracked[1], open_loop[1], rtol=0, atol=1e-12)  # the weak car: already at -1
+    stop = tracked[:, :, 0].amax(1)  # where each car comes to rest (full braking then backs it up)
+    assert stop[1] > stop[0] + 0.15  # the weak car still stops farther on than the nominal car
+
+
+def test_tracking_law_signs():
+    """``tracking_actions``: a member behind and slower accelerates, one ahead brakes; a member
+    turned right of a forward-driving nominal steers left, of a reversing one right; commands
+    stay in [-1, 1]."""
+    ref = torch.tensor([0.0, 0.0, 1.0, 0.0, 1.0, 0.0], dtype=torch.float64)
+    behind = torch.tensor([-0.5, 0.0, 0.8, 0.0, 1.0, 0.0], dtype=torch.float64)
+    ahead = torch.tensor([0.5, 0.0, 1.2, 0.0, 1.0, 0.0], dtype=torch.float64)
+    c, s = math.cos(-0.2), math.sin(-0.2)
+    right = torch.tensor([0.0, 0.0, c, s, c, s], dtype=torch.float64)
+    states = torch.stack([ref, behind, ahead, right])[:, None]
+    gains = torch.tensor([1 / 3, 2 / 3, 2.0], dtype=torch.float64)
+    out = tracking_actions(torch.zeros(4, 1, 2, dtype=torch.float64), states, gains)[:, 0]
+    assert out[0].abs().max() == 0 and out[1, 0] > 0.2 and out[2, 0] < -0.2 and out[3, 1] == pytest.approx(0.4)
+    reversing = states.clone()
+    reversing[:, 0, 2:4] *= -1  # the same poses, driving backwards
+    assert tracking_actions(torch.zeros(4, 1, 2, dtype=torch.float64), reversing, gains)[3, 0, 1] == pytest.approx(-0.4)
+    full = tracking_actions(torch.ones(4, 1, 2, dtype=torch.float64), states, 10 * gains)
+    assert full.abs().max() <= 1.0
 
 
 def _sample_box(lo, hi, m, g):

@@ -277,7 +277,7 @@ def test_methods_prepare_build_and_pickle():
     hull = am.build_adaptive_hull(dataclasses.replace(ctx, artifact=artifact))
     assert isinstance(hull.objective, SafeNominal) and hull.objective.hull_steps == am.HULL_STEPS
     assert isinstance(am.build_told(ctx), OraclePlanner)
-    from torchrl_park.planning.robust_adaptive import NOISY_POSITION_STD
+    from torchrl_park.planning.robust_adaptive import NOISY_POSITION_STD, STAGING_REACHED
 
     staged = am.build_adaptive_staged(dataclasses.replace(ctx, artifact=artifact))  # the main job's default
     assert staged.staging_distance == am.STAGING_DISTANCE and staged.relax_margin
@@ -285,6 +285,10 @@ def test_methods_prepare_build_and_pickle():
     centre = am.build_adaptive_staged_noisy_centre(dataclasses.replace(ctx, artifact=artifact))
     assert centre.staging_distance == am.STAGING_DISTANCE and centre.adaptive.noisy_radius_scale == 0.0
     assert centre.adaptive.noisy_min_std == NOISY_POSITION_STD == 0.02
+    tracked = am.build_adaptive_staged_tracking(dataclasses.replace(ctx, artifact=artifact))
+    assert tracked.staging_distance == am.STAGING_DISTANCE and tracked.tracking == am.TRACKING_GAINS
+    assert tracked.model.tracking == am.TRACKING_GAINS and staged.tracking is None and staged.model.tracking is None
+    assert tracked.staging_release == am.TRACKING_RELEASE and staged.staging_release == STAGING_REACHED
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]
@@ -318,6 +322,9 @@ def test_arguments_are_checked(prior):
         _planner(prior, prior_weight=2.0)
     with pytest.raises(TypeError, match="adapt_cost_to_go"):
         _planner(prior, adapt_cost_to_go=1)
+    for bad in ((1.0, 2.0), (1.0, -1.0, 0.0), (1.0, float("nan"), 0.0), (True, 1.0, 1.0), "fast"):
+        with pytest.raises(ValueError, match="tracking"):
+            _planner(prior, tracking=bad)
     for bad in (0.0, math.inf, True, "slow"):
         with pytest.raises(ValueError, match="noisy_speed_limit"):
             _planner(prior, noisy_speed_limit=bad)
@@ -329,6 +336,9 @@ def test_arguments_are_checked(prior):
     for bad in (0.0, -1.0, math.inf, True, "far"):
         with pytest.raises(ValueError, match="staging_distance"):
             _planner(prior, staging_distance=bad)
+    for bad in ((0.0, 0.9), (1.0, 1.0), (1.0,), (math.nan, 0.9), (True, 0.9), "near"):
+        with pytest.raises(ValueError, match="staging_release"):
+            _planner(prior, staging_distance=6.0, staging_release=bad)
     for bad in (-0.01, math.nan, True, "some"):
         with pytest.raises(ValueError, match="noisy_min_std"):
             _planner(prior, noisy_min_std=bad)
@@ -580,6 +590,16 @@ def test_staging_pose_first_under_observation_noise_and_the_switch_is_no_new_epi
     moved = neighbour + torch.tensor([30.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     fresh = planner._staging_goal(far, goal, starts, moved.expand(2, 1, 6), torch.ones(2, 1, dtype=torch.bool))
     assert torch.allclose(fresh[1, :2], stage_xy)
+    # A looser release (``staging_release``) lets the square car 1 m off the axis go, not one 25 degrees askew.
+    loose = _planner(prior, staging_distance=6.0, staging_release=(1.5, 0.94))
+    loose.adaptive = AdaptiveCarSet(prior, 2, **loose._set_options)
+    loose.adaptive.position_std = lambda: torch.tensor([0.05, 0.0], dtype=torch.float64)
+    loose._last_obs, loose._last_goal = far.double(), goal.clone()
+    loose._last_action = torch.zeros(2, 2, dtype=torch.float64)
+    assert torch.allclose(loose._staging_goal(far, goal, torch.zeros(2, dtype=torch.bool))[0, :2], stage_xy)
+    turned = torch.tensor([[0.3, 4.2, 0.0, 0.0, 0.423, 0.906]] * 2)  # on the axis at the pose, 25 degrees off
+    assert torch.allclose(loose._staging_goal(turned, goal, torch.zeros(2, dtype=torch.bool))[0, :2], stage_xy)
+    assert torch.equal(loose._staging_goal(beside, goal, torch.zeros(2, dtype=torch.bool))[0], goal[0])
     planner._real_goal = goal  # as during a staged decision: the planned goal is not the env's
     assert not bool(planner._starts(far, again, torch.zeros(2, dtype=torch.bool)).any())
     planner._real_goal = None

@@ -61,7 +61,8 @@ def parse_dataclass(cls, argv: list[str] | None = None, description: str | None 
         else:
             extra = {"required": True}
         kind = _scalar_type(hints[f.name])
-        help_text = f.metadata.get("help") or docs.get(f.name, "")
+        # argparse %-formats help strings: a literal "8% slower" would print its parameter dict.
+        help_text = (f.metadata.get("help") or docs.get(f.name, "")).replace("%", "%%")
         if kind is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=help_text, **extra)
             continue

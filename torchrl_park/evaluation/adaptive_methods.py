@@ -39,6 +39,8 @@ centre                       where observation noise is seen
                                                                                 out, square to the goal
 .../staged/noisy-centre      staged's; the estimate alone (no members) where   staged
                              the filtered position's deviation > 0.02 m
+.../staged/tracking          staged's; the members follow the estimate's      staged, released within
+                             trajectory with feedback (not open loop)          1.5 m / 20 degrees
 adaptive+robust/quiet-half-  half-radius where no observation noise is seen,     the same
 radius                       the full radius where the noise test fires
 adaptive+robust/fixed-noise  0.2's version with the offline noise scales and    the same, plain margin
@@ -223,7 +225,9 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    adapt_cost_to_go: bool = ADAPT_COST_TO_GO, physical_members: bool = PHYSICAL_MEMBERS,
                    radius_scale: float = RADIUS_SCALE, noisy_radius_scale: float | None = None,
                    noisy_min_std: float = 0.0, noisy_speed_limit: float | None = NOISY_SPEED_LIMIT, margin_sigmas: float | None = None,
-                   safe_stop: bool = False, lattice_margin: bool = False, staging_distance: float | None = None):
+                   safe_stop: bool = False, lattice_margin: bool = False, staging_distance: float | None = None,
+                   staging_release: tuple[float, float] | None = None,
+                   tracking: tuple[float, float, float] | None = None):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
@@ -231,7 +235,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     that every candidate still crashes brakes to a stop where that scores better
     (``CEMConfig.stop_when_boxed``). ``lattice_margin``: the cost-to-go lattice's footprint grows
     with the collision margin (``RobustAdaptivePlanner(lattice_margin=True)``); ``staging_distance``:
-    under observation noise, plan to a pose square in front of the goal first."""
+    under observation noise, plan to a pose square in front of the goal first; ``tracking``: the
+    members follow the estimate's trajectory with these feedback gains."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
@@ -246,7 +251,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  radius_scale=radius_scale, noisy_radius_scale=noisy_radius_scale,
                                  noisy_min_std=noisy_min_std, noisy_speed_limit=noisy_speed_limit, relax_margin=safe_stop,
                                  lattice_margin=lattice_margin, staging_distance=staging_distance,
-                                 compile=ctx.compile,
+                                 tracking=tracking, compile=ctx.compile,
+                                 **({} if staging_release is None else {"staging_release": staging_release}),
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}))
 
 
@@ -318,6 +324,33 @@ def build_adaptive_staged_noisy_centre(ctx: MethodContext):
 
     return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, noisy_radius_scale=0.0,
                                     noisy_min_std=NOISY_POSITION_STD)
+
+
+TRACKING_GAINS = (1.0 / 3.0, 2.0 / 3.0, 2.0)
+"""``.../staged/tracking``: the members' feedback gains on member 0's lead (position /m and speed
+/(m/s) on the acceleration command, heading /rad on steering). Chosen from the car, not tuned:
+on the nominal car's 3 m/s^2 per unit command the first two make the position error critically
+damped at 1 rad/s (settling well within the 4 s look-ahead, slower than the re-planning it
+stands for); the heading gain closes a heading lead with a ~2.3 s time constant at 1.5 m/s (the
+prior car yaws ~0.15 rad/s per unit steering per m/s of speed near straight ahead)."""
+
+
+TRACKING_RELEASE = (1.5, 0.94)
+"""``.../staged/tracking``: a staged car is released within 1.5 m of the goal's axis and ~20
+degrees of its heading (``/staged``: 0.75 m, ~16 degrees). Why: with tracking members, 4 of the
+8 development timeouts under observation noise sat at the staging pose for the rest of the
+episode, square but 1.4-1.5 m off the axis, or 20-25 degrees askew within 0.75 m of it. The first
+values tried (development episodes only), not a sweep."""
+
+
+def build_adaptive_staged_tracking(ctx: MethodContext):
+    """``build_adaptive_staged`` with members that follow the estimate's trajectory with
+    feedback (``TRACKING_GAINS``, ``models.greybox.tracking_actions``) instead of open loop,
+    and the staged car released at ``TRACKING_RELEASE``: under observation noise the open-loop
+    members spread 0.8-2.4 m along a bay by the look-ahead's end and the car crept short of the
+    slot; the re-planned car corrects its errors every decision."""
+    return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, staging_release=TRACKING_RELEASE,
+                                    tracking=TRACKING_GAINS)
 
 
 def build_adaptive_quiet_half_radius(ctx: MethodContext):
@@ -488,6 +521,10 @@ ADAPTIVE_METHODS = (
            "wide-margin/safe-stop/staged planning on the estimate alone where observation noise is seen; the margin "
            "still covers the pose", build=build_adaptive_staged_noisy_centre, prepare=prepare_adaptive,
            env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/tracking", "adaptive+robust/half-radius/"
+           "wide-margin/safe-stop/staged with members that follow the estimate's plan with feedback, not open loop, "
+           "and a staged car released within 1.5 m and 20 degrees of the goal's axis",
+           build=build_adaptive_staged_tracking, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/quiet-half-radius", "adaptive+robust/half-radius on rows where no observation noise is "
            "seen, the full radius where the noise test fires",
            build=build_adaptive_quiet_half_radius, prepare=prepare_adaptive, env_kinds=("parking",)),

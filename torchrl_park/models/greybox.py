@@ -61,6 +61,7 @@ __all__ = [
     "bicycle_turn", "lattice_wheelbase", "physical_theta",
     "transition_features", "actuator_states", "one_step_errors", "calibrate_step_error", "episodes_from_dataset", "fit_greybox",
     "greybox_step", "greybox_step_unrolled", "greybox_step_packed", "greybox_rollout_packed", "PACKED_COEFFICIENTS", "expected_clipped_command",
+    "TRACKING_GAIN_NAMES", "tracking_actions", "check_tracking",
     "GreyBoxModelSet", "interval_step", "interval_rollout",
     "GreyBoxIntervalPredictor", "lpv_interval_step", "simulate_free_motion", "dataset_from_rollouts",
     "param_boxes", "step_coefficients", "fit_to_dict", "fit_from_dict", "ExactCarSet",
@@ -476,9 +477,39 @@ def greybox_step_packed(coefficients: torch.Tensor, observation: torch.Tensor, a
     return greybox_step_unrolled(None, observation, action, actuator, config, coefficients=co)
 
 
+TRACKING_GAIN_NAMES = ("position", "speed", "heading")
+"""The gains of :func:`tracking_actions`, in the order its ``gains`` take them."""
+
+
+def tracking_actions(actions: torch.Tensor, states: torch.Tensor, gains: torch.Tensor) -> torch.Tensor:
+    """Each member's commands ``[K, N, 2]`` when it follows member 0's trajectory with feedback:
+    the shared ``actions [K, N, 2]`` plus ``gains [3]`` (``TRACKING_GAIN_NAMES``) times member 0's lead
+    along its heading (m) and in signed speed (m/s) on the acceleration command, and times its
+    heading lead (rad, signed by member 0's direction of travel) on the steering command,
+    clipped to [-1, 1]. Member 0's own commands are unchanged (its errors are zero).
+
+    Why: the planner re-plans every decision, so the car it drives corrects its errors at the
+    next decision; members run open loop instead spread far wider than that closed loop (0.8-2.4 m
+    along a bay by a 4 s horizon's end under observation noise, where the set is wide), and a
+    plan that brings the estimate to the goal then runs the fastest member into the bay's end.
+    Members that track the nominal plan (an ancillary controller, as in tube MPC) keep what
+    feedback cannot remove: a member whose brakes are weaker than the estimate's still stops
+    later once the commands saturate."""
+    ref = states[:1]
+    dx, dy = ref[..., 0] - states[..., 0], ref[..., 1] - states[..., 1]
+    cos_r, sin_r, cos_k, sin_k = ref[..., 4], ref[..., 5], states[..., 4], states[..., 5]
+    lead = dx * cos_r + dy * sin_r
+    ref_speed = speed_from_observation(ref)
+    speed_lead = ref_speed - speed_from_observation(states)
+    heading_lead = torch.atan2(sin_r * cos_k - cos_r * sin_k, cos_r * cos_k + sin_r * sin_k)
+    accel = actions[..., 0] + gains[0] * lead + gains[1] * speed_lead
+    steer = actions[..., 1] + gains[2] * torch.sign(ref_speed) * heading_lead
+    return torch.stack([accel.clamp(-1.0, 1.0), steer.clamp(-1.0, 1.0)], -1)
+
+
 def greybox_rollout_packed(coefficients: torch.Tensor, observation: torch.Tensor, actuator: torch.Tensor,
-                           actions: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig()
-                           ) -> tuple[torch.Tensor, torch.Tensor]:
+                           actions: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig(),
+                           tracking: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``greybox_step_packed`` over a whole horizon as one ``scan``: ``observation [K, N, 6]``
     and ``actuator [K, N, 2]`` (best as channel-major views), ``actions [H, 2, N]`` (each step's
     commands channel-first, shared by the K members) -> the states ``[H, K, N, 6]`` and the
@@ -487,7 +518,8 @@ def greybox_rollout_packed(coefficients: torch.Tensor, observation: torch.Tensor
     What the compiled rollouts call: compiled, the H steps are one loop inside one generated
     call instead of H calls, each of which costs a CPU ~40-60 us before any arithmetic (more
     than the step itself for one lot). ``scan`` is a prototype operator of torch (its compiled
-    form is tested against the stepwise rollout on the tested torch release).
+    form is tested against the stepwise rollout on the tested torch release). ``tracking``: the
+    members follow member 0 with :func:`tracking_actions`'s gains (None: open loop).
     """
     from torch._higher_order_ops import scan
 
@@ -497,7 +529,10 @@ def greybox_rollout_packed(coefficients: torch.Tensor, observation: torch.Tensor
 
     def body(carry, action):
         state, memory = carry
-        state, memory = greybox_step_packed(coefficients, state, action.T[None].expand(k, n, 2), memory, config)
+        commands = action.T[None].expand(k, n, 2)
+        if tracking is not None:
+            commands = tracking_actions(commands, state, tracking)
+        state, memory = greybox_step_packed(coefficients, state, commands, memory, config)
         # scan's outputs may not alias each other or its inputs
         return (state.clone(), memory.clone()), state.clone()
 
@@ -738,11 +773,14 @@ class GreyBoxModelSet(nn.Module):
     (``rollout_members``' layout). The actuator state is carried inside: a shared state
     ``[N, 6]`` starts a rollout from the stored per-row actuator state (``set_actuator``, what the
     online estimator tracks), a per-member state ``[K, N, 6]`` continues it, each member
-    filtering its own commands with its own lag. ``step`` is the stateless form.
+    filtering its own commands with its own lag. ``step`` is the stateless form. ``tracking``
+    (three gains, ``TRACKING_GAIN_NAMES``): members continuing a rollout follow member 0's
+    trajectory with feedback (:func:`tracking_actions`) instead of running the shared commands
+    open loop; None: open loop.
     """
 
     def __init__(self, theta: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig(),
-                 actuator: torch.Tensor | None = None):
+                 actuator: torch.Tensor | None = None, tracking: tuple[float, float, float] | None = None):
         super().__init__()
         if not torch.is_tensor(theta):
             raise TypeError(f"theta must be a tensor, got {type(theta).__name__}")
@@ -752,6 +790,7 @@ class GreyBoxModelSet(nn.Module):
             raise ValueError(f"theta must be [K, B, {NUM_PARAMS}] or [K, {NUM_PARAMS}], got {tuple(theta.shape)}")
         self.config = config
         self.num_members, self.batch_size = theta.shape[0], theta.shape[1]
+        self.tracking = check_tracking(tracking)
         theta = theta.to(torch.float64)
         self.register_buffer("theta", theta)
         self.register_buffer("q", filter_rate(theta, config))
@@ -791,18 +830,26 @@ class GreyBoxModelSet(nn.Module):
         if action.shape != (n, 2):
             raise ValueError(f"action must be [{n}, 2], got {tuple(action.shape)}")
         k = self.num_members
+        tracking = self._tracking_gains() if state.dim() == 3 else None  # a shared state has no lead
         state = state.expand(k, n, 6)
         actuator = actuator.to(state.dtype).expand(k, n, 2)
+        commands = action.expand(k, n, 2) if tracking is None else tracking_actions(
+            action.expand(k, n, 2), state, tracking.to(state.dtype))
         if kernel is None:
-            return greybox_step(None, state, action.expand(k, n, 2), actuator, self.config,
+            return greybox_step(None, state, commands, actuator, self.config,
                                 coefficients=self._step_coefficients(n))
         # A compiled kernel computes in float64 as the eager step does (float32 arithmetic
         # inside the step was 10-15% faster, but its rounding, amplified by the closed loop,
         # parted compiled episodes from eager ones) and gets each channel as a dense row vector
         # (see greybox_step_unrolled; its outputs already are, so only a rollout's first step
         # and its actions are copied).
-        return kernel(self._packed_coefficients(n), _channel_major(state),
-                      _channel_major(action).expand(k, n, 2), _channel_major(actuator), self.config)
+        commands = _channel_major(action).expand(k, n, 2) if tracking is None else _channel_major(commands)
+        return kernel(self._packed_coefficients(n), _channel_major(state), commands, _channel_major(actuator),
+                      self.config)
+
+    def _tracking_gains(self) -> torch.Tensor | None:
+        return None if self.tracking is None else torch.tensor(self.tracking, dtype=torch.float64,
+                                                                device=self.theta.device)
 
     def _step_coefficients(self, n: int) -> dict:
         """``step_coefficients`` of the set's cars on N candidate rows, cached per N."""
@@ -849,8 +896,20 @@ class GreyBoxModelSet(nn.Module):
         states, self._memory = compile_fn(greybox_rollout_packed)(
             self._packed_coefficients(n), _channel_major(state.expand(k, n, 6)),
             _channel_major(memory.expand(k, n, 2)), actions.to(state.dtype).transpose(1, 2).contiguous(),
-            self.config)
+            self.config, self._tracking_gains())
         return states
+
+
+def check_tracking(tracking) -> tuple[float, float, float] | None:
+    """``tracking`` as three finite gains >= 0 (``TRACKING_GAIN_NAMES``), or None; a ValueError naming it otherwise."""
+    if tracking is None:
+        return None
+    values = tuple(tracking) if isinstance(tracking, (tuple, list)) else None
+    if values is None or len(values) != len(TRACKING_GAIN_NAMES) or not all(
+            isinstance(g, (int, float)) and not isinstance(g, bool) and math.isfinite(g) and g >= 0 for g in values):
+        raise ValueError(f"tracking must be None or {len(TRACKING_GAIN_NAMES)} finite gains >= 0 "
+                         f"{TRACKING_GAIN_NAMES}, got {tracking!r}")
+    return tuple(float(g) for g in values)
 
 
 # --------------------------------------------------------------------------------------------

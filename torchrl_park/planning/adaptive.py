@@ -484,9 +484,11 @@ class AdaptiveCarSet:
             points = physical_theta(points)
         return points.transpose(0, 1).contiguous()
 
-    def model_set(self, delta: float | None = None) -> GreyBoxModelSet:
-        """The current model set for the planner; rollouts start from each row's actuator state."""
-        return GreyBoxModelSet(self.member_parameters(delta), self.config, self.actuator)
+    def model_set(self, delta: float | None = None, tracking: tuple[float, float, float] | None = None
+                  ) -> GreyBoxModelSet:
+        """The current model set for the planner; rollouts start from each row's actuator state
+        (``tracking``: the members follow the estimate's trajectory, ``GreyBoxModelSet``)."""
+        return GreyBoxModelSet(self.member_parameters(delta), self.config, self.actuator, tracking)
 
     def interval_model(self, delta: float | None = None, step_error: bool = True) -> GreyBoxIntervalPredictor:
         """The parameter box as an interval model, from each row's actuator box, widened each

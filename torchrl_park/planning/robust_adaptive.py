@@ -29,7 +29,10 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
    margin (up to the real footprint), so that it routes the car the planner checks;
 5. with ``staging_distance``, a row under observation noise plans first to a pose that far out
    from its goal along the goal's heading (square in front of a bay), then, once on the goal's
-   axis and square to it, to the goal.
+   axis and square to it, to the goal;
+6. with ``tracking``, the members follow the estimate's predicted trajectory with feedback
+   (``models.greybox.tracking_actions``) rather than replaying each candidate's commands open
+   loop, as the re-planned car does.
 
 It follows ``keep_rows(index)`` (finished episodes dropped by ``evaluate_policy``) in its
 estimators and remembered transitions, and writes the set into the TensorDict for the Rerun
@@ -57,6 +60,7 @@ from torchrl_park.models.greybox import (
     ExactCarSet,
     GreyBoxFit,
     bicycle_turn,
+    check_tracking,
     lattice_wheelbase,
 )
 from torchrl_park.planning.adaptive import AdaptiveCarSet
@@ -190,6 +194,12 @@ class RobustAdaptivePlanner(_TransitionMemory):
             staging pose this many metres out from the goal along its heading (square in front
             of a bay; not where that pose is occupied), then, once on the goal's axis and
             square to it, to the goal (``_staging_goal``); None plans to the goal throughout.
+        staging_release: ``(lateral m, cosine)``: where a staged car is released to the goal
+            (``STAGING_REACHED``, the default: on the goal's axis within that lateral distance at
+            or inside the staging pose, its heading's cosine to the goal's above that).
+        tracking: the members follow the estimate's trajectory with feedback of these gains
+            (``models.greybox.tracking_actions``: position, speed, heading leads) instead of
+            running each candidate's commands open loop; None: open loop.
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -203,7 +213,9 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  noisy_radius_scale: float | None = None, noisy_min_std: float = 0.0,
                  noisy_speed_limit: float | None = None,
                  margin_sigmas: float = MARGIN_SIGMAS, relax_margin: bool = False, lattice_margin: bool = False,
-                 staging_distance: float | None = None, compile=False):
+                 staging_distance: float | None = None, staging_release: tuple[float, float] = STAGING_REACHED,
+                 tracking: tuple[float, float, float] | None = None,
+                 compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -231,9 +243,16 @@ class RobustAdaptivePlanner(_TransitionMemory):
                 staging_distance, (int, float)) or not 0.0 < staging_distance < math.inf):
             raise ValueError(f"staging_distance must be None or a finite number > 0 (m), got {staging_distance!r}")
         self.staging_distance = None if staging_distance is None else float(staging_distance)
+        release = tuple(staging_release) if isinstance(staging_release, (tuple, list)) else ()
+        if len(release) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in release) \
+                or not (0.0 < release[0] < math.inf and -1.0 < release[1] < 1.0):
+            raise ValueError(f"staging_release must be (lateral distance > 0 in m, cosine in (-1, 1)), "
+                             f"got {staging_release!r}")
+        self.staging_release = (float(release[0]), float(release[1]))
         self._staged: torch.Tensor | None = None  # [B] still on the way to the staging pose
         self._noise_seen: torch.Tensor | None = None  # [B] observation noise seen this episode
-        super().__init__(adaptive.model_set(), config, cost, objective=objective or SafeNominal(),
+        self.tracking = check_tracking(tracking)
+        super().__init__(adaptive.model_set(tracking=self.tracking), config, cost, objective=objective or SafeNominal(),
                          device=device, fallback=fallback, compile=compile)
         if str(self.device) != "cpu":
             raise ValueError(f"device must be 'cpu' (the online estimator runs there), got {device!r}")
@@ -266,7 +285,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                       obstacles: torch.Tensor | None = None, mask: torch.Tensor | None = None) -> torch.Tensor:
         """``staging_distance``: the goal each row plans to ``[B, 6]``: a pose that distance out
         from the goal along its heading (at rest, the goal's heading) until the car is on the
-        goal's axis at or inside that pose, square to it (``STAGING_REACHED``, judged on the
+        goal's axis at or inside that pose, square to it (``staging_release``, judged on the
         filter's pose), then the goal; only on rows where observation noise has been seen this
         episode (the filtered position's deviation above ``NOISY_POSITION_STD`` at some
         decision: latched, since the noise test can flicker, and each switch of the planned goal
@@ -296,7 +315,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         offset = pose[:, :2] - goal[:, :2]
         along = (offset * heading).sum(-1)  # < 0 in front of the goal
         lateral = (offset[:, 0] * heading[:, 1] - offset[:, 1] * heading[:, 0]).abs()
-        near, aligned = STAGING_REACHED
+        near, aligned = self.staging_release
         on_axis = (lateral < near) & (along > -(self.staging_distance + near))
         square = (pose[:, 4:6] * heading).sum(-1) > aligned
         self._staged = self._staged & ~(on_axis & square).cpu()
@@ -385,7 +404,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         self._update_set(obs, goal, new_episode)
         self._last_obs = obs.to(torch.float64).clone()
         self._last_goal = goal.clone()
-        self.model = self.adaptive.model_set()
+        self.model = self.adaptive.model_set(tracking=self.tracking)
         obs = self.adaptive.filtered(obs.to(torch.float64)).to(obs.dtype)
         # The current state is itself a set under observation noise: every footprint check of
         # this decision grows by margin_sigmas standard deviations of the filtered position.
