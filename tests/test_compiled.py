@@ -176,6 +176,14 @@ def test_traced_tracking_rollout_matches_eager():
         stepwise = functools.partial(step)  # the per-step path: a step without its whole-horizon hook
         torch.testing.assert_close(rollout_members(sets[2], obs, actions, stepwise), eager)
         assert not torch.allclose(eager, rollout_members(_greybox_set(b, 1.3), obs, actions))  # feedback acts
+        held = []
+        for _ in range(2):  # and with the later acceleration commands held inside the range
+            model = _greybox_set(b, 1.3)
+            model.tracking, model.reserve = (0.5, 0.5, 1.0), 0.3
+            held.append(model)
+        eager_held = rollout_members(held[0], obs, actions)
+        torch.testing.assert_close(rollout_members(held[1], obs, actions, step), eager_held)
+        assert not torch.allclose(eager_held, eager)
 
 
 def _lot_state(b: int) -> TensorDict:

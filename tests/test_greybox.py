@@ -22,6 +22,7 @@ from torchrl_park.models.greybox import (
     filter_rate,
     fit_greybox,
     greybox_step,
+    hold_reserve,
     interval_rollout,
     lag_from_weight,
     lag_weight,
@@ -214,6 +215,28 @@ def test_tracking_members_follow_the_nominal_and_keep_what_saturation_keeps():
     torch.testing.assert_close(tracked[1], open_loop[1], rtol=0, atol=1e-12)  # the weak car: already at -1
     stop = tracked[:, :, 0].amax(1)  # where each car comes to rest (full braking then backs it up)
     assert stop[1] > stop[0] + 0.15  # the weak car still stops farther on than the nominal car
+
+
+def test_reserve_holds_later_acceleration_commands_only():
+    """``reserve``: the rollout's first step keeps the whole command range (what the car
+    executes), later acceleration commands are held within ±(1 - reserve), steering never: a
+    full brake from 2 m/s predicts the same first step and a longer stop; a coasting turn, the
+    same path."""
+    theta, start, actions = _members_apart(1.4, brake=True)
+    whole = _roll(GreyBoxModelSet(theta), start, actions)
+    held = _roll(GreyBoxModelSet(theta, reserve=0.2), start, actions)
+    torch.testing.assert_close(held[:, 0], whole[:, 0], rtol=0, atol=0)
+    assert (held[:, :, 0].amax(1) > whole[:, :, 0].amax(1) + 0.05).all()
+    turn = torch.tensor([0.0, 1.0], dtype=torch.float64).expand(40, 2)
+    moving = start.clone()
+    moving[0, 2] = 1.5
+    torch.testing.assert_close(_roll(GreyBoxModelSet(theta, reserve=0.2), moving, turn),
+                               _roll(GreyBoxModelSet(theta), moving, turn), rtol=0, atol=0)
+    assert torch.equal(hold_reserve(torch.tensor([[1.0, -1.0], [-0.5, 1.0]]), 0.2),
+                       torch.tensor([[0.8, -1.0], [-0.5, 1.0]]))
+    for bad in (-0.1, 1.0, math.nan, True, "some"):
+        with pytest.raises(ValueError, match="reserve"):
+            GreyBoxModelSet(theta, reserve=bad)
 
 
 def test_tracking_law_signs():

@@ -289,6 +289,9 @@ def test_methods_prepare_build_and_pickle():
     assert tracked.staging_distance == am.STAGING_DISTANCE and tracked.tracking == am.TRACKING_GAINS
     assert tracked.model.tracking == am.TRACKING_GAINS and staged.tracking is None and staged.model.tracking is None
     assert tracked.staging_release == am.TRACKING_RELEASE and staged.staging_release == STAGING_REACHED
+    held = am.build_adaptive_staged_tracking_reserve(dataclasses.replace(ctx, artifact=artifact))
+    assert held.tracking == am.TRACKING_GAINS and held.model.reserve == held.reserve == am.TRACKING_RESERVE == 0.2
+    assert held.staging_release == am.TRACKING_RELEASE and tracked.reserve == staged.model.reserve == 0.0
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]
@@ -325,6 +328,9 @@ def test_arguments_are_checked(prior):
     for bad in ((1.0, 2.0), (1.0, -1.0, 0.0), (1.0, float("nan"), 0.0), (True, 1.0, 1.0), "fast"):
         with pytest.raises(ValueError, match="tracking"):
             _planner(prior, tracking=bad)
+    for bad in (-0.1, 1.0, math.nan, True, "half"):
+        with pytest.raises(ValueError, match="reserve"):
+            _planner(prior, reserve=bad)
     for bad in (0.0, math.inf, True, "slow"):
         with pytest.raises(ValueError, match="noisy_speed_limit"):
             _planner(prior, noisy_speed_limit=bad)

@@ -41,6 +41,8 @@ centre                       where observation noise is seen
                              the filtered position's deviation > 0.02 m
 .../staged/tracking          staged's; the members follow the estimate's      staged, released within
                              trajectory with feedback (not open loop)          1.5 m / 20 degrees
+.../staged/tracking/reserve  tracking's; later acceleration commands held     the same
+                             within ±0.8 (tube MPC's tightened bounds)
 adaptive+robust/quiet-half-  half-radius where no observation noise is seen,     the same
 radius                       the full radius where the noise test fires
 adaptive+robust/fixed-noise  0.2's version with the offline noise scales and    the same, plain margin
@@ -227,7 +229,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    noisy_min_std: float = 0.0, noisy_speed_limit: float | None = NOISY_SPEED_LIMIT, margin_sigmas: float | None = None,
                    safe_stop: bool = False, lattice_margin: bool = False, staging_distance: float | None = None,
                    staging_release: tuple[float, float] | None = None,
-                   tracking: tuple[float, float, float] | None = None):
+                   tracking: tuple[float, float, float] | None = None, reserve: float = 0.0):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
@@ -236,7 +238,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     (``CEMConfig.stop_when_boxed``). ``lattice_margin``: the cost-to-go lattice's footprint grows
     with the collision margin (``RobustAdaptivePlanner(lattice_margin=True)``); ``staging_distance``:
     under observation noise, plan to a pose square in front of the goal first; ``tracking``: the
-    members follow the estimate's trajectory with these feedback gains."""
+    members follow the estimate's trajectory with these feedback gains; ``reserve``: the
+    predicted acceleration commands after the first step held within ±(1 - reserve)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
@@ -251,7 +254,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  radius_scale=radius_scale, noisy_radius_scale=noisy_radius_scale,
                                  noisy_min_std=noisy_min_std, noisy_speed_limit=noisy_speed_limit, relax_margin=safe_stop,
                                  lattice_margin=lattice_margin, staging_distance=staging_distance,
-                                 tracking=tracking, compile=ctx.compile,
+                                 tracking=tracking, reserve=reserve, compile=ctx.compile,
                                  **({} if staging_release is None else {"staging_release": staging_release}),
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}))
 
@@ -351,6 +354,24 @@ def build_adaptive_staged_tracking(ctx: MethodContext):
     slot; the re-planned car corrects its errors every decision."""
     return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, staging_release=TRACKING_RELEASE,
                                     tracking=TRACKING_GAINS)
+
+
+TRACKING_RESERVE = 0.2
+"""``.../staged/tracking/reserve``: the predicted acceleration commands after the first step
+held within ±0.8. Chosen from the gains, not tuned: it is the feedback ``TRACKING_GAINS`` add
+for a member 0.3 m and 0.15 m/s behind or ahead of the estimate, and twice the ~0.1 by which the
+env's clip weakens a full command on average at the suite's action noise (σ 0.25). Why: the
+three contacts of ``/staged/tracking`` in 0.13's tuning runs braked at full command from 2-2.7
+m/s for their last 5-8 decisions; tracked members had stopped in time by braking harder than
+the plan (see ``models.greybox.hold_reserve``)."""
+
+
+def build_adaptive_staged_tracking_reserve(ctx: MethodContext):
+    """``build_adaptive_staged_tracking`` with the plans' later acceleration commands held
+    ``TRACKING_RESERVE`` inside the range: tube MPC's tightened bounds beside its ancillary
+    controller, so the members' feedback and the real car's corrections have room left."""
+    return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, staging_release=TRACKING_RELEASE,
+                                    tracking=TRACKING_GAINS, reserve=TRACKING_RESERVE)
 
 
 def build_adaptive_quiet_half_radius(ctx: MethodContext):
@@ -525,6 +546,10 @@ ADAPTIVE_METHODS = (
            "wide-margin/safe-stop/staged with members that follow the estimate's plan with feedback, not open loop, "
            "and a staged car released within 1.5 m and 20 degrees of the goal's axis",
            build=build_adaptive_staged_tracking, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/tracking/reserve", "adaptive+robust/"
+           "half-radius/wide-margin/safe-stop/staged/tracking with the plans' acceleration commands after the first "
+           "step held within +-0.8 (tube MPC's tightened bounds)",
+           build=build_adaptive_staged_tracking_reserve, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/quiet-half-radius", "adaptive+robust/half-radius on rows where no observation noise is "
            "seen, the full radius where the noise test fires",
            build=build_adaptive_quiet_half_radius, prepare=prepare_adaptive, env_kinds=("parking",)),

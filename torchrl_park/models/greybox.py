@@ -61,7 +61,7 @@ __all__ = [
     "bicycle_turn", "lattice_wheelbase", "physical_theta",
     "transition_features", "actuator_states", "one_step_errors", "calibrate_step_error", "episodes_from_dataset", "fit_greybox",
     "greybox_step", "greybox_step_unrolled", "greybox_step_packed", "greybox_rollout_packed", "PACKED_COEFFICIENTS", "expected_clipped_command",
-    "TRACKING_GAIN_NAMES", "tracking_actions", "check_tracking",
+    "TRACKING_GAIN_NAMES", "tracking_actions", "check_tracking", "hold_reserve", "check_reserve",
     "GreyBoxModelSet", "interval_step", "interval_rollout",
     "GreyBoxIntervalPredictor", "lpv_interval_step", "simulate_free_motion", "dataset_from_rollouts",
     "param_boxes", "step_coefficients", "fit_to_dict", "fit_from_dict", "ExactCarSet",
@@ -507,6 +507,20 @@ def tracking_actions(actions: torch.Tensor, states: torch.Tensor, gains: torch.T
     return torch.stack([accel.clamp(-1.0, 1.0), steer.clamp(-1.0, 1.0)], -1)
 
 
+def hold_reserve(actions: torch.Tensor, reserve: float) -> torch.Tensor:
+    """``actions [..., 2]`` with the acceleration command held within ±(1 - ``reserve``).
+
+    Why: with tracking members, the feedback of a member that brakes weaker than the estimate
+    asks for more than the plan's command, up to full; a plan predicted to stop on the whole
+    command range then leaves the real car (which has only the plan's command, weakened on
+    average by the env's clip under action noise) nothing to stop with. Tube MPC pairs its
+    ancillary controller with such tightened input bounds for the nominal plan; the first
+    step, the command the car executes, keeps the whole range (the re-planning that follows
+    is the real car's feedback)."""
+    limit = 1.0 - reserve
+    return torch.stack([actions[..., 0].clamp(-limit, limit), actions[..., 1]], -1)
+
+
 def greybox_rollout_packed(coefficients: torch.Tensor, observation: torch.Tensor, actuator: torch.Tensor,
                            actions: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig(),
                            tracking: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -776,11 +790,13 @@ class GreyBoxModelSet(nn.Module):
     filtering its own commands with its own lag. ``step`` is the stateless form. ``tracking``
     (three gains, ``TRACKING_GAIN_NAMES``): members continuing a rollout follow member 0's
     trajectory with feedback (:func:`tracking_actions`) instead of running the shared commands
-    open loop; None: open loop.
+    open loop; None: open loop. ``reserve``: after a rollout's first step the shared
+    acceleration commands are held within ±(1 - reserve) (:func:`hold_reserve`); 0: the whole range.
     """
 
     def __init__(self, theta: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig(),
-                 actuator: torch.Tensor | None = None, tracking: tuple[float, float, float] | None = None):
+                 actuator: torch.Tensor | None = None, tracking: tuple[float, float, float] | None = None,
+                 reserve: float = 0.0):
         super().__init__()
         if not torch.is_tensor(theta):
             raise TypeError(f"theta must be a tensor, got {type(theta).__name__}")
@@ -791,6 +807,7 @@ class GreyBoxModelSet(nn.Module):
         self.config = config
         self.num_members, self.batch_size = theta.shape[0], theta.shape[1]
         self.tracking = check_tracking(tracking)
+        self.reserve = check_reserve(reserve)
         theta = theta.to(torch.float64)
         self.register_buffer("theta", theta)
         self.register_buffer("q", filter_rate(theta, config))
@@ -871,6 +888,8 @@ class GreyBoxModelSet(nn.Module):
         n = state.shape[-2]
         fresh = state.dim() == 2 or self._memory is None or self._memory.shape[1] != n
         memory = self._rows(n, self.actuator[None])[0] if fresh else self._memory
+        if state.dim() == 3 and self.reserve > 0:  # a rollout's later steps
+            action = hold_reserve(action, self.reserve)
         out, self._memory = self.step(state, action, memory, kernel)
         return out
 
@@ -893,6 +912,8 @@ class GreyBoxModelSet(nn.Module):
         if actions.dim() != 3 or actions.shape[1:] != (n, 2):
             raise ValueError(f"actions must be [H, {n}, 2], got {tuple(actions.shape)}")
         memory = self._rows(n, self.actuator[None])[0].to(state.dtype)
+        if self.reserve > 0:  # as forward: the first step keeps the whole range
+            actions = torch.cat([actions[:1], hold_reserve(actions[1:], self.reserve)])
         states, self._memory = compile_fn(greybox_rollout_packed)(
             self._packed_coefficients(n), _channel_major(state.expand(k, n, 6)),
             _channel_major(memory.expand(k, n, 2)), actions.to(state.dtype).transpose(1, 2).contiguous(),
@@ -910,6 +931,14 @@ def check_tracking(tracking) -> tuple[float, float, float] | None:
         raise ValueError(f"tracking must be None or {len(TRACKING_GAIN_NAMES)} finite gains >= 0 "
                          f"{TRACKING_GAIN_NAMES}, got {tracking!r}")
     return tuple(float(g) for g in values)
+
+
+def check_reserve(reserve) -> float:
+    """``reserve`` as a number in [0, 1); a ValueError naming it otherwise."""
+    if isinstance(reserve, bool) or not isinstance(reserve, (int, float)) or not 0.0 <= reserve < 1.0:
+        raise ValueError(f"reserve must be a number in [0, 1) (the acceleration command held within "
+                         f"±(1 - reserve) after a rollout's first step), got {reserve!r}")
+    return float(reserve)
 
 
 # --------------------------------------------------------------------------------------------

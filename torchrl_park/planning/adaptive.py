@@ -484,11 +484,12 @@ class AdaptiveCarSet:
             points = physical_theta(points)
         return points.transpose(0, 1).contiguous()
 
-    def model_set(self, delta: float | None = None, tracking: tuple[float, float, float] | None = None
-                  ) -> GreyBoxModelSet:
+    def model_set(self, delta: float | None = None, tracking: tuple[float, float, float] | None = None,
+                  reserve: float = 0.0) -> GreyBoxModelSet:
         """The current model set for the planner; rollouts start from each row's actuator state
-        (``tracking``: the members follow the estimate's trajectory, ``GreyBoxModelSet``)."""
-        return GreyBoxModelSet(self.member_parameters(delta), self.config, self.actuator, tracking)
+        (``tracking``: the members follow the estimate's trajectory; ``reserve``: the
+        acceleration commands after the first step held inside the range; ``GreyBoxModelSet``)."""
+        return GreyBoxModelSet(self.member_parameters(delta), self.config, self.actuator, tracking, reserve)
 
     def interval_model(self, delta: float | None = None, step_error: bool = True) -> GreyBoxIntervalPredictor:
         """The parameter box as an interval model, from each row's actuator box, widened each

@@ -32,7 +32,8 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
    axis and square to it, to the goal;
 6. with ``tracking``, the members follow the estimate's predicted trajectory with feedback
    (``models.greybox.tracking_actions``) rather than replaying each candidate's commands open
-   loop, as the re-planned car does.
+   loop, as the re-planned car does; with ``reserve``, the plans' acceleration commands after
+   the first step are held inside the range (the tube's tightened bounds).
 
 It follows ``keep_rows(index)`` (finished episodes dropped by ``evaluate_policy``) in its
 estimators and remembered transitions, and writes the set into the TensorDict for the Rerun
@@ -60,6 +61,7 @@ from torchrl_park.models.greybox import (
     ExactCarSet,
     GreyBoxFit,
     bicycle_turn,
+    check_reserve,
     check_tracking,
     lattice_wheelbase,
 )
@@ -200,6 +202,9 @@ class RobustAdaptivePlanner(_TransitionMemory):
         tracking: the members follow the estimate's trajectory with feedback of these gains
             (``models.greybox.tracking_actions``: position, speed, heading leads) instead of
             running each candidate's commands open loop; None: open loop.
+        reserve: the predicted acceleration commands after the first step held within
+            ±(1 - reserve) (``models.greybox.hold_reserve``): what the feedback of tracking
+            members may add, and the real car keeps for its corrections; 0: the whole range.
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -214,7 +219,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  noisy_speed_limit: float | None = None,
                  margin_sigmas: float = MARGIN_SIGMAS, relax_margin: bool = False, lattice_margin: bool = False,
                  staging_distance: float | None = None, staging_release: tuple[float, float] = STAGING_REACHED,
-                 tracking: tuple[float, float, float] | None = None,
+                 tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
                  compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
@@ -252,7 +257,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
         self._staged: torch.Tensor | None = None  # [B] still on the way to the staging pose
         self._noise_seen: torch.Tensor | None = None  # [B] observation noise seen this episode
         self.tracking = check_tracking(tracking)
-        super().__init__(adaptive.model_set(tracking=self.tracking), config, cost, objective=objective or SafeNominal(),
+        self.reserve = check_reserve(reserve)
+        super().__init__(adaptive.model_set(tracking=self.tracking, reserve=self.reserve), config, cost, objective=objective or SafeNominal(),
                          device=device, fallback=fallback, compile=compile)
         if str(self.device) != "cpu":
             raise ValueError(f"device must be 'cpu' (the online estimator runs there), got {device!r}")
@@ -404,7 +410,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         self._update_set(obs, goal, new_episode)
         self._last_obs = obs.to(torch.float64).clone()
         self._last_goal = goal.clone()
-        self.model = self.adaptive.model_set(tracking=self.tracking)
+        self.model = self.adaptive.model_set(tracking=self.tracking, reserve=self.reserve)
         obs = self.adaptive.filtered(obs.to(torch.float64)).to(obs.dtype)
         # The current state is itself a set under observation noise: every footprint check of
         # this decision grows by margin_sigmas standard deviations of the filtered position.
