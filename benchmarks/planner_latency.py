@@ -422,6 +422,12 @@ def compiled_latency(args) -> None:
     def ensemble(k):  # the main job's model kind (untrained: latency does not depend on the weights)
         return make_ensemble(PriorResidualModel, k, dt=spec.dt, substeps=int(spec.config.physics_substeps)).eval()
 
+    def robust_adaptive(c, **options):  # the catalogue's adaptive+robust/half-radius settings
+        return RobustAdaptivePlanner(
+            fit, CEMConfig.improved(), cost, delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND,
+            num_axes=NUM_AXES, radius_scale=HALF_RADIUS, noisy_speed_limit=NOISY_SPEED_LIMIT, fallback=fallback,
+            compile=c, **options)
+
     planners = {  # name -> factory(compile)
         "cem (nominal, K=1)": lambda c: make_planner("cem", ensemble(1).member(0), cem=default_cem("cem", dt=spec.dt),
                                                      cost=cost, fallback=fallback, compile=c),
@@ -429,16 +435,10 @@ def compiled_latency(args) -> None:
             "robust", ensemble(5), cem=default_cem("robust", dt=spec.dt), cost=cost, fallback=fallback, compile=c),
         "drop (K=5)": lambda c: make_planner("drop", ensemble(5), drop=default_drop(spec.dt), cost=cost,
                                              fallback=fallback, compile=c),
-        # the main job's default, adaptive+robust/half-radius (the catalogue's settings)
-        "robust-adaptive (K=5, update incl.)": lambda c: RobustAdaptivePlanner(
-            fit, CEMConfig.improved(), cost, delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND,
-            num_axes=NUM_AXES, radius_scale=HALF_RADIUS, noisy_speed_limit=NOISY_SPEED_LIMIT, fallback=fallback,
-            compile=c),
+        # the main job's planner on clean observations
+        "robust-adaptive (K=5, update incl.)": robust_adaptive,
         # the same with members that follow the estimate's plan (.../staged/tracking's feedback)
-        "robust-adaptive tracking (K=5)": lambda c: RobustAdaptivePlanner(
-            fit, CEMConfig.improved(), cost, delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND,
-            num_axes=NUM_AXES, radius_scale=HALF_RADIUS, noisy_speed_limit=NOISY_SPEED_LIMIT, fallback=fallback,
-            tracking=TRACKING_GAINS, compile=c),
+        "robust-adaptive tracking (K=5)": lambda c: robust_adaptive(c, tracking=TRACKING_GAINS),
         "interval (K=5; boxes not compiled)": lambda c: make_planner(
             "interval", ensemble(5), cem=default_cem("interval", dt=spec.dt), cost=cost,
             interval=IntervalConfig(state_epsilon=0.01), fallback=fallback, compile=c),
