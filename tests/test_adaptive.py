@@ -335,3 +335,34 @@ def test_noisy_radius_scale_follows_each_rows_noise_test(offline):
     for bad in (-0.01, math.inf, True):
         with pytest.raises(ValueError, match="noisy_min_std"):
             AdaptiveCarSet(offline, 1, noisy_min_std=bad)
+
+
+def test_noisy_prior_weight_counts_the_offline_data_once_noise_is_seen(offline):
+    # Row 0 clean, row 1 under observation noise 0.15: from the noisy row's first decision past
+    # the noise test its set is rebuilt on the offline data at full weight (plus the episode's
+    # rows, as before); the clean row learns exactly as without the option.
+    obs, actions = drive(CAR, 2, 60, seed=18)
+    obs = torch.stack([obs[0], _noisy(obs[1:], 0.15, seed=19)[0]])
+    options = dict(online_noise=True, filter_state=True, kind="axes", noisy_min_std=0.02)
+    plain = _run(offline, obs, actions, **options)
+    strong = _run(offline, obs, actions, **options, noisy_prior_weight=1.0)
+    assert strong.noisy_prior_rows.tolist() == [False, True]
+    assert torch.equal(strong.theta[0], plain.theta[0]) and torch.equal(strong.widths()[0], plain.widths()[0])
+    # The noisy row's Gram matrix is the offline data's whole Gram plus the episode's rows.
+    added = strong.estimator.gram[1] - strong.noisy_prior.gram[0]
+    assert torch.linalg.eigvalsh(added).min() > -1e-9 and added.trace() > 0
+    assert torch.equal(strong.noisy_prior.gram[0], offline.estimator.gram.reshape_as(added))
+    # Errors-in-variables: the noisy episode's own fit is far from the car, the clean offline fit's near it.
+    truth = theta_from_dynamics(CAR, offline.config).reshape(-1)
+    assert (strong.theta[1] - truth).norm() < 0.5 * (plain.theta[1] - truth).norm()
+    assert (strong.widths()[1] < plain.widths()[1]).all()
+    strong.keep_rows(torch.tensor([1]))
+    assert strong.noisy_prior_rows.tolist() == [True]
+    strong.reset()  # a new episode starts from the usual prior until its own noise test fires
+    assert strong.noisy_prior_rows.tolist() == [False]
+    assert torch.equal(strong.estimator.gram, strong.prior.gram.expand_as(strong.estimator.gram))
+    for value in (1.5, -0.1, True, "1"):
+        with pytest.raises(ValueError, match="noisy_prior_weight"):
+            AdaptiveCarSet(offline, 1, online_noise=True, noisy_prior_weight=value)
+    with pytest.raises(ValueError, match="noisy_prior_weight needs online_noise"):
+        AdaptiveCarSet(offline, 1, noisy_prior_weight=1.0)

@@ -292,6 +292,11 @@ def test_methods_prepare_build_and_pickle():
     held = am.build_adaptive_staged_tracking_reserve(dataclasses.replace(ctx, artifact=artifact))
     assert held.tracking == am.TRACKING_GAINS and held.model.reserve == held.reserve == am.TRACKING_RESERVE == 0.2
     assert held.staging_release == am.TRACKING_RELEASE and tracked.reserve == staged.model.reserve == 0.0
+    offline = am.build_adaptive_staged_offline_car(dataclasses.replace(ctx, artifact=artifact))
+    assert offline.staging_distance == am.STAGING_DISTANCE and offline.margin_sigmas == 0.0
+    assert offline.noisy_speed_limit is None and offline.adaptive.noisy_radius_scale == 0.0
+    assert offline.adaptive.noisy_min_std == NOISY_POSITION_STD and offline.adaptive.noisy_prior is not None
+    assert staged.adaptive.noisy_prior is None
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]

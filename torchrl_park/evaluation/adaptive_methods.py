@@ -226,7 +226,8 @@ def _check_artifact(ctx: MethodContext, method: str, keys=("fit",)) -> None:
 def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter_state: bool = FILTER_STATE,
                    adapt_cost_to_go: bool = ADAPT_COST_TO_GO, physical_members: bool = PHYSICAL_MEMBERS,
                    radius_scale: float = RADIUS_SCALE, noisy_radius_scale: float | None = None,
-                   noisy_min_std: float = 0.0, noisy_speed_limit: float | None = NOISY_SPEED_LIMIT, margin_sigmas: float | None = None,
+                   noisy_min_std: float = 0.0, noisy_prior_weight: float | None = None,
+                   noisy_speed_limit: float | None = NOISY_SPEED_LIMIT, margin_sigmas: float | None = None,
                    safe_stop: bool = False, lattice_margin: bool = False, staging_distance: float | None = None,
                    staging_release: tuple[float, float] | None = None,
                    tracking: tuple[float, float, float] | None = None, reserve: float = 0.0):
@@ -239,7 +240,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     with the collision margin (``RobustAdaptivePlanner(lattice_margin=True)``); ``staging_distance``:
     under observation noise, plan to a pose square in front of the goal first; ``tracking``: the
     members follow the estimate's trajectory with these feedback gains; ``reserve``: the
-    predicted acceleration commands after the first step held within ±(1 - reserve)."""
+    predicted acceleration commands after the first step held within ±(1 - reserve);
+    ``noisy_prior_weight``: where observation noise is seen, the offline data's weight (``AdaptiveCarSet``)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
@@ -252,7 +254,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  online_noise=online_noise, filter_state=filter_state,
                                  adapt_cost_to_go=adapt_cost_to_go, physical_members=physical_members,
                                  radius_scale=radius_scale, noisy_radius_scale=noisy_radius_scale,
-                                 noisy_min_std=noisy_min_std, noisy_speed_limit=noisy_speed_limit, relax_margin=safe_stop,
+                                 noisy_min_std=noisy_min_std, noisy_prior_weight=noisy_prior_weight,
+                                 noisy_speed_limit=noisy_speed_limit, relax_margin=safe_stop,
                                  lattice_margin=lattice_margin, staging_distance=staging_distance,
                                  tracking=tracking, reserve=reserve, compile=ctx.compile,
                                  **({} if staging_release is None else {"staging_release": staging_release}),
@@ -372,6 +375,23 @@ def build_adaptive_staged_tracking_reserve(ctx: MethodContext):
     controller, so the members' feedback and the real car's corrections have room left."""
     return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, staging_release=TRACKING_RELEASE,
                                     tracking=TRACKING_GAINS, reserve=TRACKING_RESERVE)
+
+
+def build_adaptive_staged_offline_car(ctx: MethodContext):
+    """``build_adaptive_staged`` where the filtered position's deviation exceeds
+    ``NOISY_POSITION_STD``: the offline data counted in full (``noisy_prior_weight=1``: this
+    episode's noisy rows move the estimate, no longer make it), the estimate alone
+    (``noisy_radius_scale=0``), the plain margin and no speed limit. Why: on development episodes
+    of ``parallel`` under observation noise the car parked only once all four layers that 0.6-0.12
+    added for that noise were gone (the grown margin, the speed limit, the set's members, this
+    episode's own fit): no park in 4 episodes with any one or two of them removed, 12 of 14 with all
+    four (the offline data at full weight from the first decision), and with only this episode's
+    noisy fit left, 1 park and 6 contacts in 10 (README, 0.14)."""
+    from torchrl_park.planning.robust_adaptive import NOISY_POSITION_STD
+
+    return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=0.0, safe_stop=True,
+                          staging_distance=STAGING_DISTANCE, noisy_radius_scale=0.0,
+                          noisy_min_std=NOISY_POSITION_STD, noisy_prior_weight=1.0, noisy_speed_limit=None)
 
 
 def build_adaptive_quiet_half_radius(ctx: MethodContext):
@@ -550,6 +570,10 @@ ADAPTIVE_METHODS = (
            "half-radius/wide-margin/safe-stop/staged/tracking with the plans' acceleration commands after the first "
            "step held within +-0.8 (tube MPC's tightened bounds)",
            build=build_adaptive_staged_tracking_reserve, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/safe-stop/staged/offline-car", "adaptive+robust/half-radius/wide-margin/"
+           "safe-stop/staged where observation noise is seen: the offline data counted in full against the "
+           "episode's noisy steps, the estimate alone (no set members), the plain margin, no speed limit",
+           build=build_adaptive_staged_offline_car, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/quiet-half-radius", "adaptive+robust/half-radius on rows where no observation noise is "
            "seen, the full radius where the noise test fires",
            build=build_adaptive_quiet_half_radius, prepare=prepare_adaptive, env_kinds=("parking",)),

@@ -83,7 +83,8 @@ class AdaptiveCarSet:
                  kind: str = "vertices", num_samples: int = 16, seed: int = 0, num_axes: int = 2,
                  recentre: bool = False, online_noise: bool = False, noise_prior_count: float = 10.0,
                  filter_state: bool = False, physical_members: bool = False, radius_scale: float = 1.0,
-                 noisy_radius_scale: float | None = None, noisy_min_std: float = 0.0):
+                 noisy_radius_scale: float | None = None, noisy_min_std: float = 0.0,
+                 noisy_prior_weight: float | None = None):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (fit_greybox), got {type(prior).__name__}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
@@ -125,6 +126,15 @@ class AdaptiveCarSet:
         self.prior.radius_scale = self.radius_scale = float(radius_scale)
         self.noisy_radius_scale = None if noisy_radius_scale is None else float(noisy_radius_scale)
         self.noisy_min_std = float(noisy_min_std)
+        if noisy_prior_weight is not None and (isinstance(noisy_prior_weight, bool) or not isinstance(
+                noisy_prior_weight, (int, float)) or not 0.0 <= noisy_prior_weight <= 1.0):
+            raise ValueError(f"noisy_prior_weight must be None or a number in [0, 1], got {noisy_prior_weight!r}")
+        if noisy_prior_weight is not None and not online_noise:
+            raise ValueError("noisy_prior_weight needs online_noise=True (the set is rebuilt from its prior "
+                             "every transition there)")
+        self.noisy_prior = None if noisy_prior_weight is None else discounted_prior(prior, noisy_prior_weight, recentre)
+        self.noisy_prior_rows = torch.zeros(batch_size, dtype=torch.bool)
+        """``noisy_prior_weight``: the rows whose set is built on that prior for the rest of their episode."""
         self.estimator = self.prior.expand(batch_size)
         self._q = filter_rate(self.estimator.theta, self.config)
         self.actuator = torch.zeros(batch_size, 2, dtype=torch.float64)
@@ -154,12 +164,18 @@ class AdaptiveCarSet:
         test (``_ekf_on``; with ``noisy_min_std``, only where the filtered position's deviation
         also exceeds it): the noisy rows' factor there, ``radius_scale`` elsewhere."""
         if self.noisy_radius_scale is not None:
-            noisy = self._ekf_on
-            if self.noisy_min_std > 0.0:
-                noisy = noisy & (self.position_std() > self.noisy_min_std)
+            noisy = self._noisy_rows()
             self.estimator.radius_scale = torch.where(
                 noisy, torch.tensor(self.noisy_radius_scale, dtype=torch.float64),
                 torch.tensor(self.radius_scale, dtype=torch.float64))
+
+    def _noisy_rows(self) -> torch.Tensor:
+        """Rows ``[B]`` whose observation-noise test fires (with ``noisy_min_std``, only where the
+        filtered position's deviation also exceeds it)."""
+        noisy = self._ekf_on
+        if self.noisy_min_std > 0.0:
+            noisy = noisy & (self.position_std() > self.noisy_min_std)
+        return noisy
 
     # --- online noise scales ---------------------------------------------------------------
     _CHANNEL_STATS = ("_chan_gram", "_chan_moment", "_chan_rss0", "_chan_count")
@@ -210,11 +226,31 @@ class AdaptiveCarSet:
         self._chan_count = self._chan_count + keep
         for _ in range(2):  # scales <- estimate <- scales: one more pass settles both
             inv_var = self.channel_noise.reciprocal() ** 2  # [B, 3]
-            est, prior = self.estimator, self.prior
-            est.gram = prior.gram.expand_as(est.gram) + (self._chan_gram * inv_var[..., None, None]).sum(1)
-            est.moment = prior.moment.expand_as(est.moment) + (self._chan_moment * inv_var[..., None]).sum(1)
+            est = self.estimator
+            gram, moment = self._prior_sums()
+            est.gram = gram + (self._chan_gram * inv_var[..., None, None]).sum(1)
+            est.moment = moment + (self._chan_moment * inv_var[..., None]).sum(1)
             est.refresh()
         self.estimator.count = self.estimator.count + ok.sum(-1)
+
+    def _prior_sums(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each row's prior Gram matrix ``[B, p, p]`` and moment ``[B, p]``: ``noisy_prior``'s on
+        ``noisy_prior_rows``, the prior's elsewhere.
+
+        Why (``noisy_prior_weight``): under observation noise single-step rows are
+        errors-in-variables data (noisy regressors), whose fit is biased and whose set stays
+        wide; counted against the offline data at full weight they still move the estimate,
+        but no longer make it. On development episodes of ``parallel`` under observation noise
+        this episode's fit alone, planned on without the set, the grown margin or the speed
+        limit, touched in 6 of 10; with the offline data at full weight, in none (README, 0.14)."""
+        p = self.estimator.dim
+        gram = self.prior.gram.expand(self.batch_size, p, p)
+        moment = self.prior.moment.expand(self.batch_size, p)
+        if self.noisy_prior is None or not bool(self.noisy_prior_rows.any()):
+            return gram, moment
+        rows = self.noisy_prior_rows
+        return (torch.where(rows[:, None, None], self.noisy_prior.gram.expand_as(gram), gram),
+                torch.where(rows[:, None], self.noisy_prior.moment.expand_as(moment), moment))
 
     # --- the state filter -------------------------------------------------------------------
     _FILTER_STATS = ("_innovation", "_innovation_ok", "_cross", "_jac_trace", "_square", "_pairs", "_singles",
@@ -383,6 +419,7 @@ class AdaptiveCarSet:
         if rows.dtype != torch.bool or rows.shape != (self.batch_size,):
             raise ValueError(f"rows must be a bool tensor [{self.batch_size}], got {rows.dtype} {tuple(rows.shape)}")
         self.estimator.reset_rows(rows, self.prior)
+        self.noisy_prior_rows = self.noisy_prior_rows & ~rows
         self._zero_channel_stats(rows)
         self._reset_filter(rows)
         self._q = filter_rate(self.estimator.theta, self.config)
@@ -399,6 +436,7 @@ class AdaptiveCarSet:
         est.batch_size = len(index)
         self.batch_size = len(index)
         self._q = self._q[index]
+        self.noisy_prior_rows = self.noisy_prior_rows[index]
         if self.state is not None:
             self.state = self.state[index]
         for name in ("actuator", "actuator_lo", "actuator_hi", *self._CHANNEL_STATS, *self._FILTER_STATS):
@@ -428,6 +466,8 @@ class AdaptiveCarSet:
         phi, y, ok = transition_features(obs, act, nxt, self.actuator, self._q, self.config)
         if valid is not None:
             ok = ok & torch.as_tensor(valid).reshape(self.batch_size, 1).bool()
+        if self.noisy_prior is not None:
+            self.noisy_prior_rows = self.noisy_prior_rows | self._noisy_rows()
         # The actuator box follows the current parameter box's lags (before this update).
         _, (q_lo, q_hi) = param_boxes(*self.estimator.box(self.delta), self.config)
         n = self.config.substeps

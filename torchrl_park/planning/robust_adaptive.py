@@ -185,6 +185,10 @@ class RobustAdaptivePlanner(_TransitionMemory):
         noisy_min_std: ``noisy_radius_scale`` applies only where the filtered position's
             standard deviation also exceeds this (m; 0: wherever the test fires). The test
             also fires, with deviations under 0.01 m, on some clean and action-noise episodes.
+        noisy_prior_weight: from the first decision where that test (and ``noisy_min_std``)
+            holds, the row's set is built on the offline data counted this many times instead
+            of ``prior_weight`` for the rest of the episode (``AdaptiveCarSet``; None: no change):
+            at that noise single-step rows are errors-in-variables data, biased and weak.
         margin_sigmas: standard deviations of the filtered position added to the footprint
             margin where observation noise is seen (``MARGIN_SIGMAS``).
         relax_margin: where every candidate crashes at that grown margin, plan the row again at
@@ -216,7 +220,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  recentre: bool = True, online_noise: bool = True, filter_state: bool = True,
                  adapt_cost_to_go: bool = True, physical_members: bool = True, radius_scale: float = 1.0,
                  noisy_radius_scale: float | None = None, noisy_min_std: float = 0.0,
-                 noisy_speed_limit: float | None = None,
+                 noisy_prior_weight: float | None = None, noisy_speed_limit: float | None = None,
                  margin_sigmas: float = MARGIN_SIGMAS, relax_margin: bool = False, lattice_margin: bool = False,
                  staging_distance: float | None = None, staging_release: tuple[float, float] = STAGING_REACHED,
                  tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
@@ -229,7 +233,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
                                  num_samples=num_samples, seed=seed, recentre=recentre,
                                  online_noise=online_noise, filter_state=filter_state,
                                  physical_members=physical_members, radius_scale=radius_scale,
-                                 noisy_radius_scale=noisy_radius_scale, noisy_min_std=noisy_min_std)
+                                 noisy_radius_scale=noisy_radius_scale, noisy_min_std=noisy_min_std,
+                                 noisy_prior_weight=noisy_prior_weight)
         adaptive = AdaptiveCarSet(prior, 1, **self._set_options)  # validates the options
         if noisy_speed_limit is not None and (isinstance(noisy_speed_limit, bool) or not isinstance(
                 noisy_speed_limit, (int, float)) or not 0.0 < noisy_speed_limit < math.inf):
