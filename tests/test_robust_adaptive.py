@@ -515,6 +515,31 @@ def test_lattice_footprint_grows_with_the_margin_under_observation_noise(prior):
     assert torch.equal(growth["clean"], torch.zeros(2, dtype=torch.float64))
 
 
+def test_noisy_margin_sigmas_applies_above_the_noisy_deviation_only(prior, monkeypatch):
+    # margin_sigmas on the noise test's false alarms (a deviation of 0.01 m), noisy_margin_sigmas
+    # once the filtered position's deviation exceeds NOISY_POSITION_STD (0.25 m here).
+    from torchrl_park.planning.adaptive import AdaptiveCarSet
+    from torchrl_park.planning.robust_adaptive import NOISY_POSITION_STD
+
+    td = TensorDict({K.OBSERVATION: torch.tensor([[0.0, 0.0, 0.0, 0.0, 1.0, 0.0]]),
+                     K.DESIRED_GOAL: torch.tensor([[8.0, -3.0, 0.0, 0.0, 1.0, 0.0]]),
+                     K.OBSTACLES: torch.tensor([[[0.0, 30.0, 6.0, 1.0, 1.0, 0.0]]]),
+                     K.OBSTACLES_MASK: torch.ones(1, 1, dtype=torch.bool)}, [1])
+    for std, factor in ((0.01, 3.0), (0.25, 1.0)):
+        assert (std > NOISY_POSITION_STD) == (factor == 1.0)
+        monkeypatch.setattr(AdaptiveCarSet, "position_std",
+                            lambda self, s=std: torch.full((self.batch_size,), s, dtype=torch.float64))
+        planner = _planner(prior, margin_sigmas=3.0, noisy_margin_sigmas=1.0)
+        planner(td.clone())
+        assert planner.cost.safety_margin == pytest.approx(planner.base_cost.safety_margin + factor * std)
+        plain = _planner(prior, margin_sigmas=3.0)
+        plain(td.clone())
+        assert plain.cost.safety_margin == pytest.approx(plain.base_cost.safety_margin + 3.0 * std)
+    for bad in (-1.0, math.inf, True, "wide"):
+        with pytest.raises(ValueError, match="noisy_margin_sigmas"):
+            _planner(prior, noisy_margin_sigmas=bad)
+
+
 def test_a_row_boxed_in_by_the_grown_margin_is_planned_again_at_smaller_margins(prior, monkeypatch):
     """A parked car 0.6 m beside row 0's car, none near row 1's. With a filtered-position std of
     0.25 m the grown margin (0.05 + 3 x 0.25 m) touches it from the first step, so every candidate

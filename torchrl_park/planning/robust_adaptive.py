@@ -191,6 +191,9 @@ class RobustAdaptivePlanner(_TransitionMemory):
             at that noise single-step rows are errors-in-variables data, biased and weak.
         margin_sigmas: standard deviations of the filtered position added to the footprint
             margin where observation noise is seen (``MARGIN_SIGMAS``).
+        noisy_margin_sigmas: that factor instead at decisions where the filtered position's
+            deviation exceeds ``NOISY_POSITION_STD`` (None: ``margin_sigmas`` throughout); below
+            it the noise test's false alarms keep ``margin_sigmas``.
         relax_margin: where every candidate crashes at that grown margin, plan the row again at
             the smaller margins of ``RELAX_SIGMAS`` (``_plan_boxed_rows_again``); False acts on
             the least bad candidate.
@@ -221,7 +224,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  adapt_cost_to_go: bool = True, physical_members: bool = True, radius_scale: float = 1.0,
                  noisy_radius_scale: float | None = None, noisy_min_std: float = 0.0,
                  noisy_prior_weight: float | None = None, noisy_speed_limit: float | None = None,
-                 margin_sigmas: float = MARGIN_SIGMAS, relax_margin: bool = False, lattice_margin: bool = False,
+                 margin_sigmas: float = MARGIN_SIGMAS, noisy_margin_sigmas: float | None = None,
+                 relax_margin: bool = False, lattice_margin: bool = False,
                  staging_distance: float | None = None, staging_release: tuple[float, float] = STAGING_REACHED,
                  tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
                  compile=False):
@@ -244,6 +248,10 @@ class RobustAdaptivePlanner(_TransitionMemory):
                 0.0 <= margin_sigmas < math.inf):
             raise ValueError(f"margin_sigmas must be a finite number >= 0, got {margin_sigmas!r}")
         self.margin_sigmas = float(margin_sigmas)
+        if noisy_margin_sigmas is not None and (isinstance(noisy_margin_sigmas, bool) or not isinstance(
+                noisy_margin_sigmas, (int, float)) or not 0.0 <= noisy_margin_sigmas < math.inf):
+            raise ValueError(f"noisy_margin_sigmas must be None or a finite number >= 0, got {noisy_margin_sigmas!r}")
+        self.noisy_margin_sigmas = None if noisy_margin_sigmas is None else float(noisy_margin_sigmas)
         if not isinstance(relax_margin, bool):
             raise TypeError(f"relax_margin must be a bool, got {type(relax_margin).__name__}")
         self.relax_margin = relax_margin
@@ -368,10 +376,18 @@ class RobustAdaptivePlanner(_TransitionMemory):
         """The filtered position's standard deviation, the largest over the rows (0 without the filter)."""
         return float(self.adaptive.position_std().max()) if self.adaptive.filter_state else 0.0
 
+    def _margin_factor(self, std: float) -> float:
+        """Standard deviations the margin grows by at a filtered-position deviation ``std``:
+        ``noisy_margin_sigmas`` above ``NOISY_POSITION_STD`` where set, else ``margin_sigmas``."""
+        if self.noisy_margin_sigmas is not None and std > NOISY_POSITION_STD:
+            return self.noisy_margin_sigmas
+        return self.margin_sigmas
+
     def _margin_growth(self, std: float | None = None) -> float:
-        """Metres the footprint margin grows by this decision: ``margin_sigmas`` standard
+        """Metres the footprint margin grows by this decision: ``_margin_factor`` standard
         deviations of the filtered position (``std``, default ``_position_std()``)."""
-        return self.margin_sigmas * (self._position_std() if std is None else std)
+        std = self._position_std() if std is None else std
+        return self._margin_factor(std) * std
 
     def _lattice_margin_growth(self, obs, goal, new_episode):
         """``lattice_margin``: the lattice footprint grows with the collision margin, each row's
@@ -458,7 +474,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         it runs only on decisions where some row is boxed in.
         """
         grown = self.cost
-        for sigmas in (k for k in RELAX_SIGMAS if k < self.margin_sigmas):
+        for sigmas in (k for k in RELAX_SIGMAS if k < self._margin_factor(std)):
             boxed = self._no_safe_plan.clone()
             if not bool(boxed.any()):
                 break
