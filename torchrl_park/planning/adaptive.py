@@ -224,10 +224,10 @@ class AdaptiveCarSet:
         self._chan_moment = self._chan_moment + phi * residual[..., None]
         self._chan_rss0 = self._chan_rss0 + residual ** 2
         self._chan_count = self._chan_count + keep
+        est = self.estimator
+        gram, moment = self._prior_sums()
         for _ in range(2):  # scales <- estimate <- scales: one more pass settles both
             inv_var = self.channel_noise.reciprocal() ** 2  # [B, 3]
-            est = self.estimator
-            gram, moment = self._prior_sums()
             est.gram = gram + (self._chan_gram * inv_var[..., None, None]).sum(1)
             est.moment = moment + (self._chan_moment * inv_var[..., None]).sum(1)
             est.refresh()
