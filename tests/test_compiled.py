@@ -197,10 +197,43 @@ def _lot_state(b: int) -> TensorDict:
 PLAN_CONFIG = CEMConfig.improved(horizon=8, population=24, top_k=4, iterations=2, action_repeat=2)
 
 
+@pytest.mark.parametrize("backend", ["aot_eager", pytest.param("inductor", marks=pytest.mark.skipif(
+    not (shutil.which("c++") or shutil.which("g++")), reason="inductor generates C++: no compiler on this machine"))])
+def test_compiled_lattice_lookup_equals_eager(backend):
+    """The cost-to-go lookup compiled (``CostToGo(compile=...)``) reads the same values as eager
+    (interpolation weights, feasible corners, gear by speed, the cheaper gear without speed,
+    unreachable for non-finite states), for 2 lots and then for 1 (the running episodes shrink):
+    traced, bit for bit; inductor's fused C++ rounds the weighted sums differently (a few ulp)."""
+    from torchrl_park.planning.cost_to_go import CostToGo, CostToGoConfig
+
+    config = CostToGoConfig(extent=8.0)
+    obstacles, mask = _lot(2)
+    goal = torch.zeros(2, 6)
+    goal[:, 4] = 1.0
+    tables = [CostToGo(config, compile=compile) for compile in (False, backend)]
+    for table in tables:
+        table.update(goal, obstacles, mask)
+    gen = torch.Generator().manual_seed(4)
+    states = torch.randn(2, 30, 6, generator=gen) * 4.0
+    states[:, :, 4:] = torch.nn.functional.normalize(states[:, :, 4:], dim=-1)
+    states[0, 3] = float("nan")
+    speed = torch.randn(2, 30, generator=gen)
+    for rows in (2, 1):
+        if rows == 1:
+            for table in tables:
+                table.keep_rows(torch.tensor([0]))
+        for sp in (speed[:rows], None):
+            eager, compiled = (table.lookup(states[:rows], sp) for table in tables)
+            if backend == "aot_eager":
+                assert torch.equal(compiled, eager)
+            torch.testing.assert_close(compiled, eager, rtol=1e-6, atol=1e-4)
+    assert float(eager[0, 3]) == config.unreachable and bool((eager < config.unreachable).any())
+
+
 def test_traced_planners_plan_as_eager():
     """Through the tracer (``aot_eager``), the robust-adaptive planner's objective over a
     grey-box set and the worst case over an ensemble plan the same actions as eager, in a lot
-    with obstacles (compiled rollouts and scores, eager culling and cost-to-go lookup)."""
+    with obstacles (compiled rollouts, scores and cost-to-go lookup, eager culling)."""
     b = 2
     state = _lot_state(b)
     for make, objective in ((lambda: _greybox_set(b, 1.2), SafeNominal()), (lambda: _ensemble(0), WorstCase())):

@@ -50,7 +50,8 @@ class PlannerBase(TensorDictModuleBase):
         self._cost_to_go_active = False
         if self.cost.cost_to_go_weight > 0:
             self.cost_to_go = CostToGo(self.cost.cost_to_go, car_length=self.cost.car_length,
-                                       car_width=self.cost.car_width, device=self.device)
+                                       car_width=self.cost.car_width, device=self.device,
+                                       compile=self.rollout_compile)
 
     def _terminal_cost(self, states: torch.Tensor) -> torch.Tensor | None:
         """Cost-to-go of ``states [..., B, X, 6]`` (env batch at dim -3) -> ``[..., B, X]``; None when off."""

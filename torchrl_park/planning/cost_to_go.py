@@ -168,8 +168,13 @@ class CostToGo:
     """
 
     def __init__(self, config: CostToGoConfig | None = None, car_length: float | None = None,
-                 car_width: float | None = None, device="cpu", dtype=torch.float32):
+                 car_width: float | None = None, device="cpu", dtype=torch.float32, compile=False):
+        from torchrl_park.planning.compiled import compile_backend, compiled_function
+
         self.config = config or CostToGoConfig()
+        backend = compile_backend(compile)
+        self._interpolate = interpolate_values if backend is None else compiled_function(interpolate_values, backend)
+        """The lookup's arithmetic, eager or compiled with the planner's ``compile`` backend."""
         dyn = CarDynamics()
         self.car_length = dyn.length if car_length is None else float(car_length)
         self.car_width = dyn.width if car_width is None else float(car_width)
@@ -435,49 +440,61 @@ class CostToGo:
             raise ValueError(f"states batch {b} does not match the table batch {self.values.shape[0]}")
         lead = states.shape[:-1]
         flat = states.reshape(b, -1, states.shape[-1]).to(self.dtype)
-        finite = torch.isfinite(flat).all(-1)
-        # Non-finite states (a diverging model) must not become lattice indices: look up the
-        # goal instead and mark them unreachable below.
-        flat = torch.where(finite[..., None], flat, torch.zeros_like(flat))
         goal = self._goal if goal is None else goal.to(self.device, self.dtype)
-        local = to_goal_frame(flat, goal)  # [B, Q, 3]
-        n, nh = cfg.size, cfg.headings
-        half = n // 2
-        gx = local[..., 0] / cfg.cell_size + half
-        gy = local[..., 1] / cfg.cell_size + half
-        cx, cy = gx.clamp(0, n - 1), gy.clamp(0, n - 1)
-        outside = torch.hypot(gx - cx, gy - cy) * cfg.cell_size
-        gh = torch.remainder(local[..., 2] / (2 * math.pi / nh), nh)
-        x0 = cx.floor().clamp_max(n - 2)
-        y0 = cy.floor().clamp_max(n - 2)
-        h0 = gh.floor()
-        fx, fy, fh = cx - x0, cy - y0, gh - h0
-        x0, y0, h0 = x0.long(), y0.long(), h0.long() % nh
-        h1 = (h0 + 1) % nh
-        plane = n * n
-        base_b = torch.arange(b, device=self.device)[:, None]
-        table = self.values.reshape(b, 2, nh * plane)
-        free = self.feasible.reshape(b, nh * plane).to(self.dtype)
-        num = torch.zeros(2, *gx.shape, device=self.device, dtype=self.dtype)
-        den = torch.zeros_like(gx)
-        for hi, wh in ((h0, 1 - fh), (h1, fh)):
-            for dy, wy in ((0, 1 - fy), (1, fy)):
-                for dx, wx in ((0, 1 - fx), (1, fx)):
-                    idx = hi * plane + (y0 + dy) * n + (x0 + dx)
-                    w = wh * wy * wx * free[base_b, idx]
-                    den = den + w
-                    num = num + w * table[base_b, :, idx].movedim(-1, 0)
-        supported = den > 1e-6
-        v = num / den.clamp_min(1e-6)
-        if speed is None:
-            value = v.amin(0)
-        else:
-            sp = speed.reshape(b, -1).to(self.dtype)
-            value = torch.where(sp > 0.05, v[0], torch.where(sp < -0.05, v[1], v.amin(0)))
-        value = torch.where(supported, value, torch.full_like(value, cfg.unreachable)) + outside
-        value = value.clamp_max(cfg.unreachable)
-        value = torch.where(finite, value, torch.full_like(value, cfg.unreachable))
+        sp = None if speed is None else speed.reshape(b, -1).to(self.dtype)
+        value = self._interpolate(self.values, self.feasible, goal, flat, sp, cfg.size, cfg.headings,
+                                  cfg.cell_size, cfg.unreachable)
         return value.reshape(lead)
 
 
-__all__ = ["CostToGo", "CostToGoConfig", "boxes_to_goal_frame", "motion_primitives", "to_goal_frame"]
+def interpolate_values(values: torch.Tensor, feasible: torch.Tensor, goal: torch.Tensor, flat: torch.Tensor,
+                       speed: torch.Tensor | None, n: int, nh: int, cell_size: float,
+                       unreachable: float) -> torch.Tensor:
+    """The arithmetic of :meth:`CostToGo.lookup`: the cost-to-go ``[B, Q]`` of ``flat [B, Q, 6]``
+    in tables ``values [B, 2, H, n, n]`` / ``feasible [B, H, n, n]`` built for ``goal [B, 6]``,
+    gear by ``speed [B, Q]`` (None: the cheaper one). A free function of tensors and the
+    lattice's constants, so one compiled graph serves every table (``planning.compiled``)."""
+    b = flat.shape[0]
+    finite = torch.isfinite(flat).all(-1)
+    # Non-finite states (a diverging model) must not become lattice indices: look up the
+    # goal instead and mark them unreachable below.
+    flat = torch.where(finite[..., None], flat, torch.zeros_like(flat))
+    local = to_goal_frame(flat, goal)  # [B, Q, 3]
+    half = n // 2
+    gx = local[..., 0] / cell_size + half
+    gy = local[..., 1] / cell_size + half
+    cx, cy = gx.clamp(0, n - 1), gy.clamp(0, n - 1)
+    outside = torch.hypot(gx - cx, gy - cy) * cell_size
+    gh = torch.remainder(local[..., 2] / (2 * math.pi / nh), nh)
+    x0 = cx.floor().clamp_max(n - 2)
+    y0 = cy.floor().clamp_max(n - 2)
+    h0 = gh.floor()
+    fx, fy, fh = cx - x0, cy - y0, gh - h0
+    x0, y0, h0 = x0.long(), y0.long(), h0.long() % nh
+    h1 = (h0 + 1) % nh
+    plane = n * n
+    base_b = torch.arange(b, device=flat.device)[:, None]
+    table = values.reshape(b, 2, nh * plane)
+    free = feasible.reshape(b, nh * plane)
+    num = torch.zeros(2, *gx.shape, device=flat.device, dtype=flat.dtype)
+    den = torch.zeros_like(gx)
+    for hi, wh in ((h0, 1 - fh), (h1, fh)):
+        for dy, wy in ((0, 1 - fy), (1, fy)):
+            for dx, wx in ((0, 1 - fx), (1, fx)):
+                idx = hi * plane + (y0 + dy) * n + (x0 + dx)
+                w = wh * wy * wx * free[base_b, idx].to(flat.dtype)
+                den = den + w
+                num = num + w * table[base_b, :, idx].movedim(-1, 0)
+    supported = den > 1e-6
+    v = num / den.clamp_min(1e-6)
+    if speed is None:
+        value = v.amin(0)
+    else:
+        value = torch.where(speed > 0.05, v[0], torch.where(speed < -0.05, v[1], v.amin(0)))
+    value = torch.where(supported, value, torch.full_like(value, unreachable)) + outside
+    value = value.clamp_max(unreachable)
+    return torch.where(finite, value, torch.full_like(value, unreachable))
+
+
+__all__ = ["CostToGo", "CostToGoConfig", "boxes_to_goal_frame", "interpolate_values", "motion_primitives",
+           "to_goal_frame"]
