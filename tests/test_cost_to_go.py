@@ -220,3 +220,23 @@ def test_non_finite_states_are_unreachable_not_an_error():
     v = ctg.lookup(bad).squeeze(0)
     assert v[0] < SMALL.unreachable
     assert v[1] == SMALL.unreachable and v[2] == SMALL.unreachable
+
+
+def test_fine_lattice_resolves_a_parallel_gap_for_a_wide_turning_car():
+    """Why ``FINE_LATTICE`` exists (``evaluation.adaptive_methods``): for a car turning like one
+    with 30% less steering (lattice wheelbase 4.3 m), the default lattice values the pose 6 m
+    ahead of a 6.3 m kerbside gap, where a reverse-in starts, above the pose beside it (the
+    planner then waits beside the gap); at 0.25 m and 32 headings that pose is the cheaper one."""
+    length, width, gap = 4.7, 1.9, 6.3
+    parked = [box(side * (gap + length) / 2, 0.0, length, width) for side in (-1, 1)]
+    kerb = box(0.0, -width / 2 - 0.8, 30.0, 1.0)
+    obstacles = torch.stack([*parked, kerb])[None]
+    values = []
+    for fine in ({}, {"cell_size": 0.25, "headings": 32}):
+        ctg = CostToGo(CostToGoConfig(extent=10.0, wheelbase=4.3, **fine))
+        ctg.update(pose(0, 0, 0)[None], obstacles, torch.ones(1, 3, dtype=torch.bool),
+                   box(0.0, 0.0, gap, width + 0.6)[None])
+        values.append(value(ctg, pose(0.0, 2.4, 0.0), pose(6.0, 2.4, 0.0)))
+    (coarse_beside, coarse_ahead), (fine_beside, fine_ahead) = values
+    assert coarse_ahead > coarse_beside
+    assert fine_ahead < fine_beside - 6.0

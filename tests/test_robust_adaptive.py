@@ -297,6 +297,14 @@ def test_methods_prepare_build_and_pickle():
     assert offline.noisy_speed_limit is None and offline.adaptive.noisy_radius_scale == 0.0
     assert offline.adaptive.noisy_min_std == NOISY_POSITION_STD and offline.adaptive.noisy_prior is not None
     assert staged.adaptive.noisy_prior is None
+    fine = am.build_adaptive_staged_fine_lattice(dataclasses.replace(ctx, artifact=artifact))
+    assert fine.base_cost == staged.base_cost and fine.cost_to_go.config == staged.cost_to_go.config  # bay lots: the default
+    assert fine.staging_distance == am.STAGING_DISTANCE and fine.relax_margin
+    street = env_spec("parallel")
+    lattice = am.lattice_cost(street).cost_to_go
+    assert (lattice.cell_size, lattice.headings) == (0.25, 32) != (staged.cost_to_go.config.cell_size, 16)
+    on_street = am.build_adaptive_staged_fine_lattice(dataclasses.replace(ctx, env=street, artifact=artifact))
+    assert on_street.cost_to_go.config == lattice and on_street.base_cost.cost_to_go == lattice
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]

@@ -39,6 +39,9 @@ centre                       where observation noise is seen
                                                                                 out, square to the goal
 .../staged/noisy-centre      staged's; the estimate alone (no members) where   staged
                              the filtered position's deviation > 0.02 m
+.../staged/fine-lattice      the same as half-radius                           staged; cost-to-go
+                                                                                lattice 0.25 m, 32
+                                                                                headings on parallel
 .../staged/tracking          staged's; the members follow the estimate's      staged, released within
                              trajectory with feedback (not open loop)          1.5 m / 20 degrees
 .../staged/tracking/reserve  tracking's; later acceleration commands held     the same
@@ -160,7 +163,7 @@ SET_KIND, NUM_AXES = "axes", 2
 for the latency that sets this)."""
 
 __all__ = ["ADAPTIVE_METHODS", "CALIBRATION_SEED_BASE", "PRIOR_WEIGHT", "prepare_adaptive", "build_adaptive",
-           "build_told", "greybox_config", "run_told_job", "told_env_spec"]
+           "build_told", "greybox_config", "lattice_cost", "run_told_job", "told_env_spec"]
 
 
 def greybox_config(env: EnvSpec):
@@ -230,7 +233,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    noisy_speed_limit: float | None = NOISY_SPEED_LIMIT, margin_sigmas: float | None = None,
                    safe_stop: bool = False, lattice_margin: bool = False, staging_distance: float | None = None,
                    staging_release: tuple[float, float] | None = None,
-                   tracking: tuple[float, float, float] | None = None, reserve: float = 0.0):
+                   tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
+                   fine_lattice: bool = False):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
@@ -241,14 +245,16 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     under observation noise, plan to a pose square in front of the goal first; ``tracking``: the
     members follow the estimate's trajectory with these feedback gains; ``reserve``: the
     predicted acceleration commands after the first step held within ±(1 - reserve);
-    ``noisy_prior_weight``: where observation noise is seen, the offline data's weight (``AdaptiveCarSet``)."""
+    ``noisy_prior_weight``: where observation noise is seen, the offline data's weight (``AdaptiveCarSet``);
+    ``fine_lattice``: the cost-to-go lattice of ``lattice_cost`` (finer on ``FINE_LATTICE_SCENARIOS``)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
 
     _check_artifact(ctx, "adaptive+robust")
     cem = _cem(ctx, stop_when_boxed=True) if safe_stop else _cem(ctx)
-    return RobustAdaptivePlanner(fit_from_dict(ctx.artifact["fit"]), cem, CostConfig.for_env(ctx.env),
+    cost = lattice_cost(ctx.env) if fine_lattice else CostConfig.for_env(ctx.env)
+    return RobustAdaptivePlanner(fit_from_dict(ctx.artifact["fit"]), cem, cost,
                                  delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND, num_axes=NUM_AXES,
                                  device=ctx.device, fallback=_fallback(ctx), seed=ctx.seed,
                                  online_noise=online_noise, filter_state=filter_state,
@@ -318,6 +324,42 @@ def build_adaptive_staged(ctx: MethodContext):
     """``build_adaptive_safe_stop`` planning first to a pose ``STAGING_DISTANCE`` out from the goal,
     square to it, where observation noise is seen (``RobustAdaptivePlanner(staging_distance=...)``)."""
     return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE)
+
+
+FINE_LATTICE = {"cell_size": 0.25, "headings": 32}
+"""``.../staged/fine-lattice``: the cost-to-go lattice's cell (m) and headings on the lots of
+``FINE_LATTICE_SCENARIOS`` (the default lattice: 0.5 m, 16 headings). Why: at 16 headings one
+turning primitive is a 22.5 degree arc, 2.4 m long for a car whose steering reaches 30% less, and
+0.5 m cells are coarser than the 0.8 m a parallel gap leaves at each end: on development episodes
+of ``parallel`` with that car the lattice valued the pose beside the gap (20.6 m) no higher than
+the pose 6 m ahead of it where a reverse-in starts (20.8 m; this lattice: 17.4 and 11.5 m), and
+the planner told the true car waited beside the gap in 5 of 6 (parked 0 of 6); with this lattice
+it parked 6 of 6 (and 6 of 6 nominal cars), the default 5 of 6, and with 0.5 m cells and 32
+headings the told planner 0 of 6. Measured by the README's rule in 0.15 and not adopted (121 parks
+and 3 contacts in 180 tuning episodes on ``parallel`` against the default's 52 and 2). A table takes
+~4 s to build on one core instead of ~0.6 s (once per episode and when the estimated car's turning
+moves), so it is used where the slot is entered sideways, not on the bay lots, whose straight
+nose-in entry the creep primitives already resolve."""
+
+FINE_LATTICE_SCENARIOS = ("parallel",)
+"""ParkingEnv scenarios whose slot is entered sideways (``FINE_LATTICE``)."""
+
+
+def lattice_cost(env: EnvSpec):
+    """``CostConfig.for_env(env)`` with the cost-to-go lattice at ``FINE_LATTICE`` on the scenarios
+    of ``FINE_LATTICE_SCENARIOS`` (unchanged elsewhere)."""
+    from torchrl_park.planning.cost import CostConfig
+
+    cost = CostConfig.for_env(env)
+    if env.kind != "parking" or env.config.scenario not in FINE_LATTICE_SCENARIOS:
+        return cost
+    return dataclasses.replace(cost, cost_to_go=dataclasses.replace(cost.cost_to_go, **FINE_LATTICE))
+
+
+def build_adaptive_staged_fine_lattice(ctx: MethodContext):
+    """``build_adaptive_staged`` with the finer cost-to-go lattice where the slot is entered
+    sideways (``FINE_LATTICE``, ``lattice_cost``)."""
+    return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, fine_lattice=True)
 
 
 def build_adaptive_staged_noisy_centre(ctx: MethodContext):
@@ -558,6 +600,10 @@ ADAPTIVE_METHODS = (
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged", "adaptive+robust/half-radius/wide-margin/"
            "safe-stop planning first to a pose square in front of the goal where observation noise is seen",
            build=build_adaptive_staged, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice", "adaptive+robust/half-radius/"
+           "wide-margin/safe-stop/staged with the cost-to-go lattice at 0.25 m and 32 headings (0.5 m, 16) on lots "
+           "whose slot is entered sideways (parallel); unchanged elsewhere",
+           build=build_adaptive_staged_fine_lattice, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/noisy-centre", "adaptive+robust/half-radius/"
            "wide-margin/safe-stop/staged planning on the estimate alone where observation noise is seen; the margin "
            "still covers the pose", build=build_adaptive_staged_noisy_centre, prepare=prepare_adaptive,

@@ -23,8 +23,11 @@ pays the compile (tens of seconds on 2 cores; Inductor's on-disk cache shortens 
 ``benchmarks/planner_latency.py --compile`` reports it apart from the per-decision time.
 
 The point scores of ``Nominal`` / ``WorstCase`` are compiled in a branch-free form
-(``score_functions``); the safe-nominal scores of the robust-adaptive planner, the obstacle
-culling, the cost-to-go lookup and the interval objective's boxes stay eager.
+(``score_functions``), and the cost-to-go lookup's arithmetic (``cost_to_go.interpolate_values``,
+a free function of the tables: one graph for every table and batch size; 0.15 against 0.9 ms a
+call for one lot, 0.26 against 1.3 ms for 10) through ``CostToGo(compile=...)``; the
+safe-nominal scores of the robust-adaptive planner, the obstacle culling and the interval
+objective's boxes stay eager.
 
 Off by default (``compile=False`` on every planner, ``--compile`` in the recipes): it wins
 where one lot decides many times (the robust-adaptive planner 15 against 44 ms a decision),
@@ -152,7 +155,7 @@ def score_functions(compile) -> dict:
 
     Compiled, ``trajectory_score`` is the branch-free form (every state-obstacle pair through
     the exact overlap test: the same values to float rounding, one fused graph); the obstacle
-    culling and the cost-to-go lookup before it stay eager. ``safe_nominal_score`` (the
+    culling before it stays eager (the cost-to-go lookup is the ``CostToGo``'s own). ``safe_nominal_score`` (the
     robust-adaptive planner's) stays eager: for one lot its culled form is as fast as the
     compiled dense one (14.9 against 15.7 ms per decision), and the compiled one's rounding
     reordered the CEM's ranking where many candidates score alike, so compiled and eager
