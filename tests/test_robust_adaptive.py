@@ -302,7 +302,8 @@ def test_methods_prepare_build_and_pickle():
     assert fine.staging_distance == am.STAGING_DISTANCE and fine.relax_margin
     street = env_spec("parallel")
     lattice = am.lattice_cost(street).cost_to_go
-    assert (lattice.cell_size, lattice.headings) == (0.25, 32) != (staged.cost_to_go.config.cell_size, 16)
+    assert (lattice.cell_size, lattice.headings) == (0.25, 32)
+    assert (staged.cost_to_go.config.cell_size, staged.cost_to_go.config.headings) == (0.5, 16)
     on_street = am.build_adaptive_staged_fine_lattice(dataclasses.replace(ctx, env=street, artifact=artifact))
     assert on_street.cost_to_go.config == lattice and on_street.base_cost.cost_to_go == lattice
     from torchrl_park.evaluation.mismatch import default_suite, select

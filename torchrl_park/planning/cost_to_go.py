@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import torch
 
 from torchrl_park.envs.dynamics import CarDynamics
+from torchrl_park.planning.compiled import compile_backend, compiled_function
 from torchrl_park.planning.geometry import boxes_overlap
 
 
@@ -169,8 +170,6 @@ class CostToGo:
 
     def __init__(self, config: CostToGoConfig | None = None, car_length: float | None = None,
                  car_width: float | None = None, device="cpu", dtype=torch.float32, compile=False):
-        from torchrl_park.planning.compiled import compile_backend, compiled_function
-
         self.config = config or CostToGoConfig()
         backend = compile_backend(compile)
         self._interpolate = interpolate_values if backend is None else compiled_function(interpolate_values, backend)
