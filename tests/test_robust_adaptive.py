@@ -41,6 +41,7 @@ from torchrl_park.planning.cem import CEMConfig
 from torchrl_park.planning.cost import CostConfig, discounted_return, goal_reward, trajectory_return
 from torchrl_park.planning.objectives import SafeNominal
 from torchrl_park.planning.robust_adaptive import (
+    LAG_LIMIT_ABOVE,
     MARGIN_SIGMAS,
     OraclePlanner,
     RobustAdaptivePlanner,
@@ -306,6 +307,11 @@ def test_methods_prepare_build_and_pickle():
     assert (staged.cost_to_go.config.cell_size, staged.cost_to_go.config.headings) == (0.5, 16)
     on_street = am.build_adaptive_staged_fine_lattice(dataclasses.replace(ctx, env=street, artifact=artifact))
     assert on_street.cost_to_go.config == lattice and on_street.base_cost.cost_to_go == lattice
+    assert staged.lag_speed_limit is None and on_street.lag_speed_limit is None
+    slowed = am.build_adaptive_staged_fine_lattice_lag_limit(dataclasses.replace(ctx, env=street, artifact=artifact))
+    assert slowed.lag_speed_limit == am.LAG_SPEED_LIMIT == 1.5 and slowed.cost_to_go.config == lattice
+    on_bays = am.build_adaptive_staged_fine_lattice_lag_limit(dataclasses.replace(ctx, artifact=artifact))
+    assert on_bays.lag_speed_limit is None and on_bays.base_cost == staged.base_cost  # bay lots: the default
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]
@@ -348,6 +354,9 @@ def test_arguments_are_checked(prior):
     for bad in (0.0, math.inf, True, "slow"):
         with pytest.raises(ValueError, match="noisy_speed_limit"):
             _planner(prior, noisy_speed_limit=bad)
+    for bad in (0.0, -1.0, math.inf, math.nan, True, "slow"):
+        with pytest.raises(ValueError, match="lag_speed_limit"):
+            _planner(prior, lag_speed_limit=bad)
     for bad in (-1.0, math.inf, math.nan, True, "wide"):
         with pytest.raises(ValueError, match="margin_sigmas"):
             _planner(prior, margin_sigmas=bad)
@@ -442,6 +451,25 @@ def test_observation_noise_grows_the_margin_and_clean_runs_keep_it(prior):
         else:
             assert margin == 0.0 and planner.cost is planner.base_cost
             assert torch.equal(planned_from, seen)
+
+
+def test_lag_speed_limit_slows_a_lagging_car_and_not_a_prompt_one(prior):
+    # A car that lags 0.3 s: after 16 decisions its set (no offline weight, as the methods')
+    # still admits lags beyond LAG_LIMIT_ABOVE and the plans are slowed; a car without lag has
+    # it pinned down by then and plans at full speed; without the option nothing is slowed.
+    spec = env_spec("perpendicular")
+    limits = {}
+    for lag, option in ((0.3, 1.5), (0.0, 1.5), (0.3, None)):
+        config = dataclasses.replace(spec.config, dynamics=CarDynamics(actuation_lag=lag))
+        planner = _planner(prior, lag_speed_limit=option)
+        env = ParkingEnv(batch_size=(2,), seed=5, config=config)
+        td = env.reset()
+        for _ in range(16):
+            td = env.step(planner(td))["next"].clone()
+        limits[lag, option] = (planner._set_max_lag(), planner.cost.speed_limit)
+    assert limits[0.3, 1.5][0] > LAG_LIMIT_ABOVE and limits[0.3, 1.5][1] == 1.5
+    assert limits[0.0, 1.5][0] < LAG_LIMIT_ABOVE and math.isinf(limits[0.0, 1.5][1])
+    assert limits[0.3, None][0] > LAG_LIMIT_ABOVE and math.isinf(limits[0.3, None][1])
 
 
 def test_lattice_follows_the_estimated_turning_circle(prior):

@@ -42,6 +42,10 @@ centre                       where observation noise is seen
 .../staged/fine-lattice      the same as half-radius                           staged; cost-to-go
                                                                                 lattice 0.25 m, 32
                                                                                 headings on parallel
+.../fine-lattice/lag-limit   the same as half-radius                           fine-lattice; on
+                                                                                parallel also slowed to
+                                                                                1.5 m/s where the set
+                                                                                admits a lag > 0.2 s
 .../staged/tracking          staged's; the members follow the estimate's      staged, released within
                              trajectory with feedback (not open loop)          1.5 m / 20 degrees
 .../staged/tracking/reserve  tracking's; later acceleration commands held     the same
@@ -234,7 +238,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    safe_stop: bool = False, lattice_margin: bool = False, staging_distance: float | None = None,
                    staging_release: tuple[float, float] | None = None,
                    tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
-                   fine_lattice: bool = False):
+                   fine_lattice: bool = False, lag_speed_limit: float | None = None):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
@@ -246,7 +250,9 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     members follow the estimate's trajectory with these feedback gains; ``reserve``: the
     predicted acceleration commands after the first step held within ±(1 - reserve);
     ``noisy_prior_weight``: where observation noise is seen, the offline data's weight (``AdaptiveCarSet``);
-    ``fine_lattice``: the cost-to-go lattice of ``lattice_cost`` (finer on ``FINE_LATTICE_SCENARIOS``)."""
+    ``fine_lattice``: the cost-to-go lattice of ``lattice_cost`` (finer on ``FINE_LATTICE_SCENARIOS``);
+    ``lag_speed_limit``: the plans slowed to this where the set admits a long actuator lag
+    (``RobustAdaptivePlanner(lag_speed_limit=...)``)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
@@ -263,7 +269,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  noisy_min_std=noisy_min_std, noisy_prior_weight=noisy_prior_weight,
                                  noisy_speed_limit=noisy_speed_limit, relax_margin=safe_stop,
                                  lattice_margin=lattice_margin, staging_distance=staging_distance,
-                                 tracking=tracking, reserve=reserve, compile=ctx.compile,
+                                 tracking=tracking, reserve=reserve, lag_speed_limit=lag_speed_limit,
+                                 compile=ctx.compile,
                                  **({} if staging_release is None else {"staging_release": staging_release}),
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}))
 
@@ -360,6 +367,27 @@ def build_adaptive_staged_fine_lattice(ctx: MethodContext):
     """``build_adaptive_staged`` with the finer cost-to-go lattice where the slot is entered
     sideways (``FINE_LATTICE``, ``lattice_cost``)."""
     return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, fine_lattice=True)
+
+
+LAG_SPEED_LIMIT = NOISY_SPEED_LIMIT
+"""``.../fine-lattice/lag-limit``: the plans' speed limit (m/s) on the lots of
+``FINE_LATTICE_SCENARIOS`` wherever the set admits an actuator lag over
+``robust_adaptive.LAG_LIMIT_ABOVE``: ``NOISY_SPEED_LIMIT``'s value (the NMPC baseline's forward
+cap), not a tuned one. Why: the one contact ``/fine-lattice`` added in 0.15's tuning run came 2.1 s
+into a lag episode at 2.7-3 m/s, while the set still admitted lags up to ~2 s: the members'
+collision check ends with the horizon, and a lagging car still fast there brakes later than the
+plans show. On the bay lots the default has not touched under lag in any run, so it is unchanged
+there. Measured by the README's rule in 0.16 and not adopted (121 parks and 1 contact, under
+observation noise, in 180 fresh tuning episodes on ``parallel`` against the default's 50 and 0)."""
+
+
+def build_adaptive_staged_fine_lattice_lag_limit(ctx: MethodContext):
+    """``build_adaptive_staged_fine_lattice`` whose plans are slowed to ``LAG_SPEED_LIMIT`` where
+    the set admits a long actuator lag, on the lots of ``FINE_LATTICE_SCENARIOS`` (the default's
+    planner elsewhere)."""
+    sideways = ctx.env.kind == "parking" and ctx.env.config.scenario in FINE_LATTICE_SCENARIOS
+    return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, fine_lattice=True,
+                                    lag_speed_limit=LAG_SPEED_LIMIT if sideways else None)
 
 
 def build_adaptive_staged_noisy_centre(ctx: MethodContext):
@@ -604,6 +632,10 @@ ADAPTIVE_METHODS = (
            "wide-margin/safe-stop/staged with the cost-to-go lattice at 0.25 m and 32 headings (0.5 m, 16) on lots "
            "whose slot is entered sideways (parallel); unchanged elsewhere",
            build=build_adaptive_staged_fine_lattice, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit", "adaptive+robust/"
+           "half-radius/wide-margin/safe-stop/staged/fine-lattice whose plans on those lots are also slowed to "
+           "1.5 m/s wherever the set admits an actuator lag over 0.2 s; unchanged elsewhere",
+           build=build_adaptive_staged_fine_lattice_lag_limit, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/noisy-centre", "adaptive+robust/half-radius/"
            "wide-margin/safe-stop/staged planning on the estimate alone where observation noise is seen; the margin "
            "still covers the pose", build=build_adaptive_staged_noisy_centre, prepare=prepare_adaptive,

@@ -10,6 +10,8 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
    where the innovations show observation noise, the planner plans from a filtered state with
    the footprint margin grown by ``MARGIN_SIGMAS`` of its standard deviation (``filter_state``)
    and, with ``noisy_speed_limit``, plans slower than that limit (``CostConfig.speed_limit``);
+   with ``lag_speed_limit``, it plans slower than that limit wherever the set admits an
+   actuator lag over ``LAG_LIMIT_ABOVE``;
 2. the planner's model becomes the current model set (``AdaptiveCarSet.model_set()``: the
    estimate first, then the set's points, each carrying the row's actuator state);
 3. CEM plans against it with ``SafeNominal`` by default: a candidate crashes when *any*
@@ -64,6 +66,7 @@ from torchrl_park.models.greybox import (
     check_reserve,
     check_tracking,
     lattice_wheelbase,
+    physical_parameters,
 )
 from torchrl_park.planning.adaptive import AdaptiveCarSet
 from torchrl_park.planning.cem import CEMConfig, CEMPlanner
@@ -72,8 +75,8 @@ from torchrl_park.planning.fallback import BrakePolicy
 from torchrl_park.planning.objectives import Objective, SafeNominal, WorstCase
 from torchrl_park.planning.rollout import rollout_members
 
-__all__ = ["LATTICE_IDENTIFIED", "LATTICE_MARGIN_TOLERANCE", "LATTICE_RANGE", "LATTICE_TOLERANCE", "MARGIN_SIGMAS",
-           "NOISY_POSITION_STD", "RELAX_SIGMAS", "STAGING_REACHED", "RobustAdaptivePlanner", "OraclePlanner"]
+__all__ = ["LAG_LIMIT_ABOVE", "LATTICE_IDENTIFIED", "LATTICE_MARGIN_TOLERANCE", "LATTICE_RANGE", "LATTICE_TOLERANCE",
+           "MARGIN_SIGMAS", "NOISY_POSITION_STD", "RELAX_SIGMAS", "STAGING_REACHED", "RobustAdaptivePlanner", "OraclePlanner"]
 
 MARGIN_SIGMAS = 2.0
 """``filter_state``: the footprint margin grows by this many standard deviations of the
@@ -85,6 +88,11 @@ one sigma first, then the plain margin."""
 NOISY_POSITION_STD = 0.02
 """``noisy_speed_limit`` applies once the filtered position's standard deviation exceeds this (m):
 the noise test also fires, with a tiny estimate, in some action-noise episodes."""
+LAG_LIMIT_ABOVE = 0.2
+"""``lag_speed_limit`` applies at decisions where a member of the set lags by more than this (s):
+two decision periods, a lag that re-planning at 10 Hz does not absorb. The offline set admits
+~0.09 s; on a car without lag the set falls back below 0.4 s within ~5 decisions, and on a car
+lagging 0.25 s it admits 0.33 s or more for the whole episode."""
 LATTICE_TOLERANCE = 0.075
 """``adapt_cost_to_go``: a row's lattice is rebuilt when the estimate's lattice wheelbase differs
 from the table's by more than this fraction (a rebuild costs ~0.4-0.9 s of one core)."""
@@ -209,6 +217,11 @@ class RobustAdaptivePlanner(_TransitionMemory):
         tracking: the members follow the estimate's trajectory with feedback of these gains
             (``models.greybox.tracking_actions``: position, speed, heading leads) instead of
             running each candidate's commands open loop; None: open loop.
+        lag_speed_limit: plan slower than this (m/s, ``CostConfig.speed_limit``) at decisions
+            where the set admits an actuator lag over ``LAG_LIMIT_ABOVE`` (any row, as
+            ``noisy_speed_limit``); None: no such limit. Why: the set's collision check ends with
+            the horizon, and a lagging car that is still fast there brakes later than the
+            plans' last step shows.
         reserve: the predicted acceleration commands after the first step held within
             ±(1 - reserve) (``models.greybox.hold_reserve``): what the feedback of tracking
             members may add, and the real car keeps for its corrections; 0: the whole range.
@@ -228,7 +241,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  relax_margin: bool = False, lattice_margin: bool = False,
                  staging_distance: float | None = None, staging_release: tuple[float, float] = STAGING_REACHED,
                  tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
-                 compile=False):
+                 lag_speed_limit: float | None = None, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -244,6 +257,10 @@ class RobustAdaptivePlanner(_TransitionMemory):
                 noisy_speed_limit, (int, float)) or not 0.0 < noisy_speed_limit < math.inf):
             raise ValueError(f"noisy_speed_limit must be None or a finite number > 0 (m/s), got {noisy_speed_limit!r}")
         self.noisy_speed_limit = None if noisy_speed_limit is None else float(noisy_speed_limit)
+        if lag_speed_limit is not None and (isinstance(lag_speed_limit, bool) or not isinstance(
+                lag_speed_limit, (int, float)) or not 0.0 < lag_speed_limit < math.inf):
+            raise ValueError(f"lag_speed_limit must be None or a finite number > 0 (m/s), got {lag_speed_limit!r}")
+        self.lag_speed_limit = None if lag_speed_limit is None else float(lag_speed_limit)
         if isinstance(margin_sigmas, bool) or not isinstance(margin_sigmas, (int, float)) or not (
                 0.0 <= margin_sigmas < math.inf):
             raise ValueError(f"margin_sigmas must be a finite number >= 0, got {margin_sigmas!r}")
@@ -376,6 +393,11 @@ class RobustAdaptivePlanner(_TransitionMemory):
         """The filtered position's standard deviation, the largest over the rows (0 without the filter)."""
         return float(self.adaptive.position_std().max()) if self.adaptive.filter_state else 0.0
 
+    def _set_max_lag(self) -> float:
+        """The longest actuator lag (s) of the current model set's members, over the rows."""
+        lags = physical_parameters(self.model.theta, self.model.config)["actuation_lag"]
+        return float(lags.max())
+
     def _margin_factor(self, std: float) -> float:
         """Standard deviations the margin grows by at a filtered-position deviation ``std``:
         ``noisy_margin_sigmas`` above ``NOISY_POSITION_STD`` where set, else ``margin_sigmas``."""
@@ -442,6 +464,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
             # lags a fast car), and a lower speed also keeps the filter off the car's top speed,
             # where its clamped prediction biases the estimated speed low.
             changes["speed_limit"] = min(self.base_cost.speed_limit, self.noisy_speed_limit)
+        if self.lag_speed_limit is not None and self._set_max_lag() > LAG_LIMIT_ABOVE:
+            changes["speed_limit"] = min(changes.get("speed_limit", self.base_cost.speed_limit), self.lag_speed_limit)
         self.cost = dataclasses.replace(self.base_cost, **changes) if changes else self.base_cost
         warm = (self._prev_plan, self._prev_goal)
         plan, ok = super()._plan(obs, goal, obstacles, mask, new_episode)
