@@ -167,7 +167,7 @@ SET_KIND, NUM_AXES = "axes", 2
 for the latency that sets this)."""
 
 __all__ = ["ADAPTIVE_METHODS", "CALIBRATION_SEED_BASE", "PRIOR_WEIGHT", "prepare_adaptive", "build_adaptive",
-           "build_told", "greybox_config", "lattice_cost", "run_told_job", "told_env_spec"]
+           "build_told", "enters_sideways", "greybox_config", "lattice_cost", "run_told_job", "told_env_spec"]
 
 
 def greybox_config(env: EnvSpec):
@@ -352,13 +352,18 @@ FINE_LATTICE_SCENARIOS = ("parallel",)
 """ParkingEnv scenarios whose slot is entered sideways (``FINE_LATTICE``)."""
 
 
+def enters_sideways(env: EnvSpec) -> bool:
+    """A ParkingEnv lot of ``FINE_LATTICE_SCENARIOS`` (where ``/fine-lattice`` and its variants differ)."""
+    return env.kind == "parking" and env.config.scenario in FINE_LATTICE_SCENARIOS
+
+
 def lattice_cost(env: EnvSpec):
     """``CostConfig.for_env(env)`` with the cost-to-go lattice at ``FINE_LATTICE`` on the scenarios
     of ``FINE_LATTICE_SCENARIOS`` (unchanged elsewhere)."""
     from torchrl_park.planning.cost import CostConfig
 
     cost = CostConfig.for_env(env)
-    if env.kind != "parking" or env.config.scenario not in FINE_LATTICE_SCENARIOS:
+    if not enters_sideways(env):
         return cost
     return dataclasses.replace(cost, cost_to_go=dataclasses.replace(cost.cost_to_go, **FINE_LATTICE))
 
@@ -385,9 +390,8 @@ def build_adaptive_staged_fine_lattice_lag_limit(ctx: MethodContext):
     """``build_adaptive_staged_fine_lattice`` whose plans are slowed to ``LAG_SPEED_LIMIT`` where
     the set admits a long actuator lag, on the lots of ``FINE_LATTICE_SCENARIOS`` (the default's
     planner elsewhere)."""
-    sideways = ctx.env.kind == "parking" and ctx.env.config.scenario in FINE_LATTICE_SCENARIOS
     return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, fine_lattice=True,
-                                    lag_speed_limit=LAG_SPEED_LIMIT if sideways else None)
+                                    lag_speed_limit=LAG_SPEED_LIMIT if enters_sideways(ctx.env) else None)
 
 
 def build_adaptive_staged_noisy_centre(ctx: MethodContext):

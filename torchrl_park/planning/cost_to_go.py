@@ -172,8 +172,8 @@ class CostToGo:
                  car_width: float | None = None, device="cpu", dtype=torch.float32, compile=False):
         self.config = config or CostToGoConfig()
         backend = compile_backend(compile)
+        # The lookup's arithmetic, eager or compiled with the planner's ``compile`` backend.
         self._interpolate = interpolate_values if backend is None else compiled_function(interpolate_values, backend)
-        """The lookup's arithmetic, eager or compiled with the planner's ``compile`` backend."""
         dyn = CarDynamics()
         self.car_length = dyn.length if car_length is None else float(car_length)
         self.car_width = dyn.width if car_width is None else float(car_width)

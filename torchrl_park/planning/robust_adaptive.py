@@ -121,6 +121,14 @@ def _in_lattice_range(wheelbase: torch.Tensor, nominal: float) -> torch.Tensor:
     return wheelbase.clamp(LATTICE_RANGE[0] * nominal, LATTICE_RANGE[1] * nominal)
 
 
+def _optional_speed_limit(name: str, value) -> float | None:
+    """``value`` as a speed limit option: None, or a finite number > 0 (m/s)."""
+    if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                              or not 0.0 < value < math.inf):
+        raise ValueError(f"{name} must be None or a finite number > 0 (m/s), got {value!r}")
+    return None if value is None else float(value)
+
+
 class _TransitionMemory(CEMPlanner):
     """What both planners share: the previous observation / goal / action of every row."""
 
@@ -253,14 +261,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
                                  noisy_radius_scale=noisy_radius_scale, noisy_min_std=noisy_min_std,
                                  noisy_prior_weight=noisy_prior_weight)
         adaptive = AdaptiveCarSet(prior, 1, **self._set_options)  # validates the options
-        if noisy_speed_limit is not None and (isinstance(noisy_speed_limit, bool) or not isinstance(
-                noisy_speed_limit, (int, float)) or not 0.0 < noisy_speed_limit < math.inf):
-            raise ValueError(f"noisy_speed_limit must be None or a finite number > 0 (m/s), got {noisy_speed_limit!r}")
-        self.noisy_speed_limit = None if noisy_speed_limit is None else float(noisy_speed_limit)
-        if lag_speed_limit is not None and (isinstance(lag_speed_limit, bool) or not isinstance(
-                lag_speed_limit, (int, float)) or not 0.0 < lag_speed_limit < math.inf):
-            raise ValueError(f"lag_speed_limit must be None or a finite number > 0 (m/s), got {lag_speed_limit!r}")
-        self.lag_speed_limit = None if lag_speed_limit is None else float(lag_speed_limit)
+        self.noisy_speed_limit = _optional_speed_limit("noisy_speed_limit", noisy_speed_limit)
+        self.lag_speed_limit = _optional_speed_limit("lag_speed_limit", lag_speed_limit)
         if isinstance(margin_sigmas, bool) or not isinstance(margin_sigmas, (int, float)) or not (
                 0.0 <= margin_sigmas < math.inf):
             raise ValueError(f"margin_sigmas must be a finite number >= 0, got {margin_sigmas!r}")
