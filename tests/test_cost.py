@@ -15,6 +15,7 @@ from torchrl_park.planning.cost import (
     goal_reward,
     goal_reward_lower_bound,
     interval_trajectory_return,
+    step_reward,
     trajectory_return,
 )
 from torchrl_park.planning.geometry import (
@@ -298,3 +299,29 @@ def test_speed_limit_penalises_fast_plans_and_crashes_still_lose():
             CostConfig(speed_limit=bad)
     with pytest.raises(ValueError, match="speed_penalty"):
         CostConfig(speed_penalty=-1.0)
+
+
+def test_row_speed_limit_applies_to_its_own_rows_only():
+    """A per-row limit (``step_reward(..., row_speed_limit)``, what the robust-adaptive planner's
+    lag limit passes) scores a limited row as the scalar limit does and leaves an unlimited row
+    (inf) exactly as without any limit; the cost's own limit still applies where it is lower."""
+    goal = torch.tensor([0.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+    states = goal.expand(2, 3, 5, 6).clone()  # [B, N, H, 6]
+    states[..., 0] = torch.linspace(-6.0, -1.0, 5)
+    states[..., 2] = torch.linspace(0.5, 3.0, 3)[:, None]  # candidates at 0.5, 1.75, 3 m/s
+    rows = torch.tensor([1.5, math.inf])[:, None, None]
+    free, limited = CostConfig(), CostConfig(speed_limit=1.5)
+    per_row = step_reward(states, goal, free, rows)
+    assert torch.equal(per_row[0], step_reward(states, goal, limited)[0])
+    assert torch.equal(per_row[1], step_reward(states, goal, free)[1])
+    assert (per_row[0, 2] < per_row[1, 2]).all() and torch.equal(per_row[0, 0], per_row[1, 0])
+    lower = step_reward(states, goal, CostConfig(speed_limit=1.0), rows)
+    assert torch.equal(lower, step_reward(states, goal, CostConfig(speed_limit=1.0)))
+    # ... and the set planner's score passes it through: each row as under its own scalar limit
+    from torchrl_park.planning.objectives import safe_nominal_return
+
+    members = states[None].expand(3, -1, -1, -1, -1)  # [K, B, N, H, 6]
+    goals = goal.expand(2, 6)
+    scores = safe_nominal_return(members, goals, None, None, free, row_speed_limit=rows[:, 0, 0])
+    assert torch.equal(scores[0], safe_nominal_return(members, goals, None, None, limited)[0])
+    assert torch.equal(scores[1], safe_nominal_return(members, goals, None, None, free)[1])

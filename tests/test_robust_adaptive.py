@@ -39,7 +39,7 @@ from torchrl_park.models.greybox import (
 )
 from torchrl_park.planning.cem import CEMConfig
 from torchrl_park.planning.cost import CostConfig, discounted_return, goal_reward, trajectory_return
-from torchrl_park.planning.objectives import SafeNominal
+from torchrl_park.planning.objectives import SafeNominal, WorstCase
 from torchrl_park.planning.robust_adaptive import (
     LAG_LIMIT_ABOVE,
     MARGIN_SIGMAS,
@@ -454,22 +454,28 @@ def test_observation_noise_grows_the_margin_and_clean_runs_keep_it(prior):
 
 
 def test_lag_speed_limit_slows_a_lagging_car_and_not_a_prompt_one(prior):
-    # A car that lags 0.3 s: after 16 decisions its set (no offline weight, as the methods')
-    # still admits lags beyond LAG_LIMIT_ABOVE and the plans are slowed; a car without lag has
-    # it pinned down by then and plans at full speed; without the option nothing is slowed.
+    # Two cars planned side by side, one lagging 0.3 s and one without lag: after 16 decisions
+    # the lagging car's set (no offline weight, as the methods') still admits lags beyond
+    # LAG_LIMIT_ABOVE and its row is slowed, while the prompt car has its lag pinned down and
+    # its row plans at full speed (the limit is each row's own); without the option nothing is.
     spec = env_spec("perpendicular")
-    limits = {}
-    for lag, option in ((0.3, 1.5), (0.0, 1.5), (0.3, None)):
-        config = dataclasses.replace(spec.config, dynamics=CarDynamics(actuation_lag=lag))
+    seen = {}
+    for option in (1.5, None):
         planner = _planner(prior, lag_speed_limit=option)
-        env = ParkingEnv(batch_size=(2,), seed=5, config=config)
-        td = env.reset()
+        envs = [ParkingEnv(batch_size=(1,), seed=5, config=dataclasses.replace(
+            spec.config, dynamics=CarDynamics(actuation_lag=lag))) for lag in (0.3, 0.0)]
+        tds = [env.reset() for env in envs]
         for _ in range(16):
-            td = env.step(planner(td))["next"].clone()
-        limits[lag, option] = (planner._set_max_lag(), planner.cost.speed_limit)
-    assert limits[0.3, 1.5][0] > LAG_LIMIT_ABOVE and limits[0.3, 1.5][1] == 1.5
-    assert limits[0.0, 1.5][0] < LAG_LIMIT_ABOVE and math.isinf(limits[0.0, 1.5][1])
-    assert limits[0.3, None][0] > LAG_LIMIT_ABOVE and math.isinf(limits[0.3, None][1])
+            out = planner(torch.cat(tds))
+            tds = [env.step(out[i:i + 1])["next"].clone() for i, env in enumerate(envs)]
+        seen[option] = (planner._set_max_lag(), planner.row_speed_limit, planner.cost.speed_limit)
+    lags, rows, scalar = seen[1.5]
+    assert lags[0] > LAG_LIMIT_ABOVE > lags[1]
+    assert rows is not None and rows[0] == 1.5 and math.isinf(rows[1]) and math.isinf(scalar)
+    lags, rows, scalar = seen[None]
+    assert lags[0] > LAG_LIMIT_ABOVE and rows is None and math.isinf(scalar)
+    with pytest.raises(ValueError, match="lag_speed_limit needs the SafeNominal"):
+        _planner(prior, lag_speed_limit=1.5, objective=WorstCase())
 
 
 def test_lattice_follows_the_estimated_turning_circle(prior):

@@ -180,18 +180,31 @@ def goal_reward(states: torch.Tensor, goal: torch.Tensor, config: CostConfig) ->
     return _power_reward(goal_distance(states, goal, config), config)
 
 
-def _with_speed_limit(reward: torch.Tensor, speed: torch.Tensor, config: CostConfig) -> torch.Tensor:
-    """``reward - speed_penalty * max(0, speed - speed_limit)`` for a finite limit, kept at or above
-    the reward floor (so the crash reward stays below every non-crashing return); ``-inf`` stays
-    ``-inf``. Callers skip it (and computing ``speed``) when there is no limit."""
-    penalised = (reward - config.speed_penalty * (speed - config.speed_limit).clamp_min(0.0))
-    return torch.where(reward == -math.inf, reward, penalised.clamp_min(-config.reward_floor))
+def _with_speed_limit(reward: torch.Tensor, speed: torch.Tensor, config: CostConfig,
+                      limit: torch.Tensor | float | None = None) -> torch.Tensor:
+    """``reward - speed_penalty * max(0, speed - limit)`` (``limit`` default ``config.speed_limit``;
+    a tensor broadcasting against ``reward`` holds a limit per row, inf where a row has none),
+    kept at or above the reward floor (so the crash reward stays below every non-crashing
+    return); ``-inf`` stays ``-inf``, and a step under no finite limit keeps its reward exactly.
+    Callers skip it (and computing ``speed``) when there is no limit."""
+    limit = config.speed_limit if limit is None else limit
+    penalised = (reward - config.speed_penalty * (speed - limit).clamp_min(0.0)).clamp_min(-config.reward_floor)
+    keep = reward == -math.inf
+    if isinstance(limit, torch.Tensor):
+        keep = keep | ~torch.isfinite(limit)
+    return torch.where(keep, reward, penalised)
 
 
-def step_reward(states: torch.Tensor, goal: torch.Tensor, config: CostConfig) -> torch.Tensor:
+def step_reward(states: torch.Tensor, goal: torch.Tensor, config: CostConfig,
+                row_speed_limit: torch.Tensor | None = None) -> torch.Tensor:
     """Per-step planning reward: :func:`goal_reward` and, with a finite ``speed_limit``, its
-    penalty on the predicted speed."""
+    penalty on the predicted speed. ``row_speed_limit`` (a tensor broadcasting against
+    ``states[..., 0]``, inf where none): a further limit per row, the lower of the two applying;
+    why per row: lots planned side by side are different cars (``RobustAdaptivePlanner``)."""
     reward = goal_reward(states, goal, config)
+    if row_speed_limit is not None:
+        limit = row_speed_limit.to(reward.dtype).clamp_max(config.speed_limit)
+        return _with_speed_limit(reward, torch.hypot(states[..., 2], states[..., 3]), config, limit)
     if not math.isfinite(config.speed_limit):  # the default: no speed term on the hot path
         return reward
     return _with_speed_limit(reward, torch.hypot(states[..., 2], states[..., 3]), config)

@@ -202,15 +202,19 @@ def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None)
                                          footprint_reach(cost), obstacles, mask)
     terminal = planner._terminal_cost(states[0, ..., -1, :])  # [B, N]
     score = getattr(planner, "safe_nominal_score", safe_nominal_return)  # a PlannerBase's, eager or compiled
-    return score(states, goal, obstacles, mask, cost, terminal, hull_crash)
+    return score(states, goal, obstacles, mask, cost, terminal, hull_crash,
+                 row_speed_limit=getattr(planner, "row_speed_limit", None))
 
 
-def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None) -> torch.Tensor:
+def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None,
+                        row_speed_limit=None) -> torch.Tensor:
     """The arithmetic of :func:`safe_nominal_scores` on already culled ``obstacles`` and the
-    nominal member's cost-to-go ``terminal [B, N]``. Eager also on the compiled path
-    (``planning.compiled.score_functions``)."""
+    nominal member's cost-to-go ``terminal [B, N]``; ``row_speed_limit [B]`` (inf where none):
+    each row's own speed limit besides the cost's (``step_reward``). Eager also on the compiled
+    path (``planning.compiled.score_functions``)."""
     nominal = states[0]  # [B, N, H, 6]
-    rewards = step_reward(nominal, goal[:, None, None, :], cost)  # [B, N, H]
+    rows = None if row_speed_limit is None else row_speed_limit[:, None, None]
+    rewards = step_reward(nominal, goal[:, None, None, :], cost, rows)  # [B, N, H]
     crashed = None
     if obstacles is not None and cost.collision:
         hit = collides(states, obstacles[:, None, None], None if mask is None else mask[:, None, None], cost)

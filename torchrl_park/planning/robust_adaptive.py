@@ -10,8 +10,8 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
    where the innovations show observation noise, the planner plans from a filtered state with
    the footprint margin grown by ``MARGIN_SIGMAS`` of its standard deviation (``filter_state``)
    and, with ``noisy_speed_limit``, plans slower than that limit (``CostConfig.speed_limit``);
-   with ``lag_speed_limit``, it plans slower than that limit wherever the set admits an
-   actuator lag over ``LAG_LIMIT_ABOVE``;
+   with ``lag_speed_limit``, it plans slower than that limit on each row whose set admits an
+   actuator lag over ``LAG_LIMIT_ABOVE`` (``row_speed_limit``);
 2. the planner's model becomes the current model set (``AdaptiveCarSet.model_set()``: the
    estimate first, then the set's points, each carrying the row's actuator state);
 3. CEM plans against it with ``SafeNominal`` by default: a candidate crashes when *any*
@@ -89,7 +89,7 @@ NOISY_POSITION_STD = 0.02
 """``noisy_speed_limit`` applies once the filtered position's standard deviation exceeds this (m):
 the noise test also fires, with a tiny estimate, in some action-noise episodes."""
 LAG_LIMIT_ABOVE = 0.2
-"""``lag_speed_limit`` applies at decisions where a member of the set lags by more than this (s):
+"""``lag_speed_limit`` applies to a row where a member of its set lags by more than this (s):
 two decision periods, a lag that re-planning at 10 Hz does not absorb. The offline set admits
 ~0.09 s; on a car without lag the set falls back below 0.4 s within ~5 decisions, and on a car
 lagging 0.25 s it admits 0.33 s or more for the whole episode."""
@@ -225,11 +225,12 @@ class RobustAdaptivePlanner(_TransitionMemory):
         tracking: the members follow the estimate's trajectory with feedback of these gains
             (``models.greybox.tracking_actions``: position, speed, heading leads) instead of
             running each candidate's commands open loop; None: open loop.
-        lag_speed_limit: plan slower than this (m/s, ``CostConfig.speed_limit``) at decisions
-            where the set admits an actuator lag over ``LAG_LIMIT_ABOVE`` (any row, as
-            ``noisy_speed_limit``); None: no such limit. Why: the set's collision check ends with
-            the horizon, and a lagging car that is still fast there brakes later than the
-            plans' last step shows.
+        lag_speed_limit: plan slower than this (m/s, the speed penalty of ``CostConfig``) on
+            the rows whose set admits an actuator lag over ``LAG_LIMIT_ABOVE``, each row on its
+            own (``row_speed_limit``; ``noisy_speed_limit`` holds for the whole batch); None: no
+            such limit. Why: the set's collision check ends with the horizon, and a lagging car
+            that is still fast there brakes later than the plans' last step shows. Needs the
+            ``SafeNominal`` objective (its score applies the per-row limit).
         reserve: the predicted acceleration commands after the first step held within
             ±(1 - reserve) (``models.greybox.hold_reserve``): what the feedback of tracking
             members may add, and the real car keeps for its corrections; 0: the whole range.
@@ -263,6 +264,12 @@ class RobustAdaptivePlanner(_TransitionMemory):
         adaptive = AdaptiveCarSet(prior, 1, **self._set_options)  # validates the options
         self.noisy_speed_limit = _optional_speed_limit("noisy_speed_limit", noisy_speed_limit)
         self.lag_speed_limit = _optional_speed_limit("lag_speed_limit", lag_speed_limit)
+        if self.lag_speed_limit is not None and objective is not None and not isinstance(objective, SafeNominal):
+            raise ValueError(f"lag_speed_limit needs the SafeNominal objective (its score applies a limit per "
+                             f"row), got objective={objective!r}")
+        self.row_speed_limit: torch.Tensor | None = None
+        """``[B]`` this decision's speed limit per row (inf where none; None: no row limited):
+        ``lag_speed_limit`` where the row's set admits a long lag."""
         if isinstance(margin_sigmas, bool) or not isinstance(margin_sigmas, (int, float)) or not (
                 0.0 <= margin_sigmas < math.inf):
             raise ValueError(f"margin_sigmas must be a finite number >= 0, got {margin_sigmas!r}")
@@ -395,10 +402,9 @@ class RobustAdaptivePlanner(_TransitionMemory):
         """The filtered position's standard deviation, the largest over the rows (0 without the filter)."""
         return float(self.adaptive.position_std().max()) if self.adaptive.filter_state else 0.0
 
-    def _set_max_lag(self) -> float:
-        """The longest actuator lag (s) of the current model set's members, over the rows."""
-        lags = physical_parameters(self.model.theta, self.model.config)["actuation_lag"]
-        return float(lags.max())
+    def _set_max_lag(self) -> torch.Tensor:
+        """``[B]``: each row's longest actuator lag (s) over the current model set's members."""
+        return physical_parameters(self.model.theta, self.model.config)["actuation_lag"].amax(0)
 
     def _margin_factor(self, std: float) -> float:
         """Standard deviations the margin grows by at a filtered-position deviation ``std``:
@@ -466,9 +472,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
             # lags a fast car), and a lower speed also keeps the filter off the car's top speed,
             # where its clamped prediction biases the estimated speed low.
             changes["speed_limit"] = min(self.base_cost.speed_limit, self.noisy_speed_limit)
-        if self.lag_speed_limit is not None and self._set_max_lag() > LAG_LIMIT_ABOVE:
-            changes["speed_limit"] = min(changes.get("speed_limit", self.base_cost.speed_limit), self.lag_speed_limit)
         self.cost = dataclasses.replace(self.base_cost, **changes) if changes else self.base_cost
+        self.row_speed_limit = self._lag_limited_rows()
         warm = (self._prev_plan, self._prev_goal)
         plan, ok = super()._plan(obs, goal, obstacles, mask, new_episode)
         if self.relax_margin and "safety_margin" in changes and self._no_safe_plan is not None \
@@ -483,6 +488,19 @@ class RobustAdaptivePlanner(_TransitionMemory):
             self._written = {K.SET_THETA: self.adaptive.theta, K.SET_THETA_LO: lo, K.SET_THETA_HI: hi,
                              K.HULL_LO: states.amin(0), K.HULL_HI: states.amax(0), K.PLAN_STATES: states[0]}
         return plan, ok
+
+    def _lag_limited_rows(self) -> torch.Tensor | None:
+        """``lag_speed_limit`` per row: ``[B]``, the limit on the rows whose set admits a lag over
+        ``LAG_LIMIT_ABOVE`` and inf on the others; None where no row is limited. Per row, not for
+        the batch: lots planned side by side are different cars, and one lagging car's set held a
+        batch-wide limit for all ten lots at 298 of 300 decisions (0.16's unknown-car batch)."""
+        if self.lag_speed_limit is None:
+            return None
+        lagging = self._set_max_lag() > LAG_LIMIT_ABOVE
+        if not bool(lagging.any()):
+            return None
+        limit = torch.full(lagging.shape, self.lag_speed_limit, dtype=torch.float64)
+        return torch.where(lagging, limit, torch.full_like(limit, math.inf)).to(self.device)
 
     def _plan_boxed_rows_again(self, obs, goal, obstacles, mask, new_episode, plan, ok, warm, changes, std):
         """``relax_margin``: the rows where every candidate crashed at the grown margin, planned
