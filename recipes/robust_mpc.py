@@ -61,7 +61,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from torchrl_park.evaluation.experiment import ExperimentSpec
     from torchrl_park.evaluation.methods import Method
 
-DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius/wide-margin/safe-stop/staged", "highway": "ensemble+robust"}
+DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit",
+                   "highway": "ensemble+robust"}
 """The main job's method per env kind (README, "Robust-adaptive control on unknown cars"): on
 ParkingEnv lots the online confidence set with its self-normalised radius halved -- chosen on
 tuning episodes only (12 cells x 30, env seeds from 700,000: as many collisions as the full
@@ -76,7 +77,12 @@ the same kind of rule on fresh tuning episodes, 7 cells x 30 from 760,000: 0 col
 pose square in front of the bay and drives in once on the bay's axis (``/staged``; by the same
 kind of rule, 6 cells x 30 from 800,000: 1 collision and 93 parks in 180 against 2 and 91, then
 once on the evaluation episodes, 1 and 107 in 240 against 2 and 104). On clean observations the
-margin never grows and nothing is staged. On highway-env ensemble+robust: the
+margin never grows and nothing is staged. Since 0.17, on lots whose slot is entered sideways
+(``parallel``) the cost-to-go lattice is 0.25 m with 32 headings, and a lot whose set admits an
+actuator lag over 0.2 s plans under 1.5 m/s (``/fine-lattice/lag-limit``; by a rule with a
+contact budget, 6 parallel cells x 30 from 900,000: 122 parks and 1 collision in 180 against 64
+and 1, then once on the evaluation episodes, 137 and 1 against 49 and 0); on the bay lots it
+builds the same planner as ``/staged``. On highway-env ensemble+robust: the
 grey-box car models ParkingEnv's car, and its calibration drives random cars, which
 highway-env cannot."""
 

@@ -44,8 +44,8 @@ centre                       where observation noise is seen
                                                                                 headings on parallel
 .../fine-lattice/lag-limit   the same as half-radius                           fine-lattice; on
                                                                                 parallel also slowed to
-                                                                                1.5 m/s where the set
-                                                                                admits a lag > 0.2 s
+                                                                                1.5 m/s on a lot whose
+                                                                                set admits a lag > 0.2 s
 .../staged/tracking          staged's; the members follow the estimate's      staged, released within
                              trajectory with feedback (not open loop)          1.5 m / 20 degrees
 .../staged/tracking/reserve  tracking's; later acceleration commands held     the same
@@ -376,14 +376,17 @@ def build_adaptive_staged_fine_lattice(ctx: MethodContext):
 
 LAG_SPEED_LIMIT = NOISY_SPEED_LIMIT
 """``.../fine-lattice/lag-limit``: the plans' speed limit (m/s) on the lots of
-``FINE_LATTICE_SCENARIOS`` wherever the set admits an actuator lag over
-``robust_adaptive.LAG_LIMIT_ABOVE``: ``NOISY_SPEED_LIMIT``'s value (the NMPC baseline's forward
-cap), not a tuned one. Why: the one contact ``/fine-lattice`` added in 0.15's tuning run came 2.1 s
+``FINE_LATTICE_SCENARIOS`` on each lot whose own set admits an actuator lag over
+``robust_adaptive.LAG_LIMIT_ABOVE`` (per row since 0.17; batch-wide in 0.16):
+``NOISY_SPEED_LIMIT``'s value (the NMPC baseline's forward cap), not a tuned one. Why: the one contact ``/fine-lattice`` added in 0.15's tuning run came 2.1 s
 into a lag episode at 2.7-3 m/s, while the set still admitted lags up to ~2 s: the members'
 collision check ends with the horizon, and a lagging car still fast there brakes later than the
 plans show. On the bay lots the default has not touched under lag in any run, so it is unchanged
 there. Measured by the README's rule in 0.16 and not adopted (121 parks and 1 contact, under
-observation noise, in 180 fresh tuning episodes on ``parallel`` against the default's 50 and 0)."""
+observation noise, in 180 fresh tuning episodes on ``parallel`` against the default's 50 and 0);
+per row, measured by 0.17's rule and adopted as the main job's default (122 parks and 1 contact in
+180 fresh tuning episodes against ``/staged``'s 64 and 1; on the evaluation episodes 137 and 1
+against 49 and 0)."""
 
 
 def build_adaptive_staged_fine_lattice_lag_limit(ctx: MethodContext):
@@ -638,7 +641,8 @@ ADAPTIVE_METHODS = (
            build=build_adaptive_staged_fine_lattice, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit", "adaptive+robust/"
            "half-radius/wide-margin/safe-stop/staged/fine-lattice whose plans on those lots are also slowed to "
-           "1.5 m/s wherever the set admits an actuator lag over 0.2 s; unchanged elsewhere",
+           "1.5 m/s on each lot whose set admits an actuator lag over 0.2 s; unchanged elsewhere (the main job's "
+           "default since 0.17)",
            build=build_adaptive_staged_fine_lattice_lag_limit, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/noisy-centre", "adaptive+robust/half-radius/"
            "wide-margin/safe-stop/staged planning on the estimate alone where observation noise is seen; the margin "
