@@ -478,6 +478,23 @@ def test_lag_speed_limit_slows_a_lagging_car_and_not_a_prompt_one(prior):
         _planner(prior, lag_speed_limit=1.5, objective=WorstCase())
 
 
+def test_prepare_builds_the_tables_before_the_first_decision_and_changes_no_plan(prior):
+    # prepare(reset's output) builds each lot's cost-to-go table, so the first decision reuses
+    # it (no second build) and plans exactly what a planner that builds it there plans; open
+    # road (no obstacles key) needs no table.
+    spec = env_spec("perpendicular")
+    actions = []
+    for prepare in (False, True):
+        planner = RobustAdaptivePlanner(prior, SMALL_CEM, CostConfig.for_env(spec))
+        td = ParkingEnv(batch_size=(2,), seed=5, config=spec.config).reset()
+        if prepare:
+            assert planner.prepare(td).tolist() == [True, True] and planner.cost_to_go.recomputed == 2
+        actions.append(planner(td)[K.ACTION])
+        assert planner.cost_to_go.recomputed == 2
+    assert torch.equal(actions[0], actions[1])
+    assert planner.prepare(td.exclude(K.OBSTACLES, K.OBSTACLES_MASK)) is None
+
+
 def test_lattice_follows_the_estimated_turning_circle(prior):
     # A car that turns wider than the nominal one (longer wheelbase, weaker steering): the
     # planner's cost-to-go lattice moves from the prior's car toward the true one as the set

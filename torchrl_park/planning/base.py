@@ -110,6 +110,27 @@ class PlannerBase(TensorDictModuleBase):
                                  f"the first at batch row {row}, obstacle {index}: {obstacles[row, index].tolist()}")
         return batch, flat, obs, goal, obstacles, mask
 
+    def _update_cost_to_go(self, tensordict, flat, obs, goal, obstacles, mask, new_episode) -> torch.Tensor:
+        slot = tensordict.get(K.GOAL_SLOT, None)
+        slot = None if slot is None else slot.reshape(flat, K.BOX_DIM).to(self.device, obs.dtype)
+        with torch.inference_mode():
+            return self.cost_to_go.update(goal, obstacles, mask, slot,
+                                          wheelbase=self._lattice_wheelbase(obs, goal, new_episode),
+                                          margin_growth=self._lattice_margin_growth(obs, goal, new_episode))
+
+    def prepare(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """Build the cost-to-go tables for ``tensordict``'s goals and obstacles (a reset's
+        output) now, as the next decision would, so that decision only plans. Returns the
+        ``[B]`` rows whose tables were built, or None where nothing needs a table (no
+        cost-to-go, or no obstacles: open road). Plans are unchanged by it (a test says so).
+        Why: on ``parallel`` the 0.25 m lattice takes ~2.75 s of one core to build, in the
+        episode's first decision, which a car that must not wait pays before it starts."""
+        batch, flat, obs, goal, obstacles, mask = self._read_inputs(tensordict)
+        if self.cost_to_go is None or obstacles is None:
+            return None
+        return self._update_cost_to_go(tensordict, flat, obs, goal, obstacles, mask,
+                                       self._episode_starts(tensordict, flat))
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         start = time.perf_counter()
         batch, flat, obs, goal, obstacles, mask = self._read_inputs(tensordict)
@@ -118,12 +139,7 @@ class PlannerBase(TensorDictModuleBase):
         # lattice's full-lock arcs would only make small lateral corrections look expensive.
         self._cost_to_go_active = self.cost_to_go is not None and obstacles is not None
         if self._cost_to_go_active:
-            slot = tensordict.get(K.GOAL_SLOT, None)
-            slot = None if slot is None else slot.reshape(flat, K.BOX_DIM).to(self.device, obs.dtype)
-            with torch.inference_mode():
-                self.cost_to_go.update(goal, obstacles, mask, slot,
-                                       wheelbase=self._lattice_wheelbase(obs, goal, new_episode),
-                                       margin_growth=self._lattice_margin_growth(obs, goal, new_episode))
+            self._update_cost_to_go(tensordict, flat, obs, goal, obstacles, mask, new_episode)
         # inference_mode skips autograd bookkeeping on the many small ops of a decision; the
         # outputs are cloned out of it so callers may modify them in place.
         self._no_safe_plan = None

@@ -614,12 +614,19 @@ class OraclePlanner(_TransitionMemory):
         if self._actuator is not None:
             self._actuator = self._actuator[torch.as_tensor(index, dtype=torch.long)]
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _read_car(self, tensordict: TensorDictBase) -> None:
         car = tensordict.get(K.CAR_PARAMS, None)
         if car is None:
             raise ValueError(f"the told oracle needs the privileged key {K.CAR_PARAMS!r}: build the env with "
                              "ParkingConfig(expose_car=True)")
         self._car = car.reshape(-1, len(EXACT_CAR_FIELDS)).to(torch.float64)
+
+    def prepare(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        self._read_car(tensordict)
+        return super().prepare(tensordict)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._read_car(tensordict)
         return super().forward(tensordict)
 
     def _plan(self, obs, goal, obstacles, mask, new_episode):
