@@ -379,9 +379,9 @@ LAG_SPEED_LIMIT = NOISY_SPEED_LIMIT
 ``FINE_LATTICE_SCENARIOS`` on each lot whose own set admits an actuator lag over
 ``robust_adaptive.LAG_LIMIT_ABOVE`` (per row since 0.17; batch-wide in 0.16):
 ``NOISY_SPEED_LIMIT``'s value (the NMPC baseline's forward cap), not a tuned one. Why: the one
-contact ``/fine-lattice`` added in 0.15's tuning run came 2.1 s into a lag episode at 2.7-3 m/s, while the set still admitted lags up to ~2 s: the members'
-collision check ends with the horizon, and a lagging car still fast there brakes later than the
-plans show. On the bay lots the default has not touched under lag in any run, so it is unchanged
+contact ``/fine-lattice`` added in 0.15's tuning run came 2.1 s into a lag episode at 2.7-3 m/s,
+while the set still admitted lags up to ~2 s: the members' collision check ends with the horizon,
+and a lagging car still fast there brakes later than the plans show. On the bay lots the default has not touched under lag in any run, so it is unchanged
 there. Measured by the README's rule in 0.16 and not adopted (121 parks and 1 contact, under
 observation noise, in 180 fresh tuning episodes on ``parallel`` against the default's 50 and 0);
 per row, measured by 0.17's rule and adopted as the main job's default (122 parks and 1 contact in

@@ -125,7 +125,7 @@ class PlannerBase(TensorDictModuleBase):
         cost-to-go, or no obstacles: open road). Plans are unchanged by it (a test says so).
         Why: on ``parallel`` the 0.25 m lattice takes ~2.75 s of one core to build, in the
         episode's first decision, which a car that must not wait pays before it starts."""
-        batch, flat, obs, goal, obstacles, mask = self._read_inputs(tensordict)
+        _, flat, obs, goal, obstacles, mask = self._read_inputs(tensordict)
         if self.cost_to_go is None or obstacles is None:
             return None
         return self._update_cost_to_go(tensordict, flat, obs, goal, obstacles, mask,

@@ -202,12 +202,10 @@ def step_reward(states: torch.Tensor, goal: torch.Tensor, config: CostConfig,
     ``states[..., 0]``, inf where none): a further limit per row, the lower of the two applying;
     why per row: lots planned side by side are different cars (``RobustAdaptivePlanner``)."""
     reward = goal_reward(states, goal, config)
-    if row_speed_limit is not None:
-        limit = row_speed_limit.to(reward.dtype).clamp_max(config.speed_limit)
-        return _with_speed_limit(reward, torch.hypot(states[..., 2], states[..., 3]), config, limit)
-    if not math.isfinite(config.speed_limit):  # the default: no speed term on the hot path
+    if row_speed_limit is None and not math.isfinite(config.speed_limit):  # the default: no speed term
         return reward
-    return _with_speed_limit(reward, torch.hypot(states[..., 2], states[..., 3]), config)
+    limit = None if row_speed_limit is None else row_speed_limit.to(reward.dtype).clamp_max(config.speed_limit)
+    return _with_speed_limit(reward, torch.hypot(states[..., 2], states[..., 3]), config, limit)
 
 
 def goal_reward_lower_bound(lo: torch.Tensor, hi: torch.Tensor, goal: torch.Tensor,

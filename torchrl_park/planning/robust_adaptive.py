@@ -499,8 +499,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         lagging = self._set_max_lag() > LAG_LIMIT_ABOVE
         if not bool(lagging.any()):
             return None
-        limit = torch.full(lagging.shape, self.lag_speed_limit, dtype=torch.float64)
-        return torch.where(lagging, limit, torch.full_like(limit, math.inf)).to(self.device)
+        return torch.where(lagging, self.lag_speed_limit, math.inf).to(self.device, torch.float64)
 
     def _plan_boxed_rows_again(self, obs, goal, obstacles, mask, new_episode, plan, ok, warm, changes, std):
         """``relax_margin``: the rows where every candidate crashed at the grown margin, planned
