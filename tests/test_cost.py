@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -325,3 +326,26 @@ def test_row_speed_limit_applies_to_its_own_rows_only():
     scores = safe_nominal_return(members, goals, None, None, free, row_speed_limit=rows[:, 0, 0])
     assert torch.equal(scores[0], safe_nominal_return(members, goals, None, None, limited)[0])
     assert torch.equal(scores[1], safe_nominal_return(members, goals, None, None, free)[1])
+
+
+def test_row_margin_checks_each_rows_footprint_at_its_own_margin():
+    """``safe_nominal_return(..., row_margin)`` (the robust-adaptive planner's ``noise_per_row``):
+    the same trajectory 0.25 m clear of a wall is safe in the row whose margin is 0.1 m and a
+    crash in the row whose margin is 0.3 m; margins all equal to the cost's score as without
+    the option, bit for bit."""
+    from torchrl_park.planning.objectives import safe_nominal_return
+
+    cost = CostConfig(safety_margin=0.05)
+    goal = torch.tensor([0.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+    states = goal.expand(2, 1, 4, 6).clone()  # [B, N, H, 6]: parked 0.25 m below a wall
+    states[..., 1] = -(0.5 * cost.car_width + 0.25)
+    wall = torch.tensor([0.0, 0.5, 10.0, 0.5, 1.0, 0.0]).expand(2, 1, 6)  # [B, M, 6]: lower face at y = 0
+    members = states[None].expand(3, -1, -1, -1, -1)  # [K, B, N, H, 6]
+    goals = goal.expand(2, 6)
+    scores = safe_nominal_return(members, goals, wall, None, cost, row_margin=torch.tensor([0.1, 0.3]))
+    plain = safe_nominal_return(members, goals, wall, None, cost)
+    wide = safe_nominal_return(members, goals, wall, None, dataclasses.replace(cost, safety_margin=0.3))
+    assert wide[0, 0] < plain[0, 0]  # 0.3 m reaches the wall: a crash
+    assert torch.equal(scores[0], plain[0]) and torch.equal(scores[1], wide[1])
+    same = safe_nominal_return(members, goals, wall, None, cost, row_margin=torch.full((2,), 0.05))
+    assert torch.equal(same, plain)

@@ -43,6 +43,7 @@ from torchrl_park.planning.objectives import SafeNominal, WorstCase
 from torchrl_park.planning.robust_adaptive import (
     LAG_LIMIT_ABOVE,
     MARGIN_SIGMAS,
+    NOISY_POSITION_STD,
     OraclePlanner,
     RobustAdaptivePlanner,
 )
@@ -476,6 +477,40 @@ def test_lag_speed_limit_slows_a_lagging_car_and_not_a_prompt_one(prior):
     assert lags[0] > LAG_LIMIT_ABOVE and rows is None and math.isinf(scalar)
     with pytest.raises(ValueError, match="lag_speed_limit needs the SafeNominal"):
         _planner(prior, lag_speed_limit=1.5, objective=WorstCase())
+
+
+def test_noise_per_row_keeps_a_clean_lot_at_its_own_margin_beside_a_noisy_one(prior):
+    # A lot under the suite's observation noise and a clean lot planned side by side for 16
+    # decisions. Without the option the noisy lot's deviation grows both footprints and slows
+    # both plans; with noise_per_row the noisy row's margin is its own MARGIN_SIGMAS deviations
+    # and its plans are slowed, while the clean row keeps the plain margin and no limit. The
+    # cost's one margin is the largest row's either way.
+    from torchrl_park.evaluation.mismatch import default_suite, select
+
+    spec = env_spec("perpendicular")
+    noisy = select(default_suite(), "obs_noise_severe")[0]
+    seen = {}
+    for option in (True, False):
+        planner = _planner(prior, noisy_speed_limit=1.5, noise_per_row=option)
+        envs = [spec.factory(noisy, seed=TUNING_SEED_BASE + 3, batch_size=1)(),
+                ParkingEnv(batch_size=(1,), seed=TUNING_SEED_BASE + 4, config=spec.config)]
+        tds = [env.reset() for env in envs]
+        for _ in range(16):
+            out = planner(torch.cat(tds))
+            tds = [env.step(out[i:i + 1])["next"].clone() for i, env in enumerate(envs)]
+        std = planner.adaptive.position_std()
+        seen[option] = (std, planner.row_margin, planner.row_speed_limit, planner.cost)
+    base = CostConfig.for_env(spec).safety_margin
+    std, rows, limits, cost = seen[True]
+    assert std[0] > NOISY_POSITION_STD and std[1] == 0.0
+    assert rows[0] == pytest.approx(base + MARGIN_SIGMAS * float(std[0])) and rows[1] == base
+    assert limits[0] == 1.5 and math.isinf(limits[1]) and math.isinf(cost.speed_limit)
+    assert cost.safety_margin == pytest.approx(float(rows.max()))
+    std, rows, limits, cost = seen[False]
+    assert rows is None and limits is None and cost.speed_limit == 1.5
+    assert cost.safety_margin == pytest.approx(base + MARGIN_SIGMAS * float(std.max()))
+    with pytest.raises(TypeError, match="noise_per_row"):
+        _planner(prior, noise_per_row=1)
 
 
 def test_prepare_builds_the_tables_before_the_first_decision_and_changes_no_plan(prior):

@@ -46,6 +46,10 @@ centre                       where observation noise is seen
                                                                                 parallel also slowed to
                                                                                 1.5 m/s on a lot whose
                                                                                 set admits a lag > 0.2 s
+.../lag-limit/own-noise      the same as half-radius                           lag-limit; the margin and
+                                                                                speed limit under noise
+                                                                                from each lot's own
+                                                                                filtered deviation
 .../staged/tracking          staged's; the members follow the estimate's      staged, released within
                              trajectory with feedback (not open loop)          1.5 m / 20 degrees
 .../staged/tracking/reserve  tracking's; later acceleration commands held     the same
@@ -238,7 +242,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    safe_stop: bool = False, lattice_margin: bool = False, staging_distance: float | None = None,
                    staging_release: tuple[float, float] | None = None,
                    tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
-                   fine_lattice: bool = False, lag_speed_limit: float | None = None):
+                   fine_lattice: bool = False, lag_speed_limit: float | None = None, noise_per_row: bool = False):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
@@ -252,7 +256,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     ``noisy_prior_weight``: where observation noise is seen, the offline data's weight (``AdaptiveCarSet``);
     ``fine_lattice``: the cost-to-go lattice of ``lattice_cost`` (finer on ``FINE_LATTICE_SCENARIOS``);
     ``lag_speed_limit``: the plans slowed to this where the set admits a long actuator lag
-    (``RobustAdaptivePlanner(lag_speed_limit=...)``)."""
+    (``RobustAdaptivePlanner(lag_speed_limit=...)``); ``noise_per_row``: that margin and limit
+    under observation noise from each lot's own filtered deviation (``RobustAdaptivePlanner(noise_per_row=True)``)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
@@ -270,6 +275,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  noisy_speed_limit=noisy_speed_limit, relax_margin=safe_stop,
                                  lattice_margin=lattice_margin, staging_distance=staging_distance,
                                  tracking=tracking, reserve=reserve, lag_speed_limit=lag_speed_limit,
+                                 noise_per_row=noise_per_row,
                                  compile=ctx.compile,
                                  **({} if staging_release is None else {"staging_release": staging_release}),
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}))
@@ -395,6 +401,15 @@ def build_adaptive_staged_fine_lattice_lag_limit(ctx: MethodContext):
     planner elsewhere)."""
     return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, fine_lattice=True,
                                     lag_speed_limit=LAG_SPEED_LIMIT if enters_sideways(ctx.env) else None)
+
+
+def build_adaptive_own_noise(ctx: MethodContext):
+    """``build_adaptive_staged_fine_lattice_lag_limit`` whose grown margin and speed limit under
+    observation noise are each lot's own (``RobustAdaptivePlanner(noise_per_row=True)``), on
+    every lot: the same planner for a lot alone and for a lot planned beside others."""
+    return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, fine_lattice=True,
+                                    lag_speed_limit=LAG_SPEED_LIMIT if enters_sideways(ctx.env) else None,
+                                    noise_per_row=True)
 
 
 def build_adaptive_staged_noisy_centre(ctx: MethodContext):
@@ -644,6 +659,11 @@ ADAPTIVE_METHODS = (
            "1.5 m/s on each lot whose set admits an actuator lag over 0.2 s; unchanged elsewhere (the main job's "
            "default since 0.17)",
            build=build_adaptive_staged_fine_lattice_lag_limit, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise",
+           "adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit whose footprint margin "
+           "and speed limit under observation noise follow each lot's own filtered deviation, not the largest of "
+           "the lots planned beside it",
+           build=build_adaptive_own_noise, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/noisy-centre", "adaptive+robust/half-radius/"
            "wide-margin/safe-stop/staged planning on the estimate alone where observation noise is seen; the margin "
            "still covers the pose", build=build_adaptive_staged_noisy_centre, prepare=prepare_adaptive,

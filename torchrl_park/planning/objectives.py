@@ -203,21 +203,28 @@ def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None)
     terminal = planner._terminal_cost(states[0, ..., -1, :])  # [B, N]
     score = getattr(planner, "safe_nominal_score", safe_nominal_return)  # a PlannerBase's, eager or compiled
     return score(states, goal, obstacles, mask, cost, terminal, hull_crash,
-                 row_speed_limit=getattr(planner, "row_speed_limit", None))
+                 row_speed_limit=getattr(planner, "row_speed_limit", None),
+                 row_margin=getattr(planner, "row_margin", None))
 
 
 def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None,
-                        row_speed_limit=None) -> torch.Tensor:
+                        row_speed_limit=None, row_margin=None) -> torch.Tensor:
     """The arithmetic of :func:`safe_nominal_scores` on already culled ``obstacles`` and the
     nominal member's cost-to-go ``terminal [B, N]``; ``row_speed_limit [B]`` (inf where none):
-    each row's own speed limit besides the cost's (``step_reward``). Eager also on the compiled
-    path (``planning.compiled.score_functions``)."""
+    each row's own speed limit besides the cost's (``step_reward``); ``row_margin [B]``: each
+    row's footprint margin (m) instead of ``cost.safety_margin`` (culled at that one, so it
+    must be the largest). Eager also on the compiled path (``planning.compiled.score_functions``)."""
     nominal = states[0]  # [B, N, H, 6]
     rows = None if row_speed_limit is None else row_speed_limit[:, None, None]
     rewards = step_reward(nominal, goal[:, None, None, :], cost, rows)  # [B, N, H]
     crashed = None
     if obstacles is not None and cost.collision:
-        hit = collides(states, obstacles[:, None, None], None if mask is None else mask[:, None, None], cost)
+        size = None
+        if row_margin is not None:  # [B] -> [B, 1, 1], broadcast over members, candidates, steps
+            margin = row_margin.to(states.dtype)[:, None, None]
+            size = (cost.car_length + 2 * margin, cost.car_width + 2 * margin)
+        hit = collides(states, obstacles[:, None, None], None if mask is None else mask[:, None, None], cost,
+                       size=size)
         crashed = hit.any(0)  # [B, N, H]: any member touching is a crash
     if hull_crash is not None:
         m = hull_crash.shape[-1]

@@ -10,8 +10,10 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
    where the innovations show observation noise, the planner plans from a filtered state with
    the footprint margin grown by ``MARGIN_SIGMAS`` of its standard deviation (``filter_state``)
    and, with ``noisy_speed_limit``, plans slower than that limit (``CostConfig.speed_limit``);
-   with ``lag_speed_limit``, it plans slower than that limit on each row whose set admits an
-   actuator lag over ``LAG_LIMIT_ABOVE`` (``row_speed_limit``);
+   both for the whole batch at its largest deviation, or with ``noise_per_row`` each row at its
+   own (``row_margin``, ``row_speed_limit``); with ``lag_speed_limit``, it plans slower than
+   that limit on each row whose set admits an actuator lag over ``LAG_LIMIT_ABOVE``
+   (``row_speed_limit``);
 2. the planner's model becomes the current model set (``AdaptiveCarSet.model_set()``: the
    estimate first, then the set's points, each carrying the row's actuator state);
 3. CEM plans against it with ``SafeNominal`` by default: a candidate crashes when *any*
@@ -234,6 +236,13 @@ class RobustAdaptivePlanner(_TransitionMemory):
         reserve: the predicted acceleration commands after the first step held within
             ±(1 - reserve) (``models.greybox.hold_reserve``): what the feedback of tracking
             members may add, and the real car keeps for its corrections; 0: the whole range.
+        noise_per_row: the grown margin and ``noisy_speed_limit`` of each row from its own
+            filtered position's deviation (``row_margin``, ``row_speed_limit``; the cost's margin
+            is the largest row's, for what reads one number: the obstacles' culling, the hull
+            check); False: the batch's largest deviation for every row. Why: lots planned side by
+            side are different cars with different filters, and at observation noise 0.15 one
+            row's deviation of 0.075 m grew every row's margin to 0.28 m where their own (0.035-
+            0.05 m) asks for 0.16-0.2 m: a car's plans depended on which lots shared its batch.
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -250,7 +259,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  relax_margin: bool = False, lattice_margin: bool = False,
                  staging_distance: float | None = None, staging_release: tuple[float, float] = STAGING_REACHED,
                  tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
-                 lag_speed_limit: float | None = None, compile=False):
+                 lag_speed_limit: float | None = None, noise_per_row: bool = False, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -267,9 +276,17 @@ class RobustAdaptivePlanner(_TransitionMemory):
         if self.lag_speed_limit is not None and objective is not None and not isinstance(objective, SafeNominal):
             raise ValueError(f"lag_speed_limit needs the SafeNominal objective (its score applies a limit per "
                              f"row), got objective={objective!r}")
+        if not isinstance(noise_per_row, bool):
+            raise TypeError(f"noise_per_row must be a bool, got {type(noise_per_row).__name__}")
+        self.noise_per_row = noise_per_row
+        self.row_margin: torch.Tensor | None = None
+        """``noise_per_row``: ``[B]`` each row's footprint margin this decision (m), None where
+        the cost's one margin holds for every row."""
         self.row_speed_limit: torch.Tensor | None = None
         """``[B]`` this decision's speed limit per row (inf where none; None: no row limited):
-        ``lag_speed_limit`` where the row's set admits a long lag."""
+        ``lag_speed_limit`` where the row's set admits a long lag and, with ``noise_per_row``,
+        ``noisy_speed_limit`` where the row's filtered position deviates by over
+        ``NOISY_POSITION_STD`` (the lower of the two where both hold)."""
         if isinstance(margin_sigmas, bool) or not isinstance(margin_sigmas, (int, float)) or not (
                 0.0 <= margin_sigmas < math.inf):
             raise ValueError(f"margin_sigmas must be a finite number >= 0, got {margin_sigmas!r}")
@@ -400,23 +417,36 @@ class RobustAdaptivePlanner(_TransitionMemory):
 
     def _position_std(self) -> float:
         """The filtered position's standard deviation, the largest over the rows (0 without the filter)."""
-        return float(self.adaptive.position_std().max()) if self.adaptive.filter_state else 0.0
+        return float(self._row_position_std().max()) if self.adaptive.filter_state else 0.0
+
+    def _row_position_std(self) -> torch.Tensor:
+        """``[B]``: each row's filtered position's standard deviation (0 without the filter)."""
+        if not self.adaptive.filter_state:
+            return torch.zeros(self.adaptive.batch_size, dtype=torch.float64)
+        return self.adaptive.position_std()
 
     def _set_max_lag(self) -> torch.Tensor:
         """``[B]``: each row's longest actuator lag (s) over the current model set's members."""
         return physical_parameters(self.model.theta, self.model.config)["actuation_lag"].amax(0)
 
-    def _margin_factor(self, std: float) -> float:
-        """Standard deviations the margin grows by at a filtered-position deviation ``std``:
-        ``noisy_margin_sigmas`` above ``NOISY_POSITION_STD`` where set, else ``margin_sigmas``."""
+    def _margin_factor(self, std):
+        """Standard deviations the margin grows by at a filtered-position deviation ``std`` (a
+        float, or a ``[B]`` tensor: one factor per row): ``noisy_margin_sigmas`` above
+        ``NOISY_POSITION_STD`` where set, else ``margin_sigmas``."""
+        if torch.is_tensor(std):
+            if self.noisy_margin_sigmas is None:
+                return torch.full_like(std, self.margin_sigmas)
+            return torch.where(std > NOISY_POSITION_STD, self.noisy_margin_sigmas, self.margin_sigmas).to(std)
         if self.noisy_margin_sigmas is not None and std > NOISY_POSITION_STD:
             return self.noisy_margin_sigmas
         return self.margin_sigmas
 
-    def _margin_growth(self, std: float | None = None) -> float:
+    def _margin_growth(self, std=None):
         """Metres the footprint margin grows by this decision: ``_margin_factor`` standard
-        deviations of the filtered position (``std``, default ``_position_std()``)."""
-        std = self._position_std() if std is None else std
+        deviations of the filtered position (``std``: a float or ``[B]`` per row; default
+        ``_position_std()``, or each row's own with ``noise_per_row``)."""
+        if std is None:
+            std = self._row_position_std() if self.noise_per_row else self._position_std()
         return self._margin_factor(std) * std
 
     def _lattice_margin_growth(self, obs, goal, new_episode):
@@ -436,8 +466,10 @@ class RobustAdaptivePlanner(_TransitionMemory):
             return None
         b = goal.shape[0]
         cap = max(-self.cost_to_go.config.margin, 0.0)
-        growth = min(self._margin_growth(), cap) if self.adaptive.batch_size == b else 0.0
-        wanted = torch.full((b,), growth, dtype=torch.float64)
+        if self.adaptive.batch_size != b:
+            wanted = torch.zeros(b, dtype=torch.float64)
+        else:  # each row's own growth (noise_per_row) or the batch's for every row
+            wanted = torch.as_tensor(self._margin_growth(), dtype=torch.float64).clamp(max=cap).expand(b).clone()
         table = self.cost_to_go.margin_growth
         starts = self._starts(obs, goal, new_episode)
         if starts is None or table is None or table.shape != (b,):
@@ -465,15 +497,19 @@ class RobustAdaptivePlanner(_TransitionMemory):
         obs = self.adaptive.filtered(obs.to(torch.float64)).to(obs.dtype)
         # The current state is itself a set under observation noise: every footprint check of
         # this decision grows by margin_sigmas standard deviations of the filtered position.
-        std = self._position_std()
+        row_std = self._row_position_std()
+        std = float(row_std.max()) if row_std.numel() else 0.0
         changes = {"safety_margin": self.base_cost.safety_margin + self._margin_growth(std)} if std > 0.0 else {}
-        if self.noisy_speed_limit is not None and std > NOISY_POSITION_STD:
+        # With noise_per_row each row's footprint grows by its own deviation; the cost carries
+        # the largest (the same number as without it, for what reads one margin).
+        self.row_margin = self._row_margins(row_std) if changes and self.noise_per_row else None
+        if self.noisy_speed_limit is not None and std > NOISY_POSITION_STD and not self.noise_per_row:
             # ... and the car drives slower there: the pose error grows with speed (the filter
             # lags a fast car), and a lower speed also keeps the filter off the car's top speed,
             # where its clamped prediction biases the estimated speed low.
             changes["speed_limit"] = min(self.base_cost.speed_limit, self.noisy_speed_limit)
         self.cost = dataclasses.replace(self.base_cost, **changes) if changes else self.base_cost
-        self.row_speed_limit = self._lag_limited_rows()
+        self.row_speed_limit = self._row_speed_limits(row_std)
         warm = (self._prev_plan, self._prev_goal)
         plan, ok = super()._plan(obs, goal, obstacles, mask, new_episode)
         if self.relax_margin and "safety_margin" in changes and self._no_safe_plan is not None \
@@ -489,17 +525,27 @@ class RobustAdaptivePlanner(_TransitionMemory):
                              K.HULL_LO: states.amin(0), K.HULL_HI: states.amax(0), K.PLAN_STATES: states[0]}
         return plan, ok
 
-    def _lag_limited_rows(self) -> torch.Tensor | None:
-        """``lag_speed_limit`` per row: ``[B]``, the limit on the rows whose set admits a lag over
-        ``LAG_LIMIT_ABOVE`` and inf on the others; None where no row is limited. Per row, not for
-        the batch: lots planned side by side are different cars, and one lagging car's set held a
-        batch-wide limit for all ten lots at 298 of 300 decisions (0.16's unknown-car batch)."""
-        if self.lag_speed_limit is None:
+    def _row_margins(self, row_std: torch.Tensor, sigmas: float | None = None) -> torch.Tensor:
+        """``noise_per_row``: ``[B]`` each row's footprint margin (m), the cost's own plus
+        ``sigmas`` (default ``_margin_factor``) standard deviations of its filtered position."""
+        growth = self._margin_growth(row_std) if sigmas is None else sigmas * row_std
+        return (self.base_cost.safety_margin + growth).to(self.device, torch.float64)
+
+    def _row_speed_limits(self, row_std: torch.Tensor) -> torch.Tensor | None:
+        """``[B]`` each row's speed limit, inf on rows without one; None where no row is limited:
+        ``lag_speed_limit`` on the rows whose set admits a lag over ``LAG_LIMIT_ABOVE`` and, with
+        ``noise_per_row``, ``noisy_speed_limit`` on those whose filtered position deviates by over
+        ``NOISY_POSITION_STD``. Per row, not for the batch: lots planned side by side are
+        different cars, and one lagging car's set held a batch-wide limit for all ten lots at
+        298 of 300 decisions (0.16's unknown-car batch)."""
+        limit = torch.full((row_std.shape[0],), math.inf, dtype=torch.float64)
+        if self.lag_speed_limit is not None:
+            limit = torch.where(self._set_max_lag() > LAG_LIMIT_ABOVE, self.lag_speed_limit, limit)
+        if self.noise_per_row and self.noisy_speed_limit is not None:
+            limit = torch.where(row_std > NOISY_POSITION_STD, limit.clamp(max=self.noisy_speed_limit), limit)
+        if bool(torch.isinf(limit).all()):
             return None
-        lagging = self._set_max_lag() > LAG_LIMIT_ABOVE
-        if not bool(lagging.any()):
-            return None
-        return torch.where(lagging, self.lag_speed_limit, math.inf).to(self.device, torch.float64)
+        return limit.to(self.device, torch.float64)
 
     def _plan_boxed_rows_again(self, obs, goal, obstacles, mask, new_episode, plan, ok, warm, changes, std):
         """``relax_margin``: the rows where every candidate crashed at the grown margin, planned
@@ -516,7 +562,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
         results (the per-row lattice tables and model-set rows have no temporary sub-batch);
         it runs only on decisions where some row is boxed in.
         """
-        grown = self.cost
+        grown, grown_rows = self.cost, self.row_margin
+        row_std = self._row_position_std()
         for sigmas in (k for k in RELAX_SIGMAS if k < self._margin_factor(std)):
             boxed = self._no_safe_plan.clone()
             if not bool(boxed.any()):
@@ -525,6 +572,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
             self._prev_plan, self._prev_goal = warm
             self.cost = dataclasses.replace(self.base_cost, **{
                 **changes, "safety_margin": self.base_cost.safety_margin + sigmas * std})
+            if grown_rows is not None:
+                self.row_margin = torch.minimum(grown_rows, self._row_margins(row_std, sigmas))
             again, ok_again = super()._plan(obs, goal, obstacles, mask, new_episode)
             self._no_safe_plan = boxed & self._no_safe_plan
             plan = torch.where(boxed[:, None, None], again, plan)
@@ -534,7 +583,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                 self._prev_goal = torch.where(boxed[:, None], self._prev_goal, kept_goal)
             both = kept_states is not None and self.plan_states is not None
             self.plan_states = torch.where(boxed[None, :, None, None], self.plan_states, kept_states) if both else None
-        self.cost = grown
+        self.cost, self.row_margin = grown, grown_rows
         return plan, ok
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
