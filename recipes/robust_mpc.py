@@ -61,7 +61,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from torchrl_park.evaluation.experiment import ExperimentSpec
     from torchrl_park.evaluation.methods import Method
 
-DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit",
+DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise",
                    "highway": "ensemble+robust"}
 """The main job's method per env kind (README, "Robust-adaptive control on unknown cars"): on
 ParkingEnv lots the online confidence set with its self-normalised radius halved -- chosen on
@@ -81,8 +81,11 @@ margin never grows and nothing is staged. Since 0.17, on lots whose slot is ente
 (``parallel``) the cost-to-go lattice is 0.25 m with 32 headings, and a lot whose set admits an
 actuator lag over 0.2 s plans under 1.5 m/s (``/fine-lattice/lag-limit``; by a rule with a
 contact budget, 6 parallel cells x 30 from 900,000: 122 parks and 1 collision in 180 against 64
-and 1, then once on the evaluation episodes, 137 and 1 against 49 and 0); on the bay lots it
-builds the same planner as ``/staged``. On highway-env ensemble+robust: the
+and 1, then once on the evaluation episodes, 137 and 1 against 49 and 0). Since 0.18, the
+margin and speed limit under observation noise are each lot's own (``/own-noise``; they were the
+largest of the lots planned side by side; by the same rule, 6 noisy cells x 30 on both lots from
+920,000: 71 parks and 2 collisions in 180 against 54 and 2, then once on the evaluation episodes,
+79 and 1 against 54 and 1). On highway-env ensemble+robust: the
 grey-box car models ParkingEnv's car, and its calibration drives random cars, which
 highway-env cannot."""
 
@@ -92,7 +95,7 @@ class Options:
     method: str | None = None
     """A method of the catalogue (torchrl_park.evaluation.catalogue), e.g. adaptive+robust,
     ensemble+robust, prior+cem, interval, drop, notebook, oracle+cem, rs+tracker, nmpc, sac+her;
-    None = adaptive+robust/half-radius/wide-margin/safe-stop/staged on a ParkingEnv lot, ensemble+robust on parking-v0."""
+    None = DEFAULT_METHODS: adaptive+robust/.../lag-limit/own-noise on a ParkingEnv lot, ensemble+robust on parking-v0."""
     env: str = "perpendicular"
     """Where to park: a ParkingEnv scenario (empty, parallel, perpendicular, pillars) or
     parking-v0 (highway-env's parking task through HighwayParkingEnv)."""

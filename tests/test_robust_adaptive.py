@@ -313,6 +313,11 @@ def test_methods_prepare_build_and_pickle():
     assert slowed.lag_speed_limit == am.LAG_SPEED_LIMIT == 1.5 and slowed.cost_to_go.config == lattice
     on_bays = am.build_adaptive_staged_fine_lattice_lag_limit(dataclasses.replace(ctx, artifact=artifact))
     assert on_bays.lag_speed_limit is None and on_bays.base_cost == staged.base_cost  # bay lots: the default
+    own = am.build_adaptive_own_noise(dataclasses.replace(ctx, env=street, artifact=artifact))
+    assert own.noise_per_row and own.lag_speed_limit == 1.5 and own.cost_to_go.config == lattice
+    assert not slowed.noise_per_row and not staged.noise_per_row
+    own_on_bays = am.build_adaptive_own_noise(dataclasses.replace(ctx, artifact=artifact))
+    assert own_on_bays.noise_per_row and own_on_bays.base_cost == staged.base_cost
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]

@@ -390,7 +390,7 @@ while the set still admitted lags up to ~2 s: the members' collision check ends 
 and a lagging car still fast there brakes later than the plans show. On the bay lots the default has not touched under lag in any run, so it is unchanged
 there. Measured by the README's rule in 0.16 and not adopted (121 parks and 1 contact, under
 observation noise, in 180 fresh tuning episodes on ``parallel`` against the default's 50 and 0);
-per row, measured by 0.17's rule and adopted as the main job's default (122 parks and 1 contact in
+per row, measured by 0.17's rule and adopted as 0.17's main-job default (122 parks and 1 contact in
 180 fresh tuning episodes against ``/staged``'s 64 and 1; on the evaluation episodes 137 and 1
 against 49 and 0)."""
 
@@ -406,7 +406,10 @@ def build_adaptive_staged_fine_lattice_lag_limit(ctx: MethodContext):
 def build_adaptive_own_noise(ctx: MethodContext):
     """``build_adaptive_staged_fine_lattice_lag_limit`` whose grown margin and speed limit under
     observation noise are each lot's own (``RobustAdaptivePlanner(noise_per_row=True)``), on
-    every lot: the same planner for a lot alone and for a lot planned beside others."""
+    every lot: the same planner for a lot alone and for a lot planned beside others. Adopted by
+    0.18's rule as the main job's default (6 noisy cells x 30 on both lots: 71 parks and 2 contacts
+    in 180 fresh tuning episodes against 54 and 2; on the evaluation episodes 79 and 1 against 54
+    and 1)."""
     return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, fine_lattice=True,
                                     lag_speed_limit=LAG_SPEED_LIMIT if enters_sideways(ctx.env) else None,
                                     noise_per_row=True)
@@ -657,12 +660,12 @@ ADAPTIVE_METHODS = (
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit", "adaptive+robust/"
            "half-radius/wide-margin/safe-stop/staged/fine-lattice whose plans on those lots are also slowed to "
            "1.5 m/s on each lot whose set admits an actuator lag over 0.2 s; unchanged elsewhere (the main job's "
-           "default since 0.17)",
+           "default in 0.17)",
            build=build_adaptive_staged_fine_lattice_lag_limit, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise",
            "adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit whose footprint margin "
            "and speed limit under observation noise follow each lot's own filtered deviation, not the largest of "
-           "the lots planned beside it",
+           "the lots planned beside it (the main job's default since 0.18)",
            build=build_adaptive_own_noise, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/noisy-centre", "adaptive+robust/half-radius/"
            "wide-margin/safe-stop/staged planning on the estimate alone where observation noise is seen; the margin "
