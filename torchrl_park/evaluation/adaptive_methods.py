@@ -395,12 +395,13 @@ per row, measured by 0.17's rule and adopted as 0.17's main-job default (122 par
 against 49 and 0)."""
 
 
-def build_adaptive_staged_fine_lattice_lag_limit(ctx: MethodContext):
+def build_adaptive_staged_fine_lattice_lag_limit(ctx: MethodContext, **options):
     """``build_adaptive_staged_fine_lattice`` whose plans are slowed to ``LAG_SPEED_LIMIT`` where
     the set admits a long actuator lag, on the lots of ``FINE_LATTICE_SCENARIOS`` (the default's
-    planner elsewhere)."""
+    planner elsewhere). ``options``: more ``build_adaptive`` options (``/own-noise``)."""
     return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, fine_lattice=True,
-                                    lag_speed_limit=LAG_SPEED_LIMIT if enters_sideways(ctx.env) else None)
+                                    lag_speed_limit=LAG_SPEED_LIMIT if enters_sideways(ctx.env) else None,
+                                    **options)
 
 
 def build_adaptive_own_noise(ctx: MethodContext):
@@ -410,9 +411,7 @@ def build_adaptive_own_noise(ctx: MethodContext):
     0.18's rule as the main job's default (6 noisy cells x 30 on both lots: 71 parks and 2 contacts
     in 180 fresh tuning episodes against 54 and 2; on the evaluation episodes 79 and 1 against 54
     and 1)."""
-    return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, fine_lattice=True,
-                                    lag_speed_limit=LAG_SPEED_LIMIT if enters_sideways(ctx.env) else None,
-                                    noise_per_row=True)
+    return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True)
 
 
 def build_adaptive_staged_noisy_centre(ctx: MethodContext):
