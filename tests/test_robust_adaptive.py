@@ -318,6 +318,9 @@ def test_methods_prepare_build_and_pickle():
     assert not slowed.noise_per_row and not staged.noise_per_row
     own_on_bays = am.build_adaptive_own_noise(dataclasses.replace(ctx, artifact=artifact))
     assert own_on_bays.noise_per_row and own_on_bays.base_cost == staged.base_cost
+    early = am.build_adaptive_own_noise_early_limit(dataclasses.replace(ctx, env=street, artifact=artifact))
+    assert early.noise_per_row and early.noisy_speed_above == am.EARLY_LIMIT_ABOVE == 0.012
+    assert own.noisy_speed_above == 0.02 and early.lag_speed_limit == 1.5
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]
@@ -516,6 +519,13 @@ def test_noise_per_row_keeps_a_clean_lot_at_its_own_margin_beside_a_noisy_one(pr
     assert cost.safety_margin == pytest.approx(base + MARGIN_SIGMAS * float(std.max()))
     with pytest.raises(TypeError, match="noise_per_row"):
         _planner(prior, noise_per_row=1)
+    # noisy_speed_above moves the limit's gate: above the noisy row's deviation, no row is slowed
+    high = _planner(prior, noisy_speed_limit=1.5, noise_per_row=True, noisy_speed_above=float(seen[True][0][0]) + 0.01)
+    assert high._row_speed_limits(seen[True][0]) is None
+    assert _planner(prior, noisy_speed_limit=1.5, noise_per_row=True)._row_speed_limits(seen[True][0])[0] == 1.5
+    for bad in (-0.1, math.inf, True, "0.01"):
+        with pytest.raises(ValueError, match="noisy_speed_above"):
+            _planner(prior, noisy_speed_above=bad)
 
 
 def test_prepare_builds_the_tables_before_the_first_decision_and_changes_no_plan(prior):

@@ -50,6 +50,8 @@ centre                       where observation noise is seen
                                                                                 speed limit under noise
                                                                                 from each lot's own
                                                                                 filtered deviation
+.../own-noise/early-limit    the same as half-radius                           own-noise; the speed
+                                                                                limit from 0.012 m
 .../staged/tracking          staged's; the members follow the estimate's      staged, released within
                              trajectory with feedback (not open loop)          1.5 m / 20 degrees
 .../staged/tracking/reserve  tracking's; later acceleration commands held     the same
@@ -242,7 +244,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    safe_stop: bool = False, lattice_margin: bool = False, staging_distance: float | None = None,
                    staging_release: tuple[float, float] | None = None,
                    tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
-                   fine_lattice: bool = False, lag_speed_limit: float | None = None, noise_per_row: bool = False):
+                   fine_lattice: bool = False, lag_speed_limit: float | None = None, noise_per_row: bool = False,
+                   noisy_speed_above: float | None = None):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
@@ -257,7 +260,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     ``fine_lattice``: the cost-to-go lattice of ``lattice_cost`` (finer on ``FINE_LATTICE_SCENARIOS``);
     ``lag_speed_limit``: the plans slowed to this where the set admits a long actuator lag
     (``RobustAdaptivePlanner(lag_speed_limit=...)``); ``noise_per_row``: that margin and limit
-    under observation noise from each lot's own filtered deviation (``RobustAdaptivePlanner(noise_per_row=True)``)."""
+    under observation noise from each lot's own filtered deviation (``RobustAdaptivePlanner(noise_per_row=True)``);
+    ``noisy_speed_above``: the deviation above which that speed limit applies (None: the planner's)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
@@ -278,7 +282,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  noise_per_row=noise_per_row,
                                  compile=ctx.compile,
                                  **({} if staging_release is None else {"staging_release": staging_release}),
-                                 **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}))
+                                 **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}),
+                                 **({} if noisy_speed_above is None else {"noisy_speed_above": noisy_speed_above}))
 
 
 def build_adaptive_full_speed(ctx: MethodContext):
@@ -412,6 +417,19 @@ def build_adaptive_own_noise(ctx: MethodContext):
     in 180 fresh tuning episodes against 54 and 2; on the evaluation episodes 79 and 1 against 54
     and 1)."""
     return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True)
+
+
+EARLY_LIMIT_ABOVE = 0.012
+"""``.../own-noise/early-limit``: the filtered deviation (m) above which a lot's plans are held
+under ``NOISY_SPEED_LIMIT``: between the noise test's false alarms on clean observations (under
+0.01 m) and a lot's own deviation at observation noise 0.05 (0.014-0.02 m where recorded), where
+the 0.02 m gate (``robust_adaptive.NOISY_POSITION_STD``) let a lot drive at the 3 m/s top speed
+into contact (0.18's evaluation contact). Chosen so, not tuned."""
+
+
+def build_adaptive_own_noise_early_limit(ctx: MethodContext):
+    """``build_adaptive_own_noise`` whose speed limit applies from ``EARLY_LIMIT_ABOVE``."""
+    return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, noisy_speed_above=EARLY_LIMIT_ABOVE)
 
 
 def build_adaptive_staged_noisy_centre(ctx: MethodContext):
@@ -666,6 +684,10 @@ ADAPTIVE_METHODS = (
            "and speed limit under observation noise follow each lot's own filtered deviation, not the largest of "
            "the lots planned beside it (the main job's default since 0.18)",
            build=build_adaptive_own_noise, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/early-limit",
+           "adaptive+robust/.../lag-limit/own-noise whose speed limit under observation noise applies from a "
+           "filtered deviation of 0.012 m (not 0.02 m)",
+           build=build_adaptive_own_noise_early_limit, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/noisy-centre", "adaptive+robust/half-radius/"
            "wide-margin/safe-stop/staged planning on the estimate alone where observation noise is seen; the margin "
            "still covers the pose", build=build_adaptive_staged_noisy_centre, prepare=prepare_adaptive,

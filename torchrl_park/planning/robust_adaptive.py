@@ -243,6 +243,9 @@ class RobustAdaptivePlanner(_TransitionMemory):
             side are different cars with different filters, and at observation noise 0.15 one
             row's deviation of 0.075 m grew every row's margin to 0.28 m where their own (0.035-
             0.05 m) asks for 0.16-0.2 m: a car's plans depended on which lots shared its batch.
+        noisy_speed_above: ``noisy_speed_limit`` applies where the filtered position's deviation
+            (the row's own with ``noise_per_row``, else the batch's largest) exceeds this (m;
+            default ``NOISY_POSITION_STD``).
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -259,7 +262,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  relax_margin: bool = False, lattice_margin: bool = False,
                  staging_distance: float | None = None, staging_release: tuple[float, float] = STAGING_REACHED,
                  tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
-                 lag_speed_limit: float | None = None, noise_per_row: bool = False, compile=False):
+                 lag_speed_limit: float | None = None, noise_per_row: bool = False,
+                 noisy_speed_above: float = NOISY_POSITION_STD, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -279,6 +283,10 @@ class RobustAdaptivePlanner(_TransitionMemory):
         if not isinstance(noise_per_row, bool):
             raise TypeError(f"noise_per_row must be a bool, got {type(noise_per_row).__name__}")
         self.noise_per_row = noise_per_row
+        if isinstance(noisy_speed_above, bool) or not isinstance(noisy_speed_above, (int, float)) or not (
+                0.0 <= noisy_speed_above < math.inf):
+            raise ValueError(f"noisy_speed_above must be a finite number >= 0 (m), got {noisy_speed_above!r}")
+        self.noisy_speed_above = float(noisy_speed_above)
         self.row_margin: torch.Tensor | None = None
         """``noise_per_row``: ``[B]`` each row's footprint margin this decision (m), None where
         the cost's one margin holds for every row."""
@@ -286,7 +294,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         """``[B]`` this decision's speed limit per row (inf where none; None: no row limited):
         ``lag_speed_limit`` where the row's set admits a long lag and, with ``noise_per_row``,
         ``noisy_speed_limit`` where the row's filtered position deviates by over
-        ``NOISY_POSITION_STD`` (the lower of the two where both hold)."""
+        ``noisy_speed_above`` (the lower of the two where both hold)."""
         if isinstance(margin_sigmas, bool) or not isinstance(margin_sigmas, (int, float)) or not (
                 0.0 <= margin_sigmas < math.inf):
             raise ValueError(f"margin_sigmas must be a finite number >= 0, got {margin_sigmas!r}")
@@ -503,7 +511,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         # With noise_per_row each row's footprint grows by its own deviation; the cost carries
         # the largest (the same number as without it, for what reads one margin).
         self.row_margin = self._row_margins(row_std) if changes and self.noise_per_row else None
-        if self.noisy_speed_limit is not None and std > NOISY_POSITION_STD and not self.noise_per_row:
+        if self.noisy_speed_limit is not None and std > self.noisy_speed_above and not self.noise_per_row:
             # ... and the car drives slower there: the pose error grows with speed (the filter
             # lags a fast car), and a lower speed also keeps the filter off the car's top speed,
             # where its clamped prediction biases the estimated speed low.
@@ -535,14 +543,14 @@ class RobustAdaptivePlanner(_TransitionMemory):
         """``[B]`` each row's speed limit, inf on rows without one; None where no row is limited:
         ``lag_speed_limit`` on the rows whose set admits a lag over ``LAG_LIMIT_ABOVE`` and, with
         ``noise_per_row``, ``noisy_speed_limit`` on those whose filtered position deviates by over
-        ``NOISY_POSITION_STD``. Per row, not for the batch: lots planned side by side are
+        ``noisy_speed_above``. Per row, not for the batch: lots planned side by side are
         different cars, and one lagging car's set held a batch-wide limit for all ten lots at
         298 of 300 decisions (0.16's unknown-car batch)."""
         limit = torch.full((row_std.shape[0],), math.inf, dtype=torch.float64)
         if self.lag_speed_limit is not None:
             limit = torch.where(self._set_max_lag() > LAG_LIMIT_ABOVE, self.lag_speed_limit, limit)
         if self.noise_per_row and self.noisy_speed_limit is not None:
-            limit = torch.where(row_std > NOISY_POSITION_STD, limit.clamp(max=self.noisy_speed_limit), limit)
+            limit = torch.where(row_std > self.noisy_speed_above, limit.clamp(max=self.noisy_speed_limit), limit)
         if bool(torch.isinf(limit).all()):
             return None
         return limit.to(self.device, torch.float64)
