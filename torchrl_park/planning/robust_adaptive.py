@@ -425,7 +425,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
 
     def _position_std(self) -> float:
         """The filtered position's standard deviation, the largest over the rows (0 without the filter)."""
-        return float(self._row_position_std().max()) if self.adaptive.filter_state else 0.0
+        return float(self._row_position_std().max())
 
     def _row_position_std(self) -> torch.Tensor:
         """``[B]``: each row's filtered position's standard deviation (0 without the filter)."""
@@ -506,7 +506,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         # The current state is itself a set under observation noise: every footprint check of
         # this decision grows by margin_sigmas standard deviations of the filtered position.
         row_std = self._row_position_std()
-        std = float(row_std.max()) if row_std.numel() else 0.0
+        std = float(row_std.max())
         changes = {"safety_margin": self.base_cost.safety_margin + self._margin_growth(std)} if std > 0.0 else {}
         # With noise_per_row each row's footprint grows by its own deviation; the cost carries
         # the largest (the same number as without it, for what reads one margin).
@@ -523,7 +523,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         if self.relax_margin and "safety_margin" in changes and self._no_safe_plan is not None \
                 and bool(self._no_safe_plan.any()):
             plan, ok = self._plan_boxed_rows_again(obs, goal, obstacles, mask, new_episode, plan, ok, warm,
-                                                   changes, std)
+                                                   changes, row_std)
         if self.write_set:
             lo, hi = self.adaptive.parameter_box()
             states = self.plan_states  # [K, B, H, 6]: the plan's own rollout, kept by the CEM
@@ -546,16 +546,19 @@ class RobustAdaptivePlanner(_TransitionMemory):
         ``noisy_speed_above``. Per row, not for the batch: lots planned side by side are
         different cars, and one lagging car's set held a batch-wide limit for all ten lots at
         298 of 300 decisions (0.16's unknown-car batch)."""
+        noisy = self.noise_per_row and self.noisy_speed_limit is not None
+        if self.lag_speed_limit is None and not noisy:
+            return None
         limit = torch.full((row_std.shape[0],), math.inf, dtype=torch.float64)
         if self.lag_speed_limit is not None:
             limit = torch.where(self._set_max_lag() > LAG_LIMIT_ABOVE, self.lag_speed_limit, limit)
-        if self.noise_per_row and self.noisy_speed_limit is not None:
+        if noisy:
             limit = torch.where(row_std > self.noisy_speed_above, limit.clamp(max=self.noisy_speed_limit), limit)
         if bool(torch.isinf(limit).all()):
             return None
         return limit.to(self.device, torch.float64)
 
-    def _plan_boxed_rows_again(self, obs, goal, obstacles, mask, new_episode, plan, ok, warm, changes, std):
+    def _plan_boxed_rows_again(self, obs, goal, obstacles, mask, new_episode, plan, ok, warm, changes, row_std):
         """``relax_margin``: the rows where every candidate crashed at the grown margin, planned
         again from the same warm start at the smaller margins of ``RELAX_SIGMAS`` in turn (each
         rung only for the rows still boxed in).
@@ -571,7 +574,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         it runs only on decisions where some row is boxed in.
         """
         grown, grown_rows = self.cost, self.row_margin
-        row_std = self._row_position_std()
+        std = float(row_std.max())
         for sigmas in (k for k in RELAX_SIGMAS if k < self._margin_factor(std)):
             boxed = self._no_safe_plan.clone()
             if not bool(boxed.any()):
