@@ -321,6 +321,9 @@ def test_methods_prepare_build_and_pickle():
     early = am.build_adaptive_own_noise_early_limit(dataclasses.replace(ctx, env=street, artifact=artifact))
     assert early.noise_per_row and early.noisy_speed_above == am.EARLY_LIMIT_ABOVE == 0.012
     assert own.noisy_speed_above == 0.02 and early.lag_speed_limit == 1.5
+    slow = am.build_adaptive_own_noise_heavy_slow(dataclasses.replace(ctx, env=street, artifact=artifact))
+    assert slow.noise_per_row and slow.heavy_noise_limit == am.HEAVY_NOISE_LIMIT == (0.035, 1.0)
+    assert own.heavy_noise_limit is None and slow.noisy_speed_above == 0.02 and slow.lag_speed_limit == 1.5
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]
@@ -526,6 +529,20 @@ def test_noise_per_row_keeps_a_clean_lot_at_its_own_margin_beside_a_noisy_one(pr
     for bad in (-0.1, math.inf, True, "0.01"):
         with pytest.raises(ValueError, match="noisy_speed_above"):
             _planner(prior, noisy_speed_above=bad)
+    # heavy_noise_limit: a second, lower limit above a larger deviation, on that row alone
+    noisy_std = float(seen[True][0][0])
+    two = _planner(prior, noisy_speed_limit=1.5, noise_per_row=True, heavy_noise_limit=(noisy_std - 0.001, 1.0))
+    limits = two._row_speed_limits(seen[True][0])
+    assert limits[0] == 1.0 and math.isinf(limits[1])
+    one = _planner(prior, noisy_speed_limit=1.5, noise_per_row=True, heavy_noise_limit=(noisy_std + 0.001, 1.0))
+    assert one._row_speed_limits(seen[True][0])[0] == 1.5
+    alone = _planner(prior, noise_per_row=True, heavy_noise_limit=(noisy_std - 0.001, 1.0))  # without the first limit
+    assert alone._row_speed_limits(seen[True][0])[0] == 1.0
+    with pytest.raises(ValueError, match="needs noise_per_row"):
+        _planner(prior, heavy_noise_limit=(0.035, 1.0))
+    for bad in ((0.035,), (0.035, 0.0), (-0.1, 1.0), (0.035, math.inf), (True, 1.0), "0.035, 1.0"):
+        with pytest.raises(ValueError, match="heavy_noise_limit"):
+            _planner(prior, noise_per_row=True, heavy_noise_limit=bad)
 
 
 def test_prepare_builds_the_tables_before_the_first_decision_and_changes_no_plan(prior):

@@ -52,6 +52,8 @@ centre                       where observation noise is seen
                                                                                 filtered deviation
 .../own-noise/early-limit    the same as half-radius                           own-noise; the speed
                                                                                 limit from 0.012 m
+.../own-noise/heavy-slow     the same as half-radius                           own-noise; 1.0 m/s above
+                                                                                0.035 m of deviation
 .../staged/tracking          staged's; the members follow the estimate's      staged, released within
                              trajectory with feedback (not open loop)          1.5 m / 20 degrees
 .../staged/tracking/reserve  tracking's; later acceleration commands held     the same
@@ -99,7 +101,7 @@ margin by two standard deviations of it. On free-motion data at observation nois
 set then holds the true car, but it is wide (the yaw gain's standard deviation is still 1.6x
 its value after 30 s, and the self-normalised radius is ~10 of those): single-step
 differences carry little information at that noise, which is where the method still stalls
-(the better pose did not move the noisy cells: see the README).
+(the better pose did not move the noisy cells: see docs/RESULTS.md).
 
 The speed limit under observation noise (``NOISY_SPEED_LIMIT``, new in 0.6): recorded
 tuning-seed episodes at sigma 0.15 showed the contacts happening at speed with the filtered
@@ -245,7 +247,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    staging_release: tuple[float, float] | None = None,
                    tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
                    fine_lattice: bool = False, lag_speed_limit: float | None = None, noise_per_row: bool = False,
-                   noisy_speed_above: float | None = None):
+                   noisy_speed_above: float | None = None,
+                   heavy_noise_limit: tuple[float, float] | None = None):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
@@ -261,7 +264,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     ``lag_speed_limit``: the plans slowed to this where the set admits a long actuator lag
     (``RobustAdaptivePlanner(lag_speed_limit=...)``); ``noise_per_row``: that margin and limit
     under observation noise from each lot's own filtered deviation (``RobustAdaptivePlanner(noise_per_row=True)``);
-    ``noisy_speed_above``: the deviation above which that speed limit applies (None: the planner's)."""
+    ``noisy_speed_above``: the deviation above which that speed limit applies (None: the planner's);
+    ``heavy_noise_limit``: ``(deviation, speed)``, a second, lower limit above a larger deviation."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
@@ -279,7 +283,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  noisy_speed_limit=noisy_speed_limit, relax_margin=safe_stop,
                                  lattice_margin=lattice_margin, staging_distance=staging_distance,
                                  tracking=tracking, reserve=reserve, lag_speed_limit=lag_speed_limit,
-                                 noise_per_row=noise_per_row,
+                                 noise_per_row=noise_per_row, heavy_noise_limit=heavy_noise_limit,
                                  compile=ctx.compile,
                                  **({} if staging_release is None else {"staging_release": staging_release}),
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}),
@@ -353,7 +357,7 @@ of ``parallel`` with that car the lattice valued the pose beside the gap (20.6 m
 the pose 6 m ahead of it where a reverse-in starts (20.8 m; this lattice: 17.4 and 11.5 m), and
 the planner told the true car waited beside the gap in 5 of 6 (parked 0 of 6); with this lattice
 it parked 6 of 6 (and 6 of 6 nominal cars), the default 5 of 6, and with 0.5 m cells and 32
-headings the told planner 0 of 6. Measured by the README's rule in 0.15 and not adopted (121 parks
+headings the told planner 0 of 6. Measured by the rule in docs/RESULTS.md (0.15) and not adopted (121 parks
 and 3 contacts in 180 tuning episodes on ``parallel`` against the default's 52 and 2). A table takes
 ~4 s to build on one core instead of ~0.6 s (once per episode and when the estimated car's turning
 moves), so it is used where the slot is entered sideways, not on the bay lots, whose straight
@@ -393,7 +397,7 @@ LAG_SPEED_LIMIT = NOISY_SPEED_LIMIT
 contact ``/fine-lattice`` added in 0.15's tuning run came 2.1 s into a lag episode at 2.7-3 m/s,
 while the set still admitted lags up to ~2 s: the members' collision check ends with the horizon,
 and a lagging car still fast there brakes later than the plans show. On the bay lots the default has not touched under lag in any run, so it is unchanged
-there. Measured by the README's rule in 0.16 and not adopted (121 parks and 1 contact, under
+there. Measured by the rule in docs/RESULTS.md (0.16) and not adopted (121 parks and 1 contact, under
 observation noise, in 180 fresh tuning episodes on ``parallel`` against the default's 50 and 0);
 per row, measured by 0.17's rule and adopted as 0.17's main-job default (122 parks and 1 contact in
 180 fresh tuning episodes against ``/staged``'s 64 and 1; on the evaluation episodes 137 and 1
@@ -424,12 +428,28 @@ EARLY_LIMIT_ABOVE = 0.012
 under ``NOISY_SPEED_LIMIT``: between the noise test's false alarms on clean observations (under
 0.01 m) and a lot's own deviation at observation noise 0.05 (0.014-0.02 m where recorded), where
 the 0.02 m gate (``robust_adaptive.NOISY_POSITION_STD``) let a lot drive at the 3 m/s top speed
-into contact (0.18's evaluation contact). Chosen so, not tuned."""
+into contact (0.18's evaluation contact). Chosen so, not tuned. Measured by 0.18's rule in 0.18.1 and
+not adopted: 67 parks and 3 contacts in 180 fresh tuning episodes against the default's 81 and 4
+(the earlier limit slows more cars at observation noise 0.05 into timeouts)."""
 
 
 def build_adaptive_own_noise_early_limit(ctx: MethodContext):
     """``build_adaptive_own_noise`` whose speed limit applies from ``EARLY_LIMIT_ABOVE``."""
     return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, noisy_speed_above=EARLY_LIMIT_ABOVE)
+
+
+HEAVY_NOISE_LIMIT = (0.035, 1.0)
+"""``.../own-noise/heavy-slow``: plans held under 1.0 m/s (not 1.5) on a lot whose own filtered
+position deviates by over 0.035 m: the low end of the lots' own deviations at observation noise
+0.15 (0.035-0.05 m where recorded; at 0.05 mostly 0.014-0.02). Why: 0.18.1's replay of the
+default's three contacts at 0.15 on `parallel` -- the worst footprint corner 0.34-0.41 m from
+where the planner put it in two of them, twice the lot's margin, and two at 1.2-1.3 m/s. Chosen
+so, not tuned."""
+
+
+def build_adaptive_own_noise_heavy_slow(ctx: MethodContext):
+    """``build_adaptive_own_noise`` with the second, lower limit ``HEAVY_NOISE_LIMIT``."""
+    return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, heavy_noise_limit=HEAVY_NOISE_LIMIT)
 
 
 def build_adaptive_staged_noisy_centre(ctx: MethodContext):
@@ -498,7 +518,7 @@ def build_adaptive_staged_offline_car(ctx: MethodContext):
     added for that noise were gone (the grown margin, the speed limit, the set's members, this
     episode's own fit): no park in 4 episodes with any one or two of them removed, 12 of 14 with all
     four (the offline data at full weight from the first decision), and with only this episode's
-    noisy fit left, 1 park and 6 contacts in 10 (README, 0.14)."""
+    noisy fit left, 1 park and 6 contacts in 10 (docs/RESULTS.md, 0.14)."""
     from torchrl_park.planning.robust_adaptive import NOISY_POSITION_STD
 
     return build_adaptive(ctx, radius_scale=HALF_RADIUS, margin_sigmas=0.0, safe_stop=True,
@@ -688,6 +708,10 @@ ADAPTIVE_METHODS = (
            "adaptive+robust/.../lag-limit/own-noise whose speed limit under observation noise applies from a "
            "filtered deviation of 0.012 m (not 0.02 m)",
            build=build_adaptive_own_noise_early_limit, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/heavy-slow",
+           "adaptive+robust/.../lag-limit/own-noise whose plans are held under 1.0 m/s (not 1.5) where a lot's own "
+           "filtered deviation exceeds 0.035 m (observation noise 0.15)",
+           build=build_adaptive_own_noise_heavy_slow, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/noisy-centre", "adaptive+robust/half-radius/"
            "wide-margin/safe-stop/staged planning on the estimate alone where observation noise is seen; the margin "
            "still covers the pose", build=build_adaptive_staged_noisy_centre, prepare=prepare_adaptive,

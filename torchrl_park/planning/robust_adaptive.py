@@ -131,6 +131,20 @@ def _optional_speed_limit(name: str, value) -> float | None:
     return None if value is None else float(value)
 
 
+def _heavy_noise_limit(value, noise_per_row: bool) -> tuple[float, float] | None:
+    """``value`` as the ``heavy_noise_limit`` option: None, or ``(deviation >= 0 m, speed > 0 m/s)``."""
+    if value is None:
+        return None
+    if (not isinstance(value, (tuple, list)) or len(value) != 2
+            or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)
+            or not (0.0 <= value[0] < math.inf and 0.0 < value[1] < math.inf)):
+        raise ValueError(f"heavy_noise_limit must be None or (deviation >= 0 m, speed > 0 m/s), both finite, "
+                         f"got {value!r}")
+    if not noise_per_row:
+        raise ValueError("heavy_noise_limit needs noise_per_row=True (it limits each row on its own deviation)")
+    return float(value[0]), float(value[1])
+
+
 class _TransitionMemory(CEMPlanner):
     """What both planners share: the previous observation / goal / action of every row."""
 
@@ -246,6 +260,11 @@ class RobustAdaptivePlanner(_TransitionMemory):
         noisy_speed_above: ``noisy_speed_limit`` applies where the filtered position's deviation
             (the row's own with ``noise_per_row``, else the batch's largest) exceeds this (m;
             default ``NOISY_POSITION_STD``).
+        heavy_noise_limit: ``(deviation, speed)``, a second, lower limit (m/s) on the rows whose
+            own filtered position deviates by over ``deviation`` (m); needs ``noise_per_row``.
+            None: no second limit. Why: at observation noise 0.15 the footprint's corners are
+            off by 2.6x the position's error (the heading's error, 2.5 m from the centre), and
+            contacts came at 1.2-1.3 m/s, under the one limit.
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -263,7 +282,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  staging_distance: float | None = None, staging_release: tuple[float, float] = STAGING_REACHED,
                  tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
                  lag_speed_limit: float | None = None, noise_per_row: bool = False,
-                 noisy_speed_above: float = NOISY_POSITION_STD, compile=False):
+                 noisy_speed_above: float = NOISY_POSITION_STD,
+                 heavy_noise_limit: tuple[float, float] | None = None, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -287,6 +307,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                 0.0 <= noisy_speed_above < math.inf):
             raise ValueError(f"noisy_speed_above must be a finite number >= 0 (m), got {noisy_speed_above!r}")
         self.noisy_speed_above = float(noisy_speed_above)
+        self.heavy_noise_limit = _heavy_noise_limit(heavy_noise_limit, noise_per_row)
         self.row_margin: torch.Tensor | None = None
         """``noise_per_row``: ``[B]`` each row's footprint margin this decision (m), None where
         the cost's one margin holds for every row."""
@@ -364,7 +385,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         neighbour), the goal elsewhere.
         Why: under observation noise the car checked for contact is 0.15-0.2 m fatter than the
         real one, and most timeouts ended at a bay's mouth on a diagonal the car could not
-        straighten from (see the README's 0.11 section); square in front of the bay first, it
+        straighten from (see docs/RESULTS.md, 0.11); square in front of the bay first, it
         drives straight in. 0.11's version also released a car nearer the goal than the pose,
         at any heading: in both of its contacts on tuning episodes that let a car 20 degrees or
         more askew swing in on a diagonal. The switch is not a new episode (``_starts`` keeps
@@ -466,7 +487,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         mouth the car stalls where that path is blocked to it (on tuning episodes of the
         observation-noise condition most timeouts ended at the mouth 20 degrees or more off the
         bay, with safe plans available and none closer within the horizon). Measured in 0.11 and
-        not adopted (the README's table: one more contact, 2-3 more parks of 180). The growth stops at
+        not adopted (docs/RESULTS.md's table: one more contact, 2-3 more parks of 180). The growth stops at
         the real footprint (lattice margin 0): the slimmer lattice car is the coarse grid's
         allowance, and the filter's deviation starts high when the noise test fires (0.1-0.16 m
         for ~1.5 s, margins of 0.3-0.5 m), which would otherwise rebuild the tables several times."""
@@ -547,13 +568,16 @@ class RobustAdaptivePlanner(_TransitionMemory):
         different cars, and one lagging car's set held a batch-wide limit for all ten lots at
         298 of 300 decisions (0.16's unknown-car batch)."""
         noisy = self.noise_per_row and self.noisy_speed_limit is not None
-        if self.lag_speed_limit is None and not noisy:
+        if self.lag_speed_limit is None and not noisy and self.heavy_noise_limit is None:
             return None
         limit = torch.full((row_std.shape[0],), math.inf, dtype=torch.float64)
         if self.lag_speed_limit is not None:
             limit = torch.where(self._set_max_lag() > LAG_LIMIT_ABOVE, self.lag_speed_limit, limit)
         if noisy:
             limit = torch.where(row_std > self.noisy_speed_above, limit.clamp(max=self.noisy_speed_limit), limit)
+        if self.heavy_noise_limit is not None:
+            above, speed = self.heavy_noise_limit
+            limit = torch.where(row_std > above, limit.clamp(max=speed), limit)
         if bool(torch.isinf(limit).all()):
             return None
         return limit.to(self.device, torch.float64)
