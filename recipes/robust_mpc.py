@@ -63,13 +63,13 @@ if TYPE_CHECKING:  # pragma: no cover
 
 DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise",
                    "highway": "ensemble+robust"}
-"""The main job's method per env kind (README, "Robust-adaptive control on unknown cars"): on
+"""The main job's method per env kind (docs/RESULTS.md, "How the main job's default got here"): on
 ParkingEnv lots the online confidence set with its self-normalised radius halved -- chosen on
 tuning episodes only (12 cells x 30, env seeds from 700,000: as many collisions as the full
 radius, 7 in 360, and 292 parks against 276) -- and, since 0.9, its footprint margin under
 observation noise at 3 rather than 2 standard deviations of the filtered position, chosen by a
 rule stated before the run on fresh tuning episodes (3 noisy cells x 30 from 720,000: 3
-collisions and 45 parks in 90 against 5 and 43; the evaluation episodes show no gain, README);
+collisions and 45 parks in 90 against 5 and 43; the evaluation episodes show no gain, docs/RESULTS.md);
 since 0.10, a row that every candidate crashes at that grown margin is planned again at 1 sigma
 and at the plain margin, then brakes to a stop where that scores better (``/safe-stop``; by
 the same kind of rule on fresh tuning episodes, 7 cells x 30 from 760,000: 0 collisions and

@@ -444,7 +444,9 @@ position deviates by over 0.035 m: the low end of the lots' own deviations at ob
 0.15 (0.035-0.05 m where recorded; at 0.05 mostly 0.014-0.02). Why: 0.18.1's replay of the
 default's three contacts at 0.15 on `parallel` -- the worst footprint corner 0.34-0.41 m from
 where the planner put it in two of them, twice the lot's margin, and two at 1.2-1.3 m/s. Chosen
-so, not tuned."""
+so, not tuned. Measured by 0.18's rule in 0.18.1 and not adopted: on 90 fresh `parallel` tuning
+episodes it touched in 4 (all at observation noise 0.15, where it parked none of 30) against the
+default's 1, past the rule's budget of 3 in 180."""
 
 
 def build_adaptive_own_noise_heavy_slow(ctx: MethodContext):

@@ -242,7 +242,7 @@ class AdaptiveCarSet:
         wide; counted against the offline data at full weight they still move the estimate,
         but no longer make it. On development episodes of ``parallel`` under observation noise
         this episode's fit alone, planned on without the set, the grown margin or the speed
-        limit, touched in 6 of 10; with the offline data at full weight, in none (README, 0.14)."""
+        limit, touched in 6 of 10; with the offline data at full weight, in none (docs/RESULTS.md, 0.14)."""
         p = self.estimator.dim
         gram = self.prior.gram.expand(self.batch_size, p, p)
         moment = self.prior.moment.expand(self.batch_size, p)

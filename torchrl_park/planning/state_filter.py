@@ -13,7 +13,7 @@ the grey-box parameters, constant in the prediction) and the env's six observed 
 actuators' steering. ``AdaptiveCarSet`` uses them as a "consider" filter: each step starts
 from the set's estimate and covariance, so the parameters' doubt widens the prediction while
 the set alone learns them. (Letting the filter re-estimate them -- joint state-parameter
-estimation -- was tried and not kept: see the README's robust-adaptive section.) Jacobians of the prediction are
+estimation -- was tried and not kept: see docs/RESULTS.md, robust-adaptive control.) Jacobians of the prediction are
 central differences of ``greybox_step`` (one batched call), so the filter follows any change of
 the grey-box step without a hand-derived derivative; the observation's are analytic.
 """
