@@ -131,18 +131,23 @@ def _optional_speed_limit(name: str, value) -> float | None:
     return None if value is None else float(value)
 
 
+def _deviation(name: str, value) -> float:
+    """``value`` as a filtered-position deviation option: a finite number >= 0 (m)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value < math.inf:
+        raise ValueError(f"{name} must be a finite number >= 0 (m), got {value!r}")
+    return float(value)
+
+
 def _heavy_noise_limit(value, noise_per_row: bool) -> tuple[float, float] | None:
     """``value`` as the ``heavy_noise_limit`` option: None, or ``(deviation >= 0 m, speed > 0 m/s)``."""
     if value is None:
         return None
-    if (not isinstance(value, (tuple, list)) or len(value) != 2
-            or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)
-            or not (0.0 <= value[0] < math.inf and 0.0 < value[1] < math.inf)):
-        raise ValueError(f"heavy_noise_limit must be None or (deviation >= 0 m, speed > 0 m/s), both finite, "
-                         f"got {value!r}")
+    if not isinstance(value, (tuple, list)) or len(value) != 2 or value[1] is None:
+        raise ValueError(f"heavy_noise_limit must be None or a pair (deviation m, speed m/s), got {value!r}")
     if not noise_per_row:
         raise ValueError("heavy_noise_limit needs noise_per_row=True (it limits each row on its own deviation)")
-    return float(value[0]), float(value[1])
+    return (_deviation("heavy_noise_limit's deviation", value[0]),
+            _optional_speed_limit("heavy_noise_limit's speed", value[1]))
 
 
 class _TransitionMemory(CEMPlanner):
@@ -303,11 +308,11 @@ class RobustAdaptivePlanner(_TransitionMemory):
         if not isinstance(noise_per_row, bool):
             raise TypeError(f"noise_per_row must be a bool, got {type(noise_per_row).__name__}")
         self.noise_per_row = noise_per_row
-        if isinstance(noisy_speed_above, bool) or not isinstance(noisy_speed_above, (int, float)) or not (
-                0.0 <= noisy_speed_above < math.inf):
-            raise ValueError(f"noisy_speed_above must be a finite number >= 0 (m), got {noisy_speed_above!r}")
-        self.noisy_speed_above = float(noisy_speed_above)
+        self.noisy_speed_above = _deviation("noisy_speed_above", noisy_speed_above)
         self.heavy_noise_limit = _heavy_noise_limit(heavy_noise_limit, noise_per_row)
+        first = (self.noisy_speed_above, self.noisy_speed_limit) if noise_per_row and self.noisy_speed_limit else None
+        self._row_noise_limits = tuple(t for t in (first, self.heavy_noise_limit) if t is not None)
+        """``noise_per_row``: the ``(deviation, speed)`` limits each row gets above its own deviation."""
         self.row_margin: torch.Tensor | None = None
         """``noise_per_row``: ``[B]`` each row's footprint margin this decision (m), None where
         the cost's one margin holds for every row."""
@@ -567,16 +572,12 @@ class RobustAdaptivePlanner(_TransitionMemory):
         ``noisy_speed_above``. Per row, not for the batch: lots planned side by side are
         different cars, and one lagging car's set held a batch-wide limit for all ten lots at
         298 of 300 decisions (0.16's unknown-car batch)."""
-        noisy = self.noise_per_row and self.noisy_speed_limit is not None
-        if self.lag_speed_limit is None and not noisy and self.heavy_noise_limit is None:
+        if self.lag_speed_limit is None and not self._row_noise_limits:
             return None
         limit = torch.full((row_std.shape[0],), math.inf, dtype=torch.float64)
         if self.lag_speed_limit is not None:
             limit = torch.where(self._set_max_lag() > LAG_LIMIT_ABOVE, self.lag_speed_limit, limit)
-        if noisy:
-            limit = torch.where(row_std > self.noisy_speed_above, limit.clamp(max=self.noisy_speed_limit), limit)
-        if self.heavy_noise_limit is not None:
-            above, speed = self.heavy_noise_limit
+        for above, speed in self._row_noise_limits:
             limit = torch.where(row_std > above, limit.clamp(max=speed), limit)
         if bool(torch.isinf(limit).all()):
             return None
