@@ -87,6 +87,10 @@ class BenchmarkOptions:
     tuning_seed: int | None = field(default=None, metadata={
         "help": "run on tuning episodes instead: env seeds tuning_seed + i, inside the tuning range "
                 "(every training seed on the same ones); for choosing settings, never for reporting"})
+    planner_seed: int | None = field(default=None, metadata={
+        "help": "seed of the policies' own sampling (the planners' draws) instead of the training seed; "
+                "the fitted models and the episodes stay the same, so a re-run shows how much of a "
+                "cell's count is the planner's own chance (default: the training seed)"})
     episodes: int | None = field(default=None, metadata={
         "help": f"evaluation episodes per job (default: {FULL_EPISODES}; quick: 4)"})
     headline_episodes: int | None = field(default=None, metadata={
@@ -166,6 +170,7 @@ def check_options(options: BenchmarkOptions) -> None:
         V.positive_int(name, getattr(options, name), none=True)
     V.integer("suite_seeds", options.suite_seeds, 0, none=True)
     V.seed("first_seed", options.first_seed)
+    V.integer("planner_seed", options.planner_seed, 0, none=True)
     V.real("max_seconds", options.max_seconds, 0.0, none=True)
     V.integer("trajectories", options.trajectories, 0)
     V.choice("backend", options.backend, BACKENDS)
@@ -288,7 +293,9 @@ def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -
          "episodes run to the env's own limit"),
         f"; {options.episodes_per_batch} episodes per batch (planning ms is then the time of one "
         "batched call for the episodes still running); rollouts "
-        f"{'compiled (torch.compile)' if options.compile else 'eager'}.", "",
+        f"{'compiled (torch.compile)' if options.compile else 'eager'}"
+        + (f"; planner seed {options.planner_seed} (not the training seed)" if options.planner_seed is not None else "")
+        + ".", "",
         f"Envs: {options.envs}. Conditions: {', '.join(sorted({r.job.perturbation.name for r in results}))}.", "",
         "Rates: percentage [95% Wilson interval]; times and errors: median [IQR]. `strict` is "
         "ParkingEnv's strict test (on highway-env: `is_success_strict`); smoothness in normalised "
@@ -360,7 +367,8 @@ def build_jobs(options: BenchmarkOptions) -> list:
     envs = _names(options.envs)
     tuning = {} if options.tuning_seed is None else {"eval_seed": options.tuning_seed}
     jobs = make_grid(methods, envs, seeds, suite, num_episodes=options.episodes, quick=options.quick,
-                     episodes_per_batch=options.episodes_per_batch, compile=options.compile, **tuning)
+                     episodes_per_batch=options.episodes_per_batch, compile=options.compile,
+                     planner_seed=options.planner_seed, **tuning)
     if not jobs:
         raise ValueError("the grid is empty: no method supports the chosen envs")
     suite_envs = set(_names(options.suite_envs) or envs)

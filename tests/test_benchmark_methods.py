@@ -210,6 +210,13 @@ def test_full_mode_grid_is_the_planned_one():
                                                      "--methods", "brake", "--envs", "perpendicular"]).resolved())
     assert {j.eval_seed for j in tuning} == {500000} and {j.seed for j in tuning} == {0, 1}
     assert {range_of(j.eval_seed + j.num_episodes - 1) for j in tuning} == {"tuning"}
+    # A planner seed reaches every job and changes neither the episodes nor the training seeds.
+    reseeded = recipe.build_jobs(recipe.parse_options(["--planner-seed", "3", "--seeds", "2", "--suite-seeds", "0",
+                                                       "--methods", "brake", "--envs", "perpendicular"]).resolved())
+    plain = recipe.build_jobs(recipe.parse_options(["--seeds", "2", "--suite-seeds", "0", "--methods", "brake",
+                                                    "--envs", "perpendicular"]).resolved())
+    assert {j.planner_seed for j in reseeded} == {3} and {j.planner_seed for j in plain} == {None}
+    assert [(j.key, j.eval_seed) for j in reseeded] == [(j.key, j.eval_seed) for j in plain]
 
 
 def test_a_variant_s_trajectory_figure_lands_in_the_output_folder(tmp_path):

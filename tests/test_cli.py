@@ -64,7 +64,7 @@ BAD = {
         "--seeds -1", "--seeds 0", "--max-seconds nan", "--max-seconds -1", "--max-seconds inf",
         "--episodes 0", "--headline-episodes -3", "--episodes-per-batch 0", "--suite-seeds -1",
         "--first-seed -1", "--tuning-seed -1", "--tuning-seed 999999", "--tuning-seed 1000000",
-        "--trajectories -1", "--backend threads", "--workers 0",
+        "--planner-seed -1", "--planner-seed two", "--trajectories -1", "--backend threads", "--workers 0",
         "--methods brake,brake", "--envs garage", "--envs ,", "--perturbations windy",
         "--suite-envs pillars --envs empty", "--ray-address auto", "--method-modules no.such.module",
         "--out {file}", "--out {file}/bench", "--out " + READ_ONLY,

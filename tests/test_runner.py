@@ -239,6 +239,36 @@ def test_registry_and_grid_validation():
     assert len(grid) == 2 * 3 + 2 * 2
 
 
+def test_planner_seed_changes_only_the_policys_own_draws():
+    """``Job.planner_seed`` re-seeds the policy's sampling (a cell re-run with another planner
+    seed measures the planner's own chance) and nothing else: same episodes, same prepare key."""
+    from torchrl_park.evaluation.adaptive_methods import _cem
+    from torchrl_park.evaluation.experiment import ExperimentSpec, build_policy
+
+    factory = make_env_factory(SHORT, NOMINAL)
+
+    def first_actions(job):
+        assert job.context().sampling_seed == (job.seed if job.planner_seed is None else job.planner_seed)
+        _, rollouts = evaluate_policy(factory, METHODS["random"].build(job.context()), 2, seed=EVAL_SEED_BASE,
+                                      progress=False)
+        return [r["action"][0] for r in rollouts], _starts(rollouts)
+
+    base = Job(METHODS["random"], "perpendicular", 0)
+    other = dataclasses.replace(base, planner_seed=5)
+    (a, starts_a), (b, starts_b) = first_actions(base), first_actions(other)
+    (again, _) = first_actions(dataclasses.replace(base, planner_seed=5))
+    assert not torch.equal(a[0], b[0]) and all(torch.equal(x, y) for x, y in zip(b, again, strict=True))
+    assert all(torch.equal(x[0], y[0]) for x, y in zip(starts_a, starts_b, strict=True))  # same episodes
+    assert other.prepare_key == base.prepare_key and other.context().seed == 0
+    # The planners' samplers follow it: the adaptive builders' CEM and the experiment builder's.
+    assert _cem(other.context()).seed == 5 and _cem(base.context()).seed == 0
+    spec = env_spec("perpendicular")
+    assert build_policy(ExperimentSpec(model="oracle", planner="cem"), spec, 0, planner_seed=7).config.seed == 7
+    for bad in (-1, True, 1.5):
+        with pytest.raises(ValueError, match="Job.planner_seed"):
+            dataclasses.replace(base, planner_seed=bad)
+
+
 def build_random_twin(context):
     return build_brake(context)
 

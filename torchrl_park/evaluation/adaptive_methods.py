@@ -223,7 +223,7 @@ def _cem(ctx: MethodContext, **overrides):
     from torchrl_park.evaluation.experiment import QUICK_CEM
     from torchrl_park.planning.factory import default_cem
 
-    return default_cem("cem", seed=ctx.seed, dt=ctx.dt, **{**(QUICK_CEM if ctx.quick else {}), **overrides})
+    return default_cem("cem", seed=ctx.sampling_seed, dt=ctx.dt, **{**(QUICK_CEM if ctx.quick else {}), **overrides})
 
 
 def _fallback(ctx: MethodContext):
@@ -275,7 +275,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     cost = lattice_cost(ctx.env) if fine_lattice else CostConfig.for_env(ctx.env)
     return RobustAdaptivePlanner(fit_from_dict(ctx.artifact["fit"]), cem, cost,
                                  delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND, num_axes=NUM_AXES,
-                                 device=ctx.device, fallback=_fallback(ctx), seed=ctx.seed,
+                                 device=ctx.device, fallback=_fallback(ctx), seed=ctx.sampling_seed,
                                  online_noise=online_noise, filter_state=filter_state,
                                  adapt_cost_to_go=adapt_cost_to_go, physical_members=physical_members,
                                  radius_scale=radius_scale, noisy_radius_scale=noisy_radius_scale,

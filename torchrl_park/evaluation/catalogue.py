@@ -115,13 +115,13 @@ def report_sac_her(context: MethodContext, policy) -> dict:
 
 
 def build_random(context: MethodContext):
-    """Uniform actions in [-1, 1] (no repeat) from a generator seeded by the training seed."""
+    """Uniform actions in [-1, 1] (no repeat) from a generator seeded by the sampling seed."""
     import torch
 
     from torchrl_park.data import RandomActionRepeat
 
     return RandomActionRepeat(-torch.ones(K.ACTION_DIM), torch.ones(K.ACTION_DIM),
-                              action_repeat=1, seed=context.seed)
+                              action_repeat=1, seed=context.sampling_seed)
 
 
 def report_model_error(ctx, policy) -> dict:

@@ -285,26 +285,28 @@ def load_model(spec: ExperimentSpec, env: EnvSpec, seed: int, artifact: dict | N
 
 
 def build_policy(spec: ExperimentSpec, env: EnvSpec, seed: int, artifact: dict | None = None,
-                 quick: bool = False, device: str = "cpu", compile: bool = False):
+                 quick: bool = False, device: str = "cpu", compile: bool = False, planner_seed: int | None = None):
     """The planner of ``spec`` on its (fitted) model, with the env's cost and brake fallback;
-    ``compile``: its rollouts through ``torch.compile`` (``planning.compiled``)."""
+    ``compile``: its rollouts through ``torch.compile`` (``planning.compiled``); ``planner_seed``:
+    the seed of its sampling (None: ``seed``, the model's training seed)."""
     from torchrl_park.planning.cem import CEMConfig
     from torchrl_park.planning.factory import default_cem, default_drop, make_planner
     from torchrl_park.planning.fallback import BrakePolicy
     from torchrl_park.planning.rollout import IntervalConfig
 
     model = load_model(spec, env, seed, artifact, device)
+    sampling = seed if planner_seed is None else planner_seed
     overrides = {k: v for k, v in (("horizon", spec.horizon), ("population", spec.population),
                                    ("iterations", spec.iterations)) if v is not None}
     cem = drop = interval = None
     if spec.planner == "drop":
         drop = default_drop(env.dt, **({"budget": QUICK_DROP_BUDGET} if quick else {}))
     elif spec.cem == "notebook":
-        cem = CEMConfig.notebook(seed=seed)
+        cem = CEMConfig.notebook(seed=sampling)
     elif spec.cem == "notebook_5_steps":
-        cem = CEMConfig.notebook(seed=seed, horizon=5, action_repeat=1)
+        cem = CEMConfig.notebook(seed=sampling, horizon=5, action_repeat=1)
     else:
-        cem = default_cem(spec.planner, seed=seed, dt=env.dt, **{**(QUICK_CEM if quick else {}), **overrides})
+        cem = default_cem(spec.planner, seed=sampling, dt=env.dt, **{**(QUICK_CEM if quick else {}), **overrides})
     if spec.planner == "interval":
         eps = tuple(float(e) for e in artifact["state_epsilon"]) if spec.learned else 0.0
         interval = IntervalConfig(state_epsilon=eps)
@@ -359,4 +361,5 @@ def prepare_method(ctx: MethodContext) -> dict:
 
 
 def build_method(ctx: MethodContext):
-    return build_policy(ctx.experiment, ctx.env, ctx.seed, ctx.artifact, ctx.quick, ctx.device, ctx.compile)
+    return build_policy(ctx.experiment, ctx.env, ctx.seed, ctx.artifact, ctx.quick, ctx.device, ctx.compile,
+                        planner_seed=ctx.planner_seed)

@@ -6,14 +6,14 @@ uses too) or a pair of module-level functions ``prepare(context) -> artifact`` (
 (method, env, training seed), whatever the number of perturbations) and
 ``build(context) -> policy`` (a TensorDict module writing ``action``; ``context.artifact`` holds
 what ``prepare`` returned). Functions must be module-level, so the method pickles by reference
-into worker processes and Ray tasks, and must derive every random draw from ``context.seed``, so
-any backend reproduces the same numbers.
+into worker processes and Ray tasks, and must derive every random draw from ``context.seed`` (the
+policy's own sampling from ``context.sampling_seed``), so any backend reproduces the same numbers.
 
 The named methods of the benchmark are registered by ``torchrl_park.evaluation.catalogue``,
 which ``recipes/benchmark.py`` imports explicitly. Registering one of your own::
 
     def build_mine(ctx):
-        return MyPolicy(seed=ctx.seed)
+        return MyPolicy(seed=ctx.sampling_seed)
 
     register_method(Method("mine", "my policy", build=build_mine))
 """
@@ -39,7 +39,8 @@ class MethodContext:
     env: EnvSpec
     """The nominal env (registry spec: name, kind, decision period, car, factory)."""
     seed: int
-    """Training seed: data collection, model init, planner sampling all derive from it."""
+    """Training seed: data collection, model init and (without ``planner_seed``) planner sampling
+    derive from it."""
     experiment: ExperimentSpec | None = None
     """The method's experiment, when it is one."""
     quick: bool = False
@@ -50,6 +51,11 @@ class MethodContext:
     """Run the planner's rollouts through ``torch.compile`` (``planning.compiled``)."""
     artifact: Any = None
     """What ``prepare`` returned for this (method, env, seed); None without ``prepare``."""
+    planner_seed: int | None = None
+    """Seed of the policy's own sampling (the planner's draws) instead of the training seed;
+    None: the training seed. The fitted models and the episodes stay those of ``seed``, so a cell
+    re-run with another planner seed shows how much of its count is the planner's own chance
+    (docs/RESULTS.md, 0.18.2: one cell moves by several episodes of 30)."""
     eval_env_factory: EnvFactory | None = None
     """The job's *perturbed* env factory (None in ``prepare``): for ``report`` diagnostics such
     as the model's multi-step error under the mismatch. Collect from it with the report seeds
@@ -66,6 +72,11 @@ class MethodContext:
     @property
     def dt(self) -> float:
         return self.env.dt
+
+    @property
+    def sampling_seed(self) -> int:
+        """Seed of the policy's own random draws: ``planner_seed``, else the training seed."""
+        return self.seed if self.planner_seed is None else self.planner_seed
 
     @property
     def env_factory(self) -> EnvFactory:

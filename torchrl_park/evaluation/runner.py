@@ -52,7 +52,7 @@ class Job:
     env: str
     """One of ``ENV_NAMES``."""
     seed: int
-    """Training seed (data, model init, planner sampling)."""
+    """Training seed (data, model init, and planner sampling unless ``planner_seed`` is set)."""
     perturbation: Perturbation = NOMINAL
     """Evaluation-time change of the env."""
     num_episodes: int = 10
@@ -74,6 +74,9 @@ class Job:
     compile: bool = False
     """Run the planner's rollouts through ``torch.compile`` (``planning.compiled``; methods
     without a model rollout ignore it)."""
+    planner_seed: int | None = None
+    """Seed of the policy's own sampling instead of the training seed (``MethodContext.planner_seed``;
+    None: the training seed). The prepare phase and the episodes do not change with it."""
     artifact: Any = field(default=None, compare=False, repr=False)
     """Filled by the prepare phase of ``run_jobs``."""
 
@@ -92,6 +95,9 @@ class Job:
 
         if not isinstance(self.compile, bool):
             raise TypeError(f"Job.compile must be a bool, got {type(self.compile).__name__}")
+        if self.planner_seed is not None and (isinstance(self.planner_seed, bool)
+                                              or not isinstance(self.planner_seed, int) or self.planner_seed < 0):
+            raise ValueError(f"Job.planner_seed must be None or an int >= 0, got {self.planner_seed!r}")
         if self.max_steps is not None and (isinstance(self.max_steps, bool)
                                            or not isinstance(self.max_steps, int) or self.max_steps < 1):
             raise ValueError(f"Job.max_steps must be None or an int >= 1, got {self.max_steps!r}")
@@ -108,7 +114,7 @@ class Job:
         spec = env_spec(self.env, self.max_steps)
         return MethodContext(
             env=spec, seed=self.seed, experiment=self.method.experiment, quick=self.quick,
-            device=self.device, compile=self.compile, artifact=artifact,
+            device=self.device, compile=self.compile, artifact=artifact, planner_seed=self.planner_seed,
             eval_env_factory=spec.factory(self.perturbation) if with_eval_env else None)
 
     def eval_env_factory(self) -> EnvFactory:
