@@ -95,12 +95,10 @@ class Job:
 
         if not isinstance(self.compile, bool):
             raise TypeError(f"Job.compile must be a bool, got {type(self.compile).__name__}")
-        if self.planner_seed is not None and (isinstance(self.planner_seed, bool)
-                                              or not isinstance(self.planner_seed, int) or self.planner_seed < 0):
-            raise ValueError(f"Job.planner_seed must be None or an int >= 0, got {self.planner_seed!r}")
-        if self.max_steps is not None and (isinstance(self.max_steps, bool)
-                                           or not isinstance(self.max_steps, int) or self.max_steps < 1):
-            raise ValueError(f"Job.max_steps must be None or an int >= 1, got {self.max_steps!r}")
+        for name, least in (("planner_seed", 0), ("max_steps", 1)):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < least):
+                raise ValueError(f"Job.{name} must be None or an int >= {least}, got {value!r}")
 
     @property
     def key(self) -> tuple[str, str, int, str]:

@@ -310,7 +310,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
         self.noise_per_row = noise_per_row
         self.noisy_speed_above = _deviation("noisy_speed_above", noisy_speed_above)
         self.heavy_noise_limit = _heavy_noise_limit(heavy_noise_limit, noise_per_row)
-        first = (self.noisy_speed_above, self.noisy_speed_limit) if noise_per_row and self.noisy_speed_limit else None
+        first = (self.noisy_speed_above, self.noisy_speed_limit) \
+            if noise_per_row and self.noisy_speed_limit is not None else None
         self._row_noise_limits = tuple(t for t in (first, self.heavy_noise_limit) if t is not None)
         """``noise_per_row``: the ``(deviation, speed)`` limits each row gets above its own deviation."""
         self.row_margin: torch.Tensor | None = None
