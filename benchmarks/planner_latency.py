@@ -32,7 +32,8 @@ that rebuilds pays on top (the episode's max).
 
 ``--compile`` times each planner (nominal CEM, ``ensemble+robust``'s worst case, DROP, the
 robust-adaptive planner with its online update, at the main job's settings, and again with
-members that follow the estimate's plan (``.../staged/tracking``'s feedback), the interval
+members that follow the estimate's plan (``.../staged/tracking``'s feedback) and with the
+footprint also checked half-way through each step (``.../own-noise/mid-step``), the interval
 planner, whose boxes are not compiled) eager and compiled (``planning.compiled``: rollouts and
 scores), interleaved on the same real lots, for one lot and 10 side by side, beside the eager
 and compiled model floors (the 0.6 ensemble's and the robust-adaptive planner's grey-box set's,
@@ -390,6 +391,7 @@ def compiled_latency(args) -> None:
     from torchrl_park.evaluation.adaptive_methods import (
         DELTA,
         HALF_RADIUS,
+        MID_STEP_CHECKS,
         NOISY_SPEED_LIMIT,
         NUM_AXES,
         PRIOR_WEIGHT,
@@ -409,6 +411,7 @@ def compiled_latency(args) -> None:
     from torchrl_park.planning.compiled import step_function
     from torchrl_park.planning.factory import default_cem, default_drop, make_planner
     from torchrl_park.planning.fallback import BrakePolicy
+    from torchrl_park.planning.objectives import SafeNominal
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
     from torchrl_park.planning.rollout import IntervalConfig
 
@@ -439,6 +442,9 @@ def compiled_latency(args) -> None:
         "robust-adaptive (K=5, update incl.)": robust_adaptive,
         # the same with members that follow the estimate's plan (.../staged/tracking's feedback)
         "robust-adaptive tracking (K=5)": lambda c: robust_adaptive(c, tracking=TRACKING_GAINS),
+        # the same with each footprint also checked half-way through a step (.../own-noise/mid-step)
+        "robust-adaptive mid-step (K=5)": lambda c: robust_adaptive(
+            c, objective=SafeNominal(collision_substeps=MID_STEP_CHECKS)),
         "interval (K=5; boxes not compiled)": lambda c: make_planner(
             "interval", ensemble(5), cem=default_cem("interval", dt=spec.dt), cost=cost,
             interval=IntervalConfig(state_epsilon=0.01), fallback=fallback, compile=c),

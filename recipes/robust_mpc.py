@@ -61,7 +61,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from torchrl_park.evaluation.experiment import ExperimentSpec
     from torchrl_park.evaluation.methods import Method
 
-DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise",
+DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step",
                    "highway": "ensemble+robust"}
 """The main job's method per env kind (docs/RESULTS.md, "How the main job's default got here"): on
 ParkingEnv lots the online confidence set with its self-normalised radius halved -- chosen on
@@ -85,7 +85,12 @@ and 1, then once on the evaluation episodes, 137 and 1 against 49 and 0). Since 
 margin and speed limit under observation noise are each lot's own (``/own-noise``; they were the
 largest of the lots planned side by side; by the same rule, 6 noisy cells x 30 on both lots from
 920,000: 71 parks and 2 collisions in 180 against 54 and 2, then once on the evaluation episodes,
-79 and 1 against 54 and 1). On highway-env ensemble+robust: the
+79 and 1 against 54 and 1). Since 0.19, every member's footprint is also checked half-way
+through each predicted step (``/mid-step``: both clean-observation contacts on ``parallel`` were
+a corner cutting a parked car's corner between two checked poses at 3 m/s; by a rule written
+before the run, 6 cells x 30 on both lots from 990,000: 168 parks and 2 collisions in 180 against
+158 and 5, then once on the evaluation episodes, 167 and 2 against the default's published 165
+and 5). On highway-env ensemble+robust: the
 grey-box car models ParkingEnv's car, and its calibration drives random cars, which
 highway-env cannot."""
 
@@ -95,7 +100,7 @@ class Options:
     method: str | None = None
     """A method of the catalogue (torchrl_park.evaluation.catalogue), e.g. adaptive+robust,
     ensemble+robust, prior+cem, interval, drop, notebook, oracle+cem, rs+tracker, nmpc, sac+her;
-    None = DEFAULT_METHODS: adaptive+robust/.../lag-limit/own-noise on a ParkingEnv lot, ensemble+robust on parking-v0."""
+    None = DEFAULT_METHODS: adaptive+robust/.../lag-limit/own-noise/mid-step on a ParkingEnv lot, ensemble+robust on parking-v0."""
     env: str = "perpendicular"
     """Where to park: a ParkingEnv scenario (empty, parallel, perpendicular, pillars) or
     parking-v0 (highway-env's parking task through HighwayParkingEnv)."""

@@ -324,6 +324,9 @@ def test_methods_prepare_build_and_pickle():
     slow = am.build_adaptive_own_noise_heavy_slow(dataclasses.replace(ctx, env=street, artifact=artifact))
     assert slow.noise_per_row and slow.heavy_noise_limit == am.HEAVY_NOISE_LIMIT == (0.035, 1.0)
     assert own.heavy_noise_limit is None and slow.noisy_speed_above == 0.02 and slow.lag_speed_limit == 1.5
+    mid = am.build_adaptive_own_noise_mid_step(dataclasses.replace(ctx, env=street, artifact=artifact))
+    assert isinstance(mid.objective, SafeNominal) and mid.objective.collision_substeps == am.MID_STEP_CHECKS == 2
+    assert own.objective.collision_substeps == 1 and mid.noise_per_row and mid.lag_speed_limit == 1.5
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]
@@ -433,6 +436,47 @@ def test_safe_nominal_hull_steps_count_a_box_that_may_touch():
         SafeNominal(hull_steps=-1)
     with pytest.raises(TypeError, match="interval_model"):
         _hull_crashes(_FakePlanner(cost), obs, actions, obstacles, mask, 2)
+
+
+def test_mid_step_checks_see_a_wall_the_checked_poses_jump():
+    # A footprint (4.7 m long) whose predicted poses jump 6 m per step clears a thin wall at
+    # x = 3 at both ends of the step; with collision_substeps=2 the pose half-way touches it:
+    # a crash from that step on, for the plain margin and for a per-row one.
+    from torchrl_park.planning.cost import poses_between
+    from torchrl_park.planning.objectives import safe_nominal_scores
+
+    cost = CostConfig(cost_to_go_weight=0.0)
+    planner = _FakePlanner(cost)
+    obs = torch.tensor([[-6.0, 0.0, 0.0, 0.0, 1.0, 0.0]])
+    xs = torch.tensor([0.0, 6.0, 12.0])
+    path = torch.stack([xs, torch.zeros(3), torch.zeros(3), torch.zeros(3), torch.ones(3), torch.zeros(3)], -1)
+    states = path.expand(1, 1, 2, 3, 6).clone()  # K=1, B=1, N=2
+    states[0, 0, 1, :, 1] = 5.0  # candidate 1 drives 5 m to the side of the wall: never near it
+    goal = torch.tensor([[12.0, 0.0, 0.0, 0.0, 1.0, 0.0]])
+    wall = torch.tensor([[[3.0, 0.0, 0.1, 1.0, 1.0, 0.0]]])
+    mask = torch.ones(1, 1, dtype=torch.bool)
+    between = poses_between(obs, states, 2)
+    assert between.shape == (1, 1, 2, 3, 1, 6)
+    assert torch.allclose(between[0, 0, 0, :, 0, 0], torch.tensor([-3.0, 3.0, 9.0]))
+    plain = safe_nominal_scores(planner, states, goal, wall, mask)
+    checked = safe_nominal_scores(planner, states, goal, wall, mask, between=between)
+    clear = discounted_return(goal_reward(path, goal[0], cost), None, cost)
+    assert math.isclose(float(plain[0, 0]), float(clear), rel_tol=1e-6)  # the poses alone clear the wall
+    assert torch.equal(plain[:, 1], checked[:, 1])  # far from it, the extra poses change nothing
+    expected = discounted_return(goal_reward(path, goal[0], cost), torch.arange(3) >= 1, cost)
+    assert math.isclose(float(checked[0, 0]), float(expected), rel_tol=1e-6)  # crashed from step 1
+    planner.row_margin = torch.tensor([0.05], dtype=torch.float64)
+    assert torch.allclose(safe_nominal_scores(planner, states, goal, wall, mask, between=between), checked)
+    # The first step's poses come from the planning state: a wall between it and step 0 counts.
+    early = torch.tensor([[[-3.0, 0.0, 0.1, 1.0, 1.0, 0.0]]])
+    assert float(safe_nominal_scores(planner, states, goal, early, mask, between=between)[0, 0]) < float(
+        safe_nominal_scores(planner, states, goal, early, mask)[0, 0]) - 1.0
+    with pytest.raises(ValueError, match="collision_substeps"):
+        SafeNominal(collision_substeps=0)
+    with pytest.raises(ValueError, match="substeps"):
+        poses_between(obs, states, 1)
+    with pytest.raises(ValueError, match="start"):
+        poses_between(obs[0], states, 2)
 
 
 def test_observation_noise_grows_the_margin_and_clean_runs_keep_it(prior):

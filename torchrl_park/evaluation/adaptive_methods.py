@@ -54,6 +54,9 @@ centre                       where observation noise is seen
                                                                                 limit from 0.012 m
 .../own-noise/heavy-slow     the same as half-radius                           own-noise; 1.0 m/s above
                                                                                 0.035 m of deviation
+.../own-noise/mid-step       the same as half-radius                           own-noise; each member's
+                                                                                footprint also checked
+                                                                                half-way through a step
 .../staged/tracking          staged's; the members follow the estimate's      staged, released within
                              trajectory with feedback (not open loop)          1.5 m / 20 degrees
 .../staged/tracking/reserve  tracking's; later acceleration commands held     the same
@@ -248,7 +251,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
                    fine_lattice: bool = False, lag_speed_limit: float | None = None, noise_per_row: bool = False,
                    noisy_speed_above: float | None = None,
-                   heavy_noise_limit: tuple[float, float] | None = None):
+                   heavy_noise_limit: tuple[float, float] | None = None, collision_substeps: int = 1):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
@@ -265,9 +268,11 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     (``RobustAdaptivePlanner(lag_speed_limit=...)``); ``noise_per_row``: that margin and limit
     under observation noise from each lot's own filtered deviation (``RobustAdaptivePlanner(noise_per_row=True)``);
     ``noisy_speed_above``: the deviation above which that speed limit applies (None: the planner's);
-    ``heavy_noise_limit``: ``(deviation, speed)``, a second, lower limit above a larger deviation."""
+    ``heavy_noise_limit``: ``(deviation, speed)``, a second, lower limit above a larger deviation;
+    ``collision_substeps``: footprint checks per predicted step (``SafeNominal(collision_substeps=...)``)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
+    from torchrl_park.planning.objectives import SafeNominal
     from torchrl_park.planning.robust_adaptive import RobustAdaptivePlanner
 
     _check_artifact(ctx, "adaptive+robust")
@@ -284,6 +289,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  lattice_margin=lattice_margin, staging_distance=staging_distance,
                                  tracking=tracking, reserve=reserve, lag_speed_limit=lag_speed_limit,
                                  noise_per_row=noise_per_row, heavy_noise_limit=heavy_noise_limit,
+                                 objective=SafeNominal(collision_substeps=collision_substeps),
                                  compile=ctx.compile,
                                  **({} if staging_release is None else {"staging_release": staging_release}),
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}),
@@ -452,6 +458,23 @@ default's 1, past the rule's budget of 3 in 180."""
 def build_adaptive_own_noise_heavy_slow(ctx: MethodContext):
     """``build_adaptive_own_noise`` with the second, lower limit ``HEAVY_NOISE_LIMIT``."""
     return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, heavy_noise_limit=HEAVY_NOISE_LIMIT)
+
+
+MID_STEP_CHECKS = 2
+"""``.../own-noise/mid-step``: footprint checks per predicted 0.1 s step (the default: 1, the
+predicted pose only). Why: both `parallel` contacts of the default on clean observations in
+0.18.2's suite (max. acceleration -20% and -40%, evaluation episodes 1,000,000 and 1,000,006)
+came at the 3 m/s top speed, swinging past the parked car ahead of the gap: the plan's
+prediction was exact (0 mm error) and its poses cleared that car by 8.5-11.6 cm at both ends of
+the step, more than the 5 cm margin, while the car's corner cut the other car's corner between
+them (least clearance over the step -2.6 and -0.1 cm); a check at mid-step sees 0.3 and 1.7 cm
+there, inside the margin. Chosen so (the fewest checks that see both), not tuned."""
+
+
+def build_adaptive_own_noise_mid_step(ctx: MethodContext):
+    """``build_adaptive_own_noise`` checking every member's footprint also at mid-step
+    (``MID_STEP_CHECKS``)."""
+    return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, collision_substeps=MID_STEP_CHECKS)
 
 
 def build_adaptive_staged_noisy_centre(ctx: MethodContext):
@@ -714,6 +737,10 @@ ADAPTIVE_METHODS = (
            "adaptive+robust/.../lag-limit/own-noise whose plans are held under 1.0 m/s (not 1.5) where a lot's own "
            "filtered deviation exceeds 0.035 m (observation noise 0.15)",
            build=build_adaptive_own_noise_heavy_slow, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step",
+           "adaptive+robust/.../lag-limit/own-noise whose collision test also checks each member's footprint "
+           "half-way through every predicted step (a corner passing a corner at speed)",
+           build=build_adaptive_own_noise_mid_step, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/noisy-centre", "adaptive+robust/half-radius/"
            "wide-margin/safe-stop/staged planning on the estimate alone where observation noise is seen; the margin "
            "still covers the pose", build=build_adaptive_staged_noisy_centre, prepare=prepare_adaptive,

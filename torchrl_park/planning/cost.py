@@ -248,6 +248,26 @@ def collides(states: torch.Tensor, obstacles: torch.Tensor | None, obstacles_mas
     return boxes_overlap(boxes, obstacles, obstacles_mask)
 
 
+def poses_between(start: torch.Tensor, states: torch.Tensor, substeps: int) -> torch.Tensor:
+    """``[..., H, substeps - 1, 6]``: poses at fractions ``j / substeps`` (j = 1 .. substeps - 1)
+    of each predicted step of ``states [K, B, N, H, 6]``, the first step's from ``start [B, 6]``.
+
+    Linear in position and in ``cos h, sin h`` (the footprint re-normalises the heading): over
+    a 0.1 s step the chord is within millimetres of the arc. Why: the collision test sees only
+    the checked poses, and at 3 m/s two poses 0.3 m apart can both clear an obstacle's corner
+    that the car's corner cuts between them (two parking contacts on clean observations did).
+    """
+    if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 2:
+        raise ValueError(f"substeps must be an int >= 2, got {substeps!r}")
+    if states.dim() != 5 or start.shape != (states.shape[1], states.shape[-1]):
+        raise ValueError(f"poses_between needs start [B, 6] and states [K, B, N, H, 6], got "
+                         f"{tuple(start.shape)} and {tuple(states.shape)}")
+    first = start.to(states.dtype)[None, :, None, None, :].expand(*states.shape[:3], 1, states.shape[-1])
+    before = torch.cat([first, states[..., :-1, :]], dim=-2)
+    fractions = torch.arange(1, substeps, dtype=states.dtype, device=states.device) / substeps
+    return before[..., None, :] + fractions[:, None] * (states - before)[..., None, :]
+
+
 def collides_box(lo: torch.Tensor, hi: torch.Tensor, obstacles: torch.Tensor | None,
                  obstacles_mask: torch.Tensor | None, config: CostConfig) -> torch.Tensor:
     """Some state of the box ``[lo, hi]`` may put the footprint on an obstacle (sound, conservative)."""

@@ -30,6 +30,7 @@ from torchrl_park.planning.cost import (
     discounted_return,
     footprint_reach,
     interval_trajectory_return,
+    poses_between,
     step_reward,
     trajectory_return,
 )
@@ -152,14 +153,22 @@ class SafeNominal(Objective):
     set (their hull holds the true next state in ~8% of held-out steps, the box in 99.9%), and
     the first steps are where a touch is decided; the box grows too fast to plan a 4 s horizon
     on it (median 1.6 s position box: 2.3 m after 1 s of data, 0.8 m after 13 s).
+
+    ``collision_substeps = k > 1`` also checks every member's footprint at k - 1 poses
+    interpolated within each predicted step (the first from the planning state): at 3 m/s a
+    step moves the car 0.3 m, and a footprint corner can pass an obstacle's corner between two
+    checked poses that both clear it (``cost.poses_between``).
     """
 
     name = "safe_nominal"
 
-    def __init__(self, hull_steps: int = 0):
+    def __init__(self, hull_steps: int = 0, collision_substeps: int = 1):
         if isinstance(hull_steps, bool) or not isinstance(hull_steps, int) or hull_steps < 0:
             raise ValueError(f"hull_steps must be an int >= 0, got {hull_steps!r}")
+        if isinstance(collision_substeps, bool) or not isinstance(collision_substeps, int) or collision_substeps < 1:
+            raise ValueError(f"collision_substeps must be an int >= 1, got {collision_substeps!r}")
         self.hull_steps = hull_steps
+        self.collision_substeps = collision_substeps
 
     def check_model(self, model) -> None:
         if num_members(model) < 1:
@@ -169,13 +178,16 @@ class SafeNominal(Objective):
     def score(self, planner, obs, goal, obstacles, mask, actions):
         states = rollout_members(planner.model, obs, actions, planner.model_step)  # [K, B, N, H, 6]
         planner.scored_states = states  # a CEMPlanner keeps its plan's prediction from these
-        hull_crash = None
-        if self.hull_steps and obstacles is not None and planner.cost.collision:
-            hull_crash = _hull_crashes(planner, obs, actions, obstacles, mask, self.hull_steps)
-        return safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash)
+        hull_crash, between = None, None
+        if obstacles is not None and planner.cost.collision:
+            if self.hull_steps:
+                hull_crash = _hull_crashes(planner, obs, actions, obstacles, mask, self.hull_steps)
+            if self.collision_substeps > 1:
+                between = poses_between(obs, states, self.collision_substeps)
+        return safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash, between)
 
     def __repr__(self) -> str:
-        return f"SafeNominal(hull_steps={self.hull_steps})"
+        return f"SafeNominal(hull_steps={self.hull_steps}, collision_substeps={self.collision_substeps})"
 
 
 def _hull_crashes(planner, obs, actions, obstacles, mask, steps: int) -> torch.Tensor:
@@ -192,28 +204,33 @@ def _hull_crashes(planner, obs, actions, obstacles, mask, steps: int) -> torch.T
                         planner.cost)
 
 
-def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None) -> torch.Tensor:
+def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None, between=None) -> torch.Tensor:
     """``[B, N]`` scores of member trajectories ``states [K, B, N, H, 6]``: goal reward and
     cost-to-go of member 0, a crash wherever any member collides (see ``SafeNominal``), or
-    where ``hull_crash [B, N, m]`` says the first m steps' box may."""
+    where ``hull_crash [B, N, m]`` says the first m steps' box may; ``between [K, B, N, H, k-1, 6]``:
+    poses within each step, checked too (``SafeNominal(collision_substeps=k)``)."""
     cost = planner.cost
     if obstacles is not None and cost.collision:
-        obstacles, mask = cull_obstacles(*centre_region(states[..., :2], (0, 2, 3)),
+        centres = states[..., :2] if between is None else torch.cat(
+            [states[..., :2], between[..., :2].flatten(3, 4)], dim=3)
+        obstacles, mask = cull_obstacles(*centre_region(centres, (0, 2, 3)),
                                          footprint_reach(cost), obstacles, mask)
     terminal = planner._terminal_cost(states[0, ..., -1, :])  # [B, N]
     score = getattr(planner, "safe_nominal_score", safe_nominal_return)  # a PlannerBase's, eager or compiled
     return score(states, goal, obstacles, mask, cost, terminal, hull_crash,
                  row_speed_limit=getattr(planner, "row_speed_limit", None),
-                 row_margin=getattr(planner, "row_margin", None))
+                 row_margin=getattr(planner, "row_margin", None), between=between)
 
 
 def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None,
-                        row_speed_limit=None, row_margin=None) -> torch.Tensor:
+                        row_speed_limit=None, row_margin=None, between=None) -> torch.Tensor:
     """The arithmetic of :func:`safe_nominal_scores` on already culled ``obstacles`` and the
     nominal member's cost-to-go ``terminal [B, N]``; ``row_speed_limit [B]`` (inf where none):
     each row's own speed limit besides the cost's (``step_reward``); ``row_margin [B]``: each
     row's footprint margin (m) instead of ``cost.safety_margin`` (culled at that one, so it
-    must be the largest). Eager also on the compiled path (``planning.compiled.score_functions``)."""
+    must be the largest); ``between [K, B, N, H, k-1, 6]``: poses within each step, a step
+    crashing where one of them touches too. Eager also on the compiled path
+    (``planning.compiled.score_functions``)."""
     nominal = states[0]  # [B, N, H, 6]
     rows = None if row_speed_limit is None else row_speed_limit[:, None, None]
     rewards = step_reward(nominal, goal[:, None, None, :], cost, rows)  # [B, N, H]
@@ -223,8 +240,12 @@ def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull
         if row_margin is not None:  # [B] -> [B, 1, 1], broadcast over members, candidates, steps
             margin = row_margin.to(states.dtype)[:, None, None]
             size = (cost.car_length + 2 * margin, cost.car_width + 2 * margin)
-        hit = collides(states, obstacles[:, None, None], None if mask is None else mask[:, None, None], cost,
-                       size=size)
+        mask_ = None if mask is None else mask[:, None, None]
+        hit = collides(states, obstacles[:, None, None], mask_, cost, size=size)
+        if between is not None:  # [K, B, N, H, k-1]: a step crashes where a pose within it touches
+            size_ = None if size is None else tuple(x[..., None] for x in size)
+            hit = hit | collides(between, obstacles[:, None, None, None], None if mask_ is None else mask_[..., None, :],
+                                 cost, size=size_).any(-1)
         crashed = hit.any(0)  # [B, N, H]: any member touching is a crash
     if hull_crash is not None:
         m = hull_crash.shape[-1]
