@@ -468,7 +468,10 @@ came at the 3 m/s top speed, swinging past the parked car ahead of the gap: the 
 prediction was exact (0 mm error) and its poses cleared that car by 8.5-11.6 cm at both ends of
 the step, more than the 5 cm margin, while the car's corner cut the other car's corner between
 them (least clearance over the step -2.6 and -0.1 cm); a check at mid-step sees 0.3 and 1.7 cm
-there, inside the margin. Chosen so (the fewest checks that see both), not tuned."""
+there, inside the margin. Chosen so (the fewest checks that see both), not tuned. Adopted by
+0.19's rule as the main job's default (6 cells where the default touched, both lots: 168 parks
+and 2 contacts in 180 fresh tuning episodes against 158 and 5; on the evaluation episodes 167
+and 2 against the published 165 and 5)."""
 
 
 def build_adaptive_own_noise_mid_step(ctx: MethodContext):
@@ -727,7 +730,7 @@ ADAPTIVE_METHODS = (
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise",
            "adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit whose footprint margin "
            "and speed limit under observation noise follow each lot's own filtered deviation, not the largest of "
-           "the lots planned beside it (the main job's default since 0.18)",
+           "the lots planned beside it (the main job's default in 0.18)",
            build=build_adaptive_own_noise, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/early-limit",
            "adaptive+robust/.../lag-limit/own-noise whose speed limit under observation noise applies from a "
@@ -739,7 +742,7 @@ ADAPTIVE_METHODS = (
            build=build_adaptive_own_noise_heavy_slow, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step",
            "adaptive+robust/.../lag-limit/own-noise whose collision test also checks each member's footprint "
-           "half-way through every predicted step (a corner passing a corner at speed)",
+           "half-way through every predicted step (a corner passing a corner at speed; the main job's default since 0.19)",
            build=build_adaptive_own_noise_mid_step, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/noisy-centre", "adaptive+robust/half-radius/"
            "wide-margin/safe-stop/staged planning on the estimate alone where observation noise is seen; the margin "
