@@ -327,6 +327,13 @@ def test_methods_prepare_build_and_pickle():
     mid = am.build_adaptive_own_noise_mid_step(dataclasses.replace(ctx, env=street, artifact=artifact))
     assert isinstance(mid.objective, SafeNominal) and mid.objective.collision_substeps == am.MID_STEP_CHECKS == 2
     assert own.objective.collision_substeps == 1 and mid.noise_per_row and mid.lag_speed_limit == 1.5
+    every_lot = am.build_adaptive_mid_step_every_lot_lag_limit(dataclasses.replace(ctx, artifact=artifact))
+    mid_on_bays = am.build_adaptive_own_noise_mid_step(dataclasses.replace(ctx, artifact=artifact))
+    assert every_lot.lag_speed_limit == 1.5 and mid_on_bays.lag_speed_limit is None  # the bay lots: limited now
+    assert every_lot.objective.collision_substeps == 2 and every_lot.noise_per_row
+    assert every_lot.base_cost == mid_on_bays.base_cost  # nothing else changes on the bay lots
+    every_street = am.build_adaptive_mid_step_every_lot_lag_limit(dataclasses.replace(ctx, env=street, artifact=artifact))
+    assert every_street.lag_speed_limit == 1.5 and every_street.cost_to_go.config == lattice  # `parallel`: as /mid-step
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]

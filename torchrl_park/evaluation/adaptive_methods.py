@@ -480,6 +480,27 @@ def build_adaptive_own_noise_mid_step(ctx: MethodContext):
     return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, collision_substeps=MID_STEP_CHECKS)
 
 
+def build_adaptive_mid_step_every_lot_lag_limit(ctx: MethodContext):
+    """``build_adaptive_own_noise_mid_step`` with the lag limit (``LAG_SPEED_LIMIT`` where a
+    lot's set admits a lag over ``robust_adaptive.LAG_LIMIT_ABOVE``) on every lot, not only the
+    lots of ``FINE_LATTICE_SCENARIOS``. Why: 0.19's one contact on a nominal car (`perpendicular`,
+    evaluation episode 1,000,021) came after 49 of its 58 decisions above 1.5 m/s (the last 25 at
+    the 3 m/s top speed) with the set admitting a 1.96 s lag: at the top speed the speed clamp
+    hides what the throttle does, so the gain's split between command and actuator (the lag)
+    is not identified, every braking candidate crashed under the lagging member (boxed in for the last 16 decisions) and the car
+    braked 0.5 s before the touch. On the other 29 nominal episodes of that job the set admitted
+    over 0.2 s above 1.5 m/s in 0-26 decisions (median 0). The numbers are the lag limit's own
+    (0.16), not tuned. Measured by 0.19.1's rule and not adopted: on 120 fresh tuning episodes
+    of `perpendicular` (nominal, lag +0.1 s and +0.25 s, unknown cars) 96 parks against the
+    default's 112, neither touching; the cost is on cars that do lag (+0.25 s: 18 of 30 against
+    27), whose sets admit a lag over 0.2 s at nearly every decision (on 10 more tuning episodes
+    of that cell with the default: 149-297 of 154-300 decisions, mostly up to the 1.96 s cap of
+    ``MAX_LAG_WEIGHT``), so the limit holds them at 1.5 m/s all the way (docs/RESULTS.md)."""
+    return build_adaptive_safe_stop(ctx, staging_distance=STAGING_DISTANCE, fine_lattice=True,
+                                    lag_speed_limit=LAG_SPEED_LIMIT, noise_per_row=True,
+                                    collision_substeps=MID_STEP_CHECKS)
+
+
 def build_adaptive_staged_noisy_centre(ctx: MethodContext):
     """``build_adaptive_staged`` planning on the estimate alone where the filtered position's
     deviation exceeds ``NOISY_POSITION_STD`` (the staging gate's threshold): inside the bay,
@@ -744,6 +765,10 @@ ADAPTIVE_METHODS = (
            "adaptive+robust/.../lag-limit/own-noise whose collision test also checks each member's footprint "
            "half-way through every predicted step (a corner passing a corner at speed; the main job's default since 0.19)",
            build=build_adaptive_own_noise_mid_step, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
+           "every-lot", "adaptive+robust/.../own-noise/mid-step with the lag limit (1.5 m/s while a lot's set admits "
+           "a lag over 0.2 s) on every lot, the bay lots included (a car at top speed whose lag is not yet known)",
+           build=build_adaptive_mid_step_every_lot_lag_limit, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/noisy-centre", "adaptive+robust/half-radius/"
            "wide-margin/safe-stop/staged planning on the estimate alone where observation noise is seen; the margin "
            "still covers the pose", build=build_adaptive_staged_noisy_centre, prepare=prepare_adaptive,
