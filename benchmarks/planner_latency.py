@@ -33,7 +33,8 @@ that rebuilds pays on top (the episode's max).
 ``--compile`` times each planner (nominal CEM, ``ensemble+robust``'s worst case, DROP, the
 robust-adaptive planner with its online update, at the main job's settings, and again with
 members that follow the estimate's plan (``.../staged/tracking``'s feedback) and with the
-footprint also checked half-way through each step (``.../own-noise/mid-step``), the interval
+footprint also checked half-way through each step (``.../own-noise/mid-step``), that with
+members the data does not refute (``.../mid-step/consistent-members``), the interval
 planner, whose boxes are not compiled) eager and compiled (``planning.compiled``: rollouts and
 scores), interleaved on the same real lots, for one lot and 10 side by side, beside the eager
 and compiled model floors (the 0.6 ensemble's and the robust-adaptive planner's grey-box set's,
@@ -445,6 +446,9 @@ def compiled_latency(args) -> None:
         # the same with each footprint also checked half-way through a step (.../own-noise/mid-step)
         "robust-adaptive mid-step (K=5)": lambda c: robust_adaptive(
             c, objective=SafeNominal(collision_substeps=MID_STEP_CHECKS)),
+        # the same with members the data does not refute (.../mid-step/consistent-members)
+        "robust-adaptive mid-step consistent (K=5)": lambda c: robust_adaptive(
+            c, objective=SafeNominal(collision_substeps=MID_STEP_CHECKS), lag_profile=True, metric_projection=True),
         "interval (K=5; boxes not compiled)": lambda c: make_planner(
             "interval", ensemble(5), cem=default_cem("interval", dt=spec.dt), cost=cost,
             interval=IntervalConfig(state_epsilon=0.01), fallback=fallback, compile=c),

@@ -61,7 +61,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from torchrl_park.evaluation.experiment import ExperimentSpec
     from torchrl_park.evaluation.methods import Method
 
-DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step",
+DEFAULT_METHODS = {"parking": "adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
+                              "consistent-members",
                    "highway": "ensemble+robust"}
 """The main job's method per env kind (docs/RESULTS.md, "How the main job's default got here"): on
 ParkingEnv lots the online confidence set with its self-normalised radius halved -- chosen on
@@ -90,7 +91,13 @@ through each predicted step (``/mid-step``: both clean-observation contacts on `
 a corner cutting a parked car's corner between two checked poses at 3 m/s; by a rule written
 before the run, 6 cells x 30 on both lots from 990,000: 168 parks and 2 collisions in 180 against
 158 and 5, then once on the evaluation episodes, 167 and 2 against the default's published 165
-and 5). On highway-env ensemble+robust: the
+and 5). Since 0.20, the members are cars the lot's data does not refute (``/consistent-members``:
+outside the physical region moved to the nearest car in the set's own metric, not clamped, and
+each member's lag held to the lags at which it reproduces the speed data; a floored throttle had
+left members of 1.96 s lag and of 0.05 m/s^2 gain, which cannot brake; by a rule written before
+the run, 8 cells of both lots chosen by what the change acts on, x 30 from 998,000: 223 parks and
+0 collisions in 240 against 210 and 0, then once on the evaluation episodes, 288 and 0 in 310
+against the default's published 281 and 1). On highway-env ensemble+robust: the
 grey-box car models ParkingEnv's car, and its calibration drives random cars, which
 highway-env cannot."""
 
@@ -100,7 +107,8 @@ class Options:
     method: str | None = None
     """A method of the catalogue (torchrl_park.evaluation.catalogue), e.g. adaptive+robust,
     ensemble+robust, prior+cem, interval, drop, notebook, oracle+cem, rs+tracker, nmpc, sac+her;
-    None = DEFAULT_METHODS: adaptive+robust/.../lag-limit/own-noise/mid-step on a ParkingEnv lot, ensemble+robust on parking-v0."""
+    None = DEFAULT_METHODS: adaptive+robust/.../own-noise/mid-step/consistent-members on a ParkingEnv lot,
+    ensemble+robust on parking-v0."""
     env: str = "perpendicular"
     """Where to park: a ParkingEnv scenario (empty, parallel, perpendicular, pillars) or
     parking-v0 (highway-env's parking task through HighwayParkingEnv)."""

@@ -334,6 +334,10 @@ def test_methods_prepare_build_and_pickle():
     assert every_lot.base_cost == mid_on_bays.base_cost  # nothing else changes on the bay lots
     every_street = am.build_adaptive_mid_step_every_lot_lag_limit(dataclasses.replace(ctx, env=street, artifact=artifact))
     assert every_street.lag_speed_limit == 1.5 and every_street.cost_to_go.config == lattice  # `parallel`: as /mid-step
+    consistent = am.build_adaptive_mid_step_consistent_members(dataclasses.replace(ctx, artifact=artifact))
+    assert consistent.adaptive.lag_profile is not None and consistent.adaptive.metric_projection
+    assert mid_on_bays.adaptive.lag_profile is None and not mid_on_bays.adaptive.metric_projection
+    assert consistent.objective.collision_substeps == 2 and consistent.base_cost == mid_on_bays.base_cost
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]

@@ -50,10 +50,11 @@ def test_impossible_combinations_are_refused(recipe):
         recipe.validate(recipe.Options(method="ensemble+robust", planner="robust", model="residual",
                                        ensemble_size=1))
     assert recipe.validate(recipe.Options(env="parking-v0", model="oracle")).model == "oracle"
-    # the default run: adaptive+robust/.../lag-limit/own-noise/mid-step on a ParkingEnv lot (not an experiment),
+    # the default run: adaptive+robust/.../mid-step/consistent-members on a ParkingEnv lot (not an experiment),
     # ensemble+robust on parking-v0 (highway-env does not expose the car the grey-box set needs)
     assert recipe.validate(recipe.Options()) is None
-    default = "adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step"
+    default = ("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
+               "consistent-members")
     assert recipe.method_of(recipe.Options(), None) is METHODS[default]
     assert recipe.validate(recipe.Options(env="parking-v0")) == METHODS["ensemble+robust"].experiment
     assert recipe.validate(recipe.Options(method="interval")) == METHODS["interval"].experiment
@@ -308,7 +309,7 @@ def test_the_default_robust_adaptive_run_on_an_unknown_car_resumes_with_its_prep
     whole = recipe.main([*argv, "--out", str(tmp_path / "whole")])
     assert (whole / "prepared.pt").is_file() and not (whole / "model.pt").exists()
     report = (whole / "results.md").read_text()
-    assert "# robust_mpc: adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step on empty" in report and "What the prepare step fitted" in report
+    assert "# robust_mpc: adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/consistent-members on empty" in report and "What the prepare step fitted" in report
     assert "wheelbase" in report
     from rerun.chunk import RrdReader
 

@@ -57,6 +57,10 @@ centre                       where observation noise is seen
 .../own-noise/mid-step       the same as half-radius                           own-noise; each member's
                                                                                 footprint also checked
                                                                                 half-way through a step
+.../mid-step/consistent-     half-radius's; members outside the physical       mid-step
+members                      region moved to the nearest car in the set's own
+                             metric (not clamped), each member's lag held to
+                             the lags at which it reproduces the speed data
 .../staged/tracking          staged's; the members follow the estimate's      staged, released within
                              trajectory with feedback (not open loop)          1.5 m / 20 degrees
 .../staged/tracking/reserve  tracking's; later acceleration commands held     the same
@@ -251,7 +255,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
                    fine_lattice: bool = False, lag_speed_limit: float | None = None, noise_per_row: bool = False,
                    noisy_speed_above: float | None = None,
-                   heavy_noise_limit: tuple[float, float] | None = None, collision_substeps: int = 1):
+                   heavy_noise_limit: tuple[float, float] | None = None, collision_substeps: int = 1,
+                   lag_profile: bool = False, metric_projection: bool = False):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
@@ -269,7 +274,11 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     under observation noise from each lot's own filtered deviation (``RobustAdaptivePlanner(noise_per_row=True)``);
     ``noisy_speed_above``: the deviation above which that speed limit applies (None: the planner's);
     ``heavy_noise_limit``: ``(deviation, speed)``, a second, lower limit above a larger deviation;
-    ``collision_substeps``: footprint checks per predicted step (``SafeNominal(collision_substeps=...)``)."""
+    ``collision_substeps``: footprint checks per predicted step (``SafeNominal(collision_substeps=...)``);
+    ``lag_profile``: the members' lags held inside those the lot's data admits
+    (``RobustAdaptivePlanner(lag_profile=True)``); ``metric_projection``: members outside the
+    physical region moved to its nearest point in the set's metric, not clamped
+    (``RobustAdaptivePlanner(metric_projection=True)``)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.objectives import SafeNominal
@@ -290,6 +299,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  tracking=tracking, reserve=reserve, lag_speed_limit=lag_speed_limit,
                                  noise_per_row=noise_per_row, heavy_noise_limit=heavy_noise_limit,
                                  objective=SafeNominal(collision_substeps=collision_substeps),
+                                 lag_profile=lag_profile, metric_projection=metric_projection,
                                  compile=ctx.compile,
                                  **({} if staging_release is None else {"staging_release": staging_release}),
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}),
@@ -478,6 +488,24 @@ def build_adaptive_own_noise_mid_step(ctx: MethodContext):
     """``build_adaptive_own_noise`` checking every member's footprint also at mid-step
     (``MID_STEP_CHECKS``)."""
     return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, collision_substeps=MID_STEP_CHECKS)
+
+
+def build_adaptive_mid_step_consistent_members(ctx: MethodContext):
+    """``build_adaptive_own_noise_mid_step`` whose members are cars the lot's own data does not
+    refute: outside the physical region moved to its nearest point in the set's own metric
+    (``greybox.project_to_physical``), not clamped coordinate by coordinate, and their actuator
+    lags held inside those at which each reproduces the speed data (``models.lag_profile``).
+    Why: on the nominal car's one contact of 0.19 (`perpendicular`, evaluation episode
+    1,000,021) the set admitted a 1.96 s lag at 53 of 58 decisions. Driving straight at full
+    throttle leaves only ``theta_0 + theta_1 s - theta_3`` known, and the set's axis ends become a
+    car whose clamped gain is 0.05 m/s^2 (it cannot brake) or one of 1.96 s lag (it brakes
+    seconds late); every braking plan crashes under one of them, though the car's first
+    decisions refute both. No tuned value: the profile's level is the set's ``DELTA``. Adopted
+    by 0.20's rule as the main job's default (8 cells of both lots chosen by what the change acts
+    on: 223 parks and no contact in 240 fresh tuning episodes against 210 and none; on the
+    evaluation episodes 288 and none in 310 against the published 281 and 1; docs/RESULTS.md)."""
+    return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, collision_substeps=MID_STEP_CHECKS,
+                                                        lag_profile=True, metric_projection=True)
 
 
 def build_adaptive_mid_step_every_lot_lag_limit(ctx: MethodContext):
@@ -763,8 +791,13 @@ ADAPTIVE_METHODS = (
            build=build_adaptive_own_noise_heavy_slow, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step",
            "adaptive+robust/.../lag-limit/own-noise whose collision test also checks each member's footprint "
-           "half-way through every predicted step (a corner passing a corner at speed; the main job's default since 0.19)",
+           "half-way through every predicted step (a corner passing a corner at speed; the main job's default in 0.19)",
            build=build_adaptive_own_noise_mid_step, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
+           "consistent-members", "adaptive+robust/.../own-noise/mid-step whose members are cars the lot's data does "
+           "not refute: moved into the physical region in the set's own metric (not clamped), their actuator lags held to "
+           "those at which each reproduces the speed data (the main job's default since 0.20)",
+           build=build_adaptive_mid_step_consistent_members, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
            "every-lot", "adaptive+robust/.../own-noise/mid-step with the lag limit (1.5 m/s while a lot's set admits "
            "a lag over 0.2 s) on every lot, the bay lots included (a car at top speed whose lag is not yet known)",

@@ -58,7 +58,7 @@ MAX_LAG_WEIGHT = 0.97
 __all__ = [
     "PARAM_NAMES", "NUM_PARAMS", "CHANNELS", "STEP_ERROR_DIMS", "GreyBoxConfig", "GenericCar", "GreyBoxFit",
     "theta_from_dynamics", "lag_weight", "lag_from_weight", "filter_rate", "clamp_theta", "physical_parameters",
-    "bicycle_turn", "lattice_wheelbase", "physical_theta",
+    "bicycle_turn", "lattice_wheelbase", "physical_theta", "project_to_physical", "SPEED_PARAMS",
     "transition_features", "actuator_states", "one_step_errors", "calibrate_step_error", "episodes_from_dataset", "fit_greybox",
     "greybox_step", "greybox_step_unrolled", "greybox_step_packed", "greybox_rollout_packed", "PACKED_COEFFICIENTS", "expected_clipped_command",
     "TRACKING_GAIN_NAMES", "tracking_actions", "check_tracking", "hold_reserve", "check_reserve",
@@ -202,10 +202,14 @@ def clamp_theta(theta: torch.Tensor) -> torch.Tensor:
     return torch.maximum(theta, low)
 
 
-def physical_theta(theta: torch.Tensor) -> torch.Tensor:
+def physical_theta(theta: torch.Tensor, weight_bounds: tuple[torch.Tensor, torch.Tensor] | None = None
+                   ) -> torch.Tensor:
     """The physical car nearest ``theta [..., 7]`` in the yaw split: ``clamp_theta``, then the
     yaw gain ``theta_4 + theta_5`` (>= 0) split as ``k (1 - w), k w`` by the lag weight ``w`` of
     the speed channel (the simulator has one actuator lag for both actuators).
+    ``weight_bounds``: ``(w_lo, w_hi)``, broadcastable to ``theta[..., 0]``: ``w`` is held inside
+    them first, the acceleration gain ``theta_0 + theta_1`` kept (``models.lag_profile``: the
+    lags the data admits).
 
     Why: the command/actuator split of the yaw gain is the direction slow or noisy data pin
     down last (the two features differ only while the steering moves), so an ellipsoid's
@@ -213,9 +217,66 @@ def physical_theta(theta: torch.Tensor) -> torch.Tensor:
     steering change, which no car has; a planner checking such members sees crashes no car makes.
     """
     t = clamp_theta(theta)
-    w = (t[..., 1] / (t[..., 0] + t[..., 1])).clamp(0.0, MAX_LAG_WEIGHT)
+    gain = t[..., 0] + t[..., 1]
+    w = (t[..., 1] / gain).clamp(0.0, MAX_LAG_WEIGHT)
+    accel = (t[..., 0], t[..., 1])
+    if weight_bounds is not None:
+        lo, hi = (torch.as_tensor(b, dtype=t.dtype, device=t.device) for b in weight_bounds)
+        w = torch.minimum(torch.maximum(w, lo), hi)
+        accel = (gain * (1 - w), gain * w)
     k = (t[..., 4] + t[..., 5]).clamp(min=0.0)
-    return torch.stack([t[..., 0], t[..., 1], t[..., 2], t[..., 3], k * (1 - w), k * w, t[..., 6]], -1)
+    return torch.stack([accel[0], accel[1], t[..., 2], t[..., 3], k * (1 - w), k * w, t[..., 6]], -1)
+
+
+SPEED_PARAMS = 4
+"""``theta``'s first four entries (command and actuator gain, drag, rolling resistance): the
+speed channel's block of the set's metric, every one bounded below."""
+
+
+def _active_sets(n: int) -> torch.Tensor:
+    return (torch.arange(2 ** n)[:, None] >> torch.arange(n)) & 1 == 1  # [2^n, n]
+
+
+def project_to_physical(points: torch.Tensor, gram: torch.Tensor) -> torch.Tensor:
+    """Points ``[B, M, 7]`` of a confidence set with metric ``gram [B, 7, 7]`` moved to the
+    nearest point of ``PARAM_MIN``'s region in that metric: ``argmin (x - p)^T G (x - p)``
+    subject to ``x >= PARAM_MIN`` (points inside are kept).
+
+    The set's metric is block-diagonal by channel (each channel's rows touch only its own
+    parameters), so the speed block (``SPEED_PARAMS``, all bounded) is solved exactly by
+    enumerating its 16 active sets (each a 4 x 4 solve; the feasible candidate of least cost
+    is the optimum of the convex problem), and the slip gain is clamped; the yaw gains have no
+    bound. Why not clamp each coordinate: the data ties the coordinates together. Driving
+    straight ahead the command and the rolling resistance's ``sign(v)`` feature are both
+    constant, so only ``theta_0 - theta_3`` is known and the set's longest axis runs along
+    ``theta_0 + theta_3``; its far end has a negative rolling resistance and a small command
+    gain, and clamped it becomes a car of gain 0.05 m/s^2 that neither accelerates nor brakes
+    (every braking plan crashes under it), though the data shows 3 m/s^2. In the data's metric
+    the nearest physical car moves along the directions the data leaves free and keeps what the
+    data pins down."""
+    if points.dim() != 3 or points.shape[-1] != NUM_PARAMS or gram.shape != (points.shape[0], NUM_PARAMS, NUM_PARAMS):
+        raise ValueError(f"points must be [B, M, {NUM_PARAMS}] and gram [B, {NUM_PARAMS}, {NUM_PARAMS}], got "
+                         f"{tuple(points.shape)} and {tuple(gram.shape)}")
+    p = points.to(torch.float64)
+    k = SPEED_PARAMS
+    low = torch.tensor(PARAM_MIN[:k], dtype=torch.float64, device=p.device)
+    g = gram.to(torch.float64)[:, None, :k, :k]
+    m = p[..., :k]  # [B, M, 4]
+    active = _active_sets(k).to(p.device)[:, None, None]  # [16, 1, 1, 4]
+    eye = torch.eye(k, dtype=torch.float64, device=p.device)
+    g = g.expand(-1, m.shape[1], -1, -1)  # [B, M, 4, 4]
+    a = torch.where(active[..., None], eye, g)  # active rows: x_i = low_i; free rows: (G (x - m))_i = 0
+    rhs = torch.where(active, low, (g @ m[..., None])[..., 0])
+    x = torch.linalg.solve(a, rhs)  # [16, B, M, 4]
+    feasible = (x >= low - 1e-9).all(-1)
+    d = x - m
+    cost = torch.einsum("sbmi,bmij,sbmj->sbm", d, g, d)
+    best = torch.where(feasible, cost, torch.full_like(cost, math.inf)).argmin(0)  # [B, M]
+    speed = torch.gather(x, 0, best[None, ..., None].expand(1, *best.shape, k))[0]
+    inside = (m >= low).all(-1, keepdim=True)
+    speed = torch.where(inside, m, speed.clamp(min=low))
+    rest = clamp_theta(p)[..., k:]
+    return torch.cat([speed, rest], -1).to(points.dtype)
 
 
 def _weight_of_theta(theta: torch.Tensor) -> torch.Tensor:

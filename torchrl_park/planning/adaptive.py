@@ -27,14 +27,17 @@ from torchrl_park.models.greybox import (
     GreyBoxFit,
     GreyBoxIntervalPredictor,
     GreyBoxModelSet,
+    clamp_theta,
     episodes_from_dataset,
     filter_rate,
     greybox_step,
     interval_rollout,
     param_boxes,
     physical_theta,
+    project_to_physical,
     transition_features,
 )
+from torchrl_park.models.lag_profile import LagProfile
 from torchrl_park.planning import state_filter as sf
 
 SET_KINDS = ("vertices", "axes", "polytope", "samples", "centre")
@@ -84,7 +87,8 @@ class AdaptiveCarSet:
                  recentre: bool = False, online_noise: bool = False, noise_prior_count: float = 10.0,
                  filter_state: bool = False, physical_members: bool = False, radius_scale: float = 1.0,
                  noisy_radius_scale: float | None = None, noisy_min_std: float = 0.0,
-                 noisy_prior_weight: float | None = None):
+                 noisy_prior_weight: float | None = None, lag_profile: bool = False,
+                 metric_projection: bool = False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (fit_greybox), got {type(prior).__name__}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
@@ -96,7 +100,8 @@ class AdaptiveCarSet:
         if isinstance(num_axes, bool) or not isinstance(num_axes, int) or not 1 <= num_axes <= prior.estimator.dim:
             raise ValueError(f"num_axes must be an int in [1, {prior.estimator.dim}], got {num_axes!r}")
         for name, value in (("online_noise", online_noise), ("filter_state", filter_state),
-                            ("physical_members", physical_members)):
+                            ("physical_members", physical_members), ("lag_profile", lag_profile),
+                            ("metric_projection", metric_projection)):
             if not isinstance(value, bool):
                 raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
         if isinstance(radius_scale, bool) or not isinstance(radius_scale, (int, float)) or not 0.0 < radius_scale <= 1.0:
@@ -136,6 +141,15 @@ class AdaptiveCarSet:
         self.noisy_prior_rows = torch.zeros(batch_size, dtype=torch.bool)
         """``noisy_prior_weight``: the rows whose set is built on that prior for the rest of their episode."""
         self.estimator = self.prior.expand(batch_size)
+        for name, value in (("lag_profile", lag_profile), ("metric_projection", metric_projection)):
+            if value and not physical_members:
+                raise ValueError(f"{name}=True changes the members' physical projection; it needs physical_members=True")
+        self.metric_projection = metric_projection
+        """Members outside the physical region moved to its nearest point in the set's own metric
+        (``greybox.project_to_physical``) before the projection, instead of clamped."""
+        self.lag_profile = LagProfile(batch_size, self.config) if lag_profile else None
+        """``lag_profile``: the lags each row's own data admits (``models.lag_profile``); the
+        members' lags are held inside them."""
         self._q = filter_rate(self.estimator.theta, self.config)
         self.actuator = torch.zeros(batch_size, 2, dtype=torch.float64)
         self.actuator_lo = torch.zeros_like(self.actuator)
@@ -422,6 +436,8 @@ class AdaptiveCarSet:
         self.noisy_prior_rows = self.noisy_prior_rows & ~rows
         self._zero_channel_stats(rows)
         self._reset_filter(rows)
+        if self.lag_profile is not None:
+            self.lag_profile.reset(rows)
         self._q = filter_rate(self.estimator.theta, self.config)
         zero = torch.zeros_like(self.actuator)
         for name in ("actuator", "actuator_lo", "actuator_hi"):
@@ -437,6 +453,8 @@ class AdaptiveCarSet:
         self.batch_size = len(index)
         self._q = self._q[index]
         self.noisy_prior_rows = self.noisy_prior_rows[index]
+        if self.lag_profile is not None:
+            self.lag_profile.keep_rows(index)
         if self.state is not None:
             self.state = self.state[index]
         for name in ("actuator", "actuator_lo", "actuator_hi", *self._CHANNEL_STATS, *self._FILTER_STATS):
@@ -475,6 +493,8 @@ class AdaptiveCarSet:
         lo, hi = iv.add((act, act), iv.mul(iv.sub((self.actuator_lo, self.actuator_hi), (act, act)), r_box))
         self.actuator_lo, self.actuator_hi = lo, hi
         self.actuator = act + (self.actuator - act) * (self._q[:, None] ** n)
+        if self.lag_profile is not None:
+            self.lag_profile.observe(obs, act, nxt, ok[:, 0] if learn else torch.zeros_like(ok[:, 0]))
         if learn and self.online_noise:
             self._learn_scaled(phi, y, ok)
             self._q = filter_rate(self.estimator.theta, self.config)
@@ -521,8 +541,20 @@ class AdaptiveCarSet:
         else:
             points = est.theta[:, None]
         if self.physical_members:
-            points = physical_theta(points)
+            if self.metric_projection:
+                points = project_to_physical(points, est.gram)
+            points = physical_theta(points, self.lag_weight_bounds(points))
         return points.transpose(0, 1).contiguous()
+
+    def lag_weight_bounds(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(w_lo, w_hi)`` ``[B, M]`` for the cars ``points [B, M, 7]``: the filter weights of
+        the lags at which each reproduces its row's speed data at level ``delta``
+        (``lag_profile``, ``LagProfile.member_weight_bounds``), None without it."""
+        if self.lag_profile is None:
+            return None
+        t = clamp_theta(points)
+        params = torch.stack([t[..., 0] + t[..., 1], t[..., 2], t[..., 3]], -1)
+        return self.lag_profile.member_weight_bounds(params, self.channel_noise[:, 0], self.delta)
 
     def model_set(self, delta: float | None = None, tracking: tuple[float, float, float] | None = None,
                   reserve: float = 0.0) -> GreyBoxModelSet:

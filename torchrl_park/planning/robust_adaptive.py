@@ -270,6 +270,18 @@ class RobustAdaptivePlanner(_TransitionMemory):
             None: no second limit. Why: at observation noise 0.15 the footprint's corners are
             off by 2.6x the position's error (the heading's error, 2.5 m from the centre), and
             contacts came at 1.2-1.3 m/s, under the one limit.
+        lag_profile: hold the members' actuator lags inside the lags each row's own data
+            admits (``AdaptiveCarSet(lag_profile=True)``, ``models.lag_profile``); needs
+            ``physical_members``. Why: where the throttle is floored from rest and then held at
+            the speed limit, the set's members reach a 1.96 s lag on a car with none (the
+            split of the gain is not identified on the estimate's actuator history), though
+            the car's first decisions refute any such lag; every braking plan then crashes
+            under that member and the car is boxed in at speed.
+        metric_projection: move members outside the physical region to its nearest point in the
+            set's own metric (``greybox.project_to_physical``) instead of clamping each
+            coordinate; needs ``physical_members``. Why: driving straight, only the command gain
+            minus the rolling resistance is known, and the clamped far end of that axis is a car
+            of gain 0.05 m/s^2 that cannot brake.
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -288,7 +300,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  tracking: tuple[float, float, float] | None = None, reserve: float = 0.0,
                  lag_speed_limit: float | None = None, noise_per_row: bool = False,
                  noisy_speed_above: float = NOISY_POSITION_STD,
-                 heavy_noise_limit: tuple[float, float] | None = None, compile=False):
+                 heavy_noise_limit: tuple[float, float] | None = None, lag_profile: bool = False,
+                 metric_projection: bool = False, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -298,6 +311,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                                  online_noise=online_noise, filter_state=filter_state,
                                  physical_members=physical_members, radius_scale=radius_scale,
                                  noisy_radius_scale=noisy_radius_scale, noisy_min_std=noisy_min_std,
+                                 lag_profile=lag_profile, metric_projection=metric_projection,
                                  noisy_prior_weight=noisy_prior_weight)
         adaptive = AdaptiveCarSet(prior, 1, **self._set_options)  # validates the options
         self.noisy_speed_limit = _optional_speed_limit("noisy_speed_limit", noisy_speed_limit)
