@@ -57,7 +57,7 @@ MAX_LAG_WEIGHT = 0.97
 
 __all__ = [
     "PARAM_NAMES", "NUM_PARAMS", "CHANNELS", "STEP_ERROR_DIMS", "GreyBoxConfig", "GenericCar", "GreyBoxFit",
-    "theta_from_dynamics", "lag_weight", "lag_from_weight", "filter_rate", "clamp_theta", "physical_parameters",
+    "theta_from_dynamics", "substep_retention", "lag_weight", "lag_from_weight", "filter_rate", "clamp_theta", "physical_parameters",
     "bicycle_turn", "lattice_wheelbase", "physical_theta", "project_to_physical", "SPEED_PARAMS",
     "transition_features", "actuator_states", "one_step_errors", "calibrate_step_error", "episodes_from_dataset", "fit_greybox",
     "greybox_step", "greybox_step_unrolled", "greybox_step_packed", "greybox_rollout_packed", "PACKED_COEFFICIENTS", "expected_clipped_command",
@@ -149,12 +149,16 @@ def _weight_of_q(q: torch.Tensor, n: int) -> torch.Tensor:
     return (q[..., None] ** k).mean(-1)
 
 
-def lag_weight(lag: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig()) -> torch.Tensor:
-    """``w = mean_k exp(-k h / lag)``: the share of the old actuator state in a decision's mean."""
+def substep_retention(lag: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig()) -> torch.Tensor:
+    """``q = exp(-h / lag)`` (0 at no lag): the share of the actuator state kept per sub-step ``h``."""
     lag = torch.as_tensor(lag, dtype=torch.float64)
     h = config.dt / config.substeps
-    q = torch.where(lag > 0, torch.exp(-h / lag.clamp(min=1e-12)), torch.zeros_like(lag))
-    return _weight_of_q(q, config.substeps)
+    return torch.where(lag > 0, torch.exp(-h / lag.clamp(min=1e-12)), torch.zeros_like(lag))
+
+
+def lag_weight(lag: torch.Tensor, config: GreyBoxConfig = GreyBoxConfig()) -> torch.Tensor:
+    """``w = mean_k exp(-k h / lag)``: the share of the old actuator state in a decision's mean."""
+    return _weight_of_q(substep_retention(lag, config), config.substeps)
 
 
 _TABLE_SIZE = 16384

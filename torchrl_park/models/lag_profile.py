@@ -40,9 +40,15 @@ import math
 import torch
 
 from torchrl_park.models.bicycle import speed_from_observation
-from torchrl_park.models.greybox import MAX_LAG_WEIGHT, GreyBoxConfig, lag_from_weight, lag_weight
+from torchrl_park.models.greybox import (
+    MAX_LAG_WEIGHT,
+    GreyBoxConfig,
+    lag_from_weight,
+    lag_weight,
+    substep_retention,
+)
 
-__all__ = ["LAG_GRID", "MIN_PROFILE_ROWS", "LagProfile", "lag_grid"]
+__all__ = ["MIN_PROFILE_ROWS", "LagProfile", "lag_grid"]
 
 MIN_PROFILE_ROWS = 5
 """Valid speed rows a row needs before its profile bounds anything (fewer: every lag)."""
@@ -59,10 +65,6 @@ def lag_grid(config: GreyBoxConfig | None = None, size: int = 24) -> torch.Tenso
     low = config.dt / 10
     return torch.cat([torch.zeros(1, dtype=torch.float64),
                       torch.logspace(math.log10(low), math.log10(top), size, dtype=torch.float64)])
-
-
-LAG_GRID = lag_grid()
-"""The grid of ``GreyBoxConfig()`` (ParkingEnv's timing)."""
 
 
 class LagProfile:
@@ -84,9 +86,7 @@ class LagProfile:
             raise ValueError(f"lags must be a 1-D increasing grid of >= 2 lags >= 0 (s), got {lags.tolist()}")
         self.config, self.batch_size, self.lags = config, batch_size, lags
         self.weights = lag_weight(lags, config).clamp(max=MAX_LAG_WEIGHT)  # [G]: the share of the old state
-        h = config.dt / config.substeps
-        q = torch.where(lags > 0, torch.exp(-h / lags.clamp(min=1e-12)), torch.zeros_like(lags))
-        self.retention = q ** config.substeps  # [G]: actuator retention over one decision
+        self.retention = substep_retention(lags, config) ** config.substeps  # [G]: kept over one decision
         g = len(lags)
         self.actuator = torch.zeros(batch_size, g, dtype=torch.float64)
         self.gram = torch.zeros(batch_size, g, 3, 3, dtype=torch.float64)

@@ -104,6 +104,9 @@ class AdaptiveCarSet:
                             ("metric_projection", metric_projection)):
             if not isinstance(value, bool):
                 raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
+        for name, value in (("lag_profile", lag_profile), ("metric_projection", metric_projection)):
+            if value and not physical_members:
+                raise ValueError(f"{name}=True changes the members' physical projection; it needs physical_members=True")
         if isinstance(radius_scale, bool) or not isinstance(radius_scale, (int, float)) or not 0.0 < radius_scale <= 1.0:
             raise ValueError(f"radius_scale must be a number in (0, 1], got {radius_scale!r}")
         if noisy_radius_scale is not None and (isinstance(noisy_radius_scale, bool) or not isinstance(
@@ -141,9 +144,6 @@ class AdaptiveCarSet:
         self.noisy_prior_rows = torch.zeros(batch_size, dtype=torch.bool)
         """``noisy_prior_weight``: the rows whose set is built on that prior for the rest of their episode."""
         self.estimator = self.prior.expand(batch_size)
-        for name, value in (("lag_profile", lag_profile), ("metric_projection", metric_projection)):
-            if value and not physical_members:
-                raise ValueError(f"{name}=True changes the members' physical projection; it needs physical_members=True")
         self.metric_projection = metric_projection
         """Members outside the physical region moved to its nearest point in the set's own metric
         (``greybox.project_to_physical``) before the projection, instead of clamped."""
