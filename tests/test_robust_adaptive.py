@@ -38,7 +38,13 @@ from torchrl_park.models.greybox import (
     PARAM_NAMES as GREYBOX_PARAMS,
 )
 from torchrl_park.planning.cem import CEMConfig
-from torchrl_park.planning.cost import CostConfig, discounted_return, goal_reward, trajectory_return
+from torchrl_park.planning.cost import (
+    CostConfig,
+    collides,
+    discounted_return,
+    goal_reward,
+    trajectory_return,
+)
 from torchrl_park.planning.objectives import SafeNominal, WorstCase
 from torchrl_park.planning.robust_adaptive import (
     LAG_LIMIT_ABOVE,
@@ -338,6 +344,10 @@ def test_methods_prepare_build_and_pickle():
     assert consistent.adaptive.lag_profile is not None and consistent.adaptive.metric_projection
     assert mid_on_bays.adaptive.lag_profile is None and not mid_on_bays.adaptive.metric_projection
     assert consistent.objective.collision_substeps == 2 and consistent.base_cost == mid_on_bays.base_cost
+    rung = am.build_adaptive_consistent_members_footprint_rung(dataclasses.replace(ctx, artifact=artifact))
+    assert rung.footprint_rung and rung.relax_margin and not consistent.footprint_rung
+    assert rung.adaptive.lag_profile is not None and rung.objective.collision_substeps == 2
+    assert rung.base_cost == consistent.base_cost
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]
@@ -758,6 +768,36 @@ def test_a_row_boxed_in_by_the_grown_margin_is_planned_again_at_smaller_margins(
     assert torch.equal(out[K.PLAN][1], outs[False][K.PLAN][1])
     with pytest.raises(TypeError, match="relax_margin"):
         _planner(prior, relax_margin=1)
+
+
+def test_a_row_boxed_in_at_the_costs_own_margin_gets_the_bare_footprint_rung(prior):
+    """Clean observations (no grown margin): a parked car 2 cm beside row 0's car, inside the
+    cost's 5 cm margin, none near row 1's. Every candidate of row 0 crashes at that margin, and
+    ``relax_margin`` alone has no smaller margin to try; ``footprint_rung`` plans the row again
+    with no margin, where it has a safe plan; row 1 keeps its first pass's plan exactly."""
+    car = CarDynamics()
+    parked = [0.0, car.width / 2 + 0.02 + 0.5, 6.0, 0.5, 1.0, 0.0]
+    obs = torch.tensor([[0.0, 0.0, 0.0, 0.0, 1.0, 0.0]] * 2)
+    td = TensorDict({K.OBSERVATION: obs, K.DESIRED_GOAL: torch.tensor([[8.0, -3.0, 0.0, 0.0, 1.0, 0.0]] * 2),
+                     K.OBSTACLES: torch.tensor([[parked], [[0.0, 30.0, 6.0, 1.0, 1.0, 0.0]]]),
+                     K.OBSTACLES_MASK: torch.ones(2, 1, dtype=torch.bool)}, [2])
+    outs = {}
+    for rung in (False, True):
+        planner = _planner(prior, relax_margin=True, footprint_rung=rung)
+        assert planner.base_cost.safety_margin > 0.02
+        outs[rung] = planner(td.clone())
+        assert planner.cost.safety_margin == planner.base_cost.safety_margin  # restored after the rung
+    assert outs[False][K.PLANNER_NO_SAFE_PLAN].reshape(-1).tolist() == [True, False]
+    assert outs[True][K.PLANNER_NO_SAFE_PLAN].reshape(-1).tolist() == [False, False]
+    assert torch.equal(outs[True][K.PLAN][1], outs[False][K.PLAN][1])
+    # the rung's plan clears the parked car with the bare footprint along the whole prediction
+    bare = dataclasses.replace(planner.base_cost, safety_margin=0.0)
+    states = outs[True][K.PLAN_STATES][0]
+    assert not collides(states, td[K.OBSTACLES][0][None].expand(states.shape[0], 1, 6), None, bare).any()
+    with pytest.raises(ValueError, match="footprint_rung needs relax_margin"):
+        _planner(prior, footprint_rung=True)
+    with pytest.raises(TypeError, match="footprint_rung"):
+        _planner(prior, relax_margin=True, footprint_rung=1)
 
 
 def test_staging_pose_first_under_observation_noise_and_the_switch_is_no_new_episode(prior):

@@ -61,6 +61,10 @@ centre                       where observation noise is seen
 members                      region moved to the nearest car in the set's own
                              metric (not clamped), each member's lag held to
                              the lags at which it reproduces the speed data
+.../consistent-members/      consistent-members'                               consistent-members; a
+footprint-rung                                                                  lot boxed in at the
+                                                                                cost's margin planned
+                                                                                again with no margin
 .../staged/tracking          staged's; the members follow the estimate's      staged, released within
                              trajectory with feedback (not open loop)          1.5 m / 20 degrees
 .../staged/tracking/reserve  tracking's; later acceleration commands held     the same
@@ -256,7 +260,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    fine_lattice: bool = False, lag_speed_limit: float | None = None, noise_per_row: bool = False,
                    noisy_speed_above: float | None = None,
                    heavy_noise_limit: tuple[float, float] | None = None, collision_substeps: int = 1,
-                   lag_profile: bool = False, metric_projection: bool = False):
+                   lag_profile: bool = False, metric_projection: bool = False, footprint_rung: bool = False):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
@@ -278,7 +282,9 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     ``lag_profile``: the members' lags held inside those the lot's data admits
     (``RobustAdaptivePlanner(lag_profile=True)``); ``metric_projection``: members outside the
     physical region moved to its nearest point in the set's metric, not clamped
-    (``RobustAdaptivePlanner(metric_projection=True)``)."""
+    (``RobustAdaptivePlanner(metric_projection=True)``); ``footprint_rung``: a row still boxed in at
+    the cost's own margin planned once more with the bare footprint (needs ``safe_stop``;
+    ``RobustAdaptivePlanner(footprint_rung=True)``)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.objectives import SafeNominal
@@ -300,7 +306,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  noise_per_row=noise_per_row, heavy_noise_limit=heavy_noise_limit,
                                  objective=SafeNominal(collision_substeps=collision_substeps),
                                  lag_profile=lag_profile, metric_projection=metric_projection,
-                                 compile=ctx.compile,
+                                 footprint_rung=footprint_rung, compile=ctx.compile,
                                  **({} if staging_release is None else {"staging_release": staging_release}),
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}),
                                  **({} if noisy_speed_above is None else {"noisy_speed_above": noisy_speed_above}))
@@ -506,6 +512,24 @@ def build_adaptive_mid_step_consistent_members(ctx: MethodContext):
     evaluation episodes 288 and none in 310 against the published 281 and 1; docs/RESULTS.md)."""
     return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, collision_substeps=MID_STEP_CHECKS,
                                                         lag_profile=True, metric_projection=True)
+
+
+def build_adaptive_consistent_members_footprint_rung(ctx: MethodContext):
+    """``build_adaptive_mid_step_consistent_members`` whose rows still boxed in at the cost's own
+    margin are planned once more with the bare footprint (``RobustAdaptivePlanner(footprint_rung=True)``).
+    Why: each of 0.20's three contacts on `perpendicular`'s noise cells (observation noise
+    σ 0.15, action noise σ 0.25, all combined; evaluation episodes 1,000,025, 1,000,010 and
+    1,000,015) came after one to six decisions at which every candidate crashed under some member
+    at the 5 cm margin, while the true footprint still cleared the obstacle by 0.1-7 cm: at
+    action noise the relaxation never ran (it needs observation noise), elsewhere it stopped at
+    the cost's margin, and the car acted on any one of equally scored crashes. No tuned value.
+    Measured by 0.21's rule and not adopted: on 180 fresh tuning episodes of both lots' severe
+    noise cells 74 parks and 3 contacts against the default's 85 and 3 (docs/RESULTS.md). In a
+    direct replay it avoided the combined cell's contact and not the action-noise one (0.5 cm
+    from the neighbour at 2.4 m/s: the margin at speed, not the ladder's end, is the flaw there)."""
+    return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, collision_substeps=MID_STEP_CHECKS,
+                                                        lag_profile=True, metric_projection=True,
+                                                        footprint_rung=True)
 
 
 def build_adaptive_mid_step_every_lot_lag_limit(ctx: MethodContext):
@@ -798,6 +822,10 @@ ADAPTIVE_METHODS = (
            "not refute: moved into the physical region in the set's own metric (not clamped), their actuator lags held to "
            "those at which each reproduces the speed data (the main job's default since 0.20)",
            build=build_adaptive_mid_step_consistent_members, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
+           "consistent-members/footprint-rung", "adaptive+robust/.../mid-step/consistent-members whose lots still "
+           "boxed in at the cost's own margin are planned once more with the bare footprint (0.21; not adopted)",
+           build=build_adaptive_consistent_members_footprint_rung, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
            "every-lot", "adaptive+robust/.../own-noise/mid-step with the lag limit (1.5 m/s while a lot's set admits "
            "a lag over 0.2 s) on every lot, the bay lots included (a car at top speed whose lag is not yet known)",

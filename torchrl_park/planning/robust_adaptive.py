@@ -282,6 +282,14 @@ class RobustAdaptivePlanner(_TransitionMemory):
             coordinate; needs ``physical_members``. Why: driving straight, only the command gain
             minus the rolling resistance is known, and the clamped far end of that axis is a car
             of gain 0.05 m/s^2 that cannot brake.
+        footprint_rung: a row still boxed in at the cost's own margin (every candidate, the
+            brake included, crashing under some member) is planned once more with the bare
+            footprint, no margin (``_plan_boxed_rows_again``; needs ``relax_margin``), on clean
+            and noisy rows alike. Why: within the margin of an obstacle every candidate crashes
+            at its first step, all score the same and the car acts on any one of them; the
+            default's three contacts on 0.20's `perpendicular` noise cells each came after one
+            to six such decisions with the true footprint 0.1-7 cm clear. The bare footprint's
+            ranking sees the obstacle again. False: the least bad candidate, as before.
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -301,7 +309,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  lag_speed_limit: float | None = None, noise_per_row: bool = False,
                  noisy_speed_above: float = NOISY_POSITION_STD,
                  heavy_noise_limit: tuple[float, float] | None = None, lag_profile: bool = False,
-                 metric_projection: bool = False, compile=False):
+                 metric_projection: bool = False, footprint_rung: bool = False, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -347,6 +355,11 @@ class RobustAdaptivePlanner(_TransitionMemory):
         if not isinstance(relax_margin, bool):
             raise TypeError(f"relax_margin must be a bool, got {type(relax_margin).__name__}")
         self.relax_margin = relax_margin
+        if not isinstance(footprint_rung, bool):
+            raise TypeError(f"footprint_rung must be a bool, got {type(footprint_rung).__name__}")
+        if footprint_rung and not relax_margin:
+            raise ValueError("footprint_rung needs relax_margin=True (it is the last rung of that ladder)")
+        self.footprint_rung = footprint_rung
         if not isinstance(lattice_margin, bool):
             raise TypeError(f"lattice_margin must be a bool, got {type(lattice_margin).__name__}")
         if staging_distance is not None and (isinstance(staging_distance, bool) or not isinstance(
@@ -561,8 +574,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
         self.row_speed_limit = self._row_speed_limits(row_std)
         warm = (self._prev_plan, self._prev_goal)
         plan, ok = super()._plan(obs, goal, obstacles, mask, new_episode)
-        if self.relax_margin and "safety_margin" in changes and self._no_safe_plan is not None \
-                and bool(self._no_safe_plan.any()):
+        if self.relax_margin and ("safety_margin" in changes or self.footprint_rung) \
+                and self._no_safe_plan is not None and bool(self._no_safe_plan.any()):
             plan, ok = self._plan_boxed_rows_again(obs, goal, obstacles, mask, new_episode, plan, ok, warm,
                                                    changes, row_std)
         if self.write_set:
@@ -601,7 +614,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
     def _plan_boxed_rows_again(self, obs, goal, obstacles, mask, new_episode, plan, ok, warm, changes, row_std):
         """``relax_margin``: the rows where every candidate crashed at the grown margin, planned
         again from the same warm start at the smaller margins of ``RELAX_SIGMAS`` in turn (each
-        rung only for the rows still boxed in).
+        rung only for the rows still boxed in), then, with ``footprint_rung``, with no margin.
 
         Why: once the car is within the grown margin of an obstacle (3 standard deviations of
         the filtered position are ~0.15-0.4 m at observation noise 0.15), every candidate,
@@ -615,16 +628,21 @@ class RobustAdaptivePlanner(_TransitionMemory):
         """
         grown, grown_rows = self.cost, self.row_margin
         std = float(row_std.max())
-        for sigmas in (k for k in RELAX_SIGMAS if k < self._margin_factor(std)):
+        base = self.base_cost.safety_margin
+        rungs = [(base + sigmas * std, sigmas) for sigmas in RELAX_SIGMAS
+                 if "safety_margin" in changes and sigmas < self._margin_factor(std)]
+        if self.footprint_rung:
+            rungs.append((0.0, None))  # the bare footprint
+        for margin, sigmas in rungs:
             boxed = self._no_safe_plan.clone()
             if not bool(boxed.any()):
                 break
             kept_plan, kept_goal, kept_states = self._prev_plan, self._prev_goal, self.plan_states
             self._prev_plan, self._prev_goal = warm
-            self.cost = dataclasses.replace(self.base_cost, **{
-                **changes, "safety_margin": self.base_cost.safety_margin + sigmas * std})
+            self.cost = dataclasses.replace(self.base_cost, **{**changes, "safety_margin": margin})
             if grown_rows is not None:
-                self.row_margin = torch.minimum(grown_rows, self._row_margins(row_std, sigmas))
+                self.row_margin = torch.zeros_like(grown_rows) if sigmas is None \
+                    else torch.minimum(grown_rows, self._row_margins(row_std, sigmas))
             again, ok_again = super()._plan(obs, goal, obstacles, mask, new_episode)
             self._no_safe_plan = boxed & self._no_safe_plan
             plan = torch.where(boxed[:, None, None], again, plan)
