@@ -206,14 +206,42 @@ def test_nmpc_falls_back_cleanly_when_infeasible(nmpc):
 
 
 def test_nmpc_falls_back_on_a_tiny_time_budget(nmpc):
+    """A solve that the CPU budget stopped before IPOPT moved (iteration 0) is no plan: the car
+    brakes and says so. Whether IPOPT's timer stops a 10 us budget at iteration 0 or only after
+    one iteration depends on the machine's speed (a fast, idle one finishes an iteration first),
+    so the real tiny-budget solve is checked for either documented outcome, and the iteration-0
+    stop is then handed to the policy as IPOPT reports it (the real solve runs; its stats say
+    the time ran out before the first iteration)."""
     module, _ = nmpc
     car = ParkingEnv("perpendicular").config
-    policy = module.NonlinearMPCPolicy(car.dynamics, car.dt,
-                                       module.NMPCConfig(horizon=6, max_obstacles=2, max_cpu_time=1e-5,
-                                                         cold_cpu_time=1e-5))
+    config = module.NMPCConfig(horizon=6, max_obstacles=2, max_cpu_time=1e-5, cold_cpu_time=1e-5)
     _, td = _lot(seed=0)
-    out = policy(TensorDict({k: td[k] for k in (K.OBSERVATION, K.DESIRED_GOAL, K.GOAL_SLOT, K.OBSTACLES,
-                                                 K.OBSTACLES_MASK)}, batch_size=[]))
+    inputs = TensorDict({k: td[k] for k in (K.OBSERVATION, K.DESIRED_GOAL, K.GOAL_SLOT, K.OBSTACLES,
+                                            K.OBSTACLES_MASK)}, batch_size=[])
+    policy = module.NonlinearMPCPolicy(car.dynamics, car.dt, config)
+    out = policy(inputs.clone())
+    stats = policy.last_stats
+    if bool(out[K.PLANNER_FALLBACK]):
+        torch.testing.assert_close(out[K.ACTION], torch.zeros(2))
+    else:  # stopped after IPOPT moved, at a feasible iterate: acted on
+        assert stats["return_status"] in ("Maximum_CpuTime_Exceeded", "Maximum_Iterations_Exceeded",
+                                          "Solve_Succeeded", "Solved_To_Acceptable_Level")
+        assert int(stats["iter_count"]) > 0
+
+    class StoppedAtIterationZero:
+        def __init__(self, solver):
+            self.solver = solver
+
+        def __call__(self, **kwargs):
+            return self.solver(**kwargs)
+
+        def stats(self):
+            return {**self.solver.stats(), "success": False, "return_status": "Maximum_CpuTime_Exceeded",
+                    "iter_count": 0}
+
+    policy = module.NonlinearMPCPolicy(car.dynamics, car.dt, config)
+    policy._cold_solver = StoppedAtIterationZero(policy._cold_solver)
+    out = policy(inputs.clone())
     assert bool(out[K.PLANNER_FALLBACK])
     torch.testing.assert_close(out[K.ACTION], torch.zeros(2))  # at rest: brake = hold, wheels straight
 
