@@ -732,6 +732,16 @@ def test_noisy_margin_sigmas_applies_above_the_noisy_deviation_only(prior, monke
             _planner(prior, noisy_margin_sigmas=bad)
 
 
+def _beside_a_parked_car(gap: float, half_width: float) -> TensorDict:
+    """Two rows at rest heading +x toward the same goal: row 0's car with a parked car (a box of
+    that half-width) ``gap`` m beside it, row 1's with an obstacle far away."""
+    parked = [0.0, CarDynamics().width / 2 + gap + half_width, 6.0, half_width, 1.0, 0.0]
+    return TensorDict({K.OBSERVATION: torch.tensor([[0.0, 0.0, 0.0, 0.0, 1.0, 0.0]] * 2),
+                       K.DESIRED_GOAL: torch.tensor([[8.0, -3.0, 0.0, 0.0, 1.0, 0.0]] * 2),
+                       K.OBSTACLES: torch.tensor([[parked], [[0.0, 30.0, 6.0, 1.0, 1.0, 0.0]]]),
+                       K.OBSTACLES_MASK: torch.ones(2, 1, dtype=torch.bool)}, [2])
+
+
 def test_a_row_boxed_in_by_the_grown_margin_is_planned_again_at_smaller_margins(prior, monkeypatch):
     """A parked car 0.6 m beside row 0's car, none near row 1's. With a filtered-position std of
     0.25 m the grown margin (0.05 + 3 x 0.25 m) touches it from the first step, so every candidate
@@ -742,13 +752,7 @@ def test_a_row_boxed_in_by_the_grown_margin_is_planned_again_at_smaller_margins(
 
     monkeypatch.setattr(AdaptiveCarSet, "position_std",
                         lambda self: torch.full((self.batch_size,), 0.25, dtype=torch.float64))
-    car = CarDynamics()
-    gap = 0.6
-    parked = [0.0, car.width / 2 + gap + 0.5, 6.0, 1.0, 1.0, 0.0]
-    obs = torch.tensor([[0.0, 0.0, 0.0, 0.0, 1.0, 0.0]] * 2)
-    td = TensorDict({K.OBSERVATION: obs, K.DESIRED_GOAL: torch.tensor([[8.0, -3.0, 0.0, 0.0, 1.0, 0.0]] * 2),
-                     K.OBSTACLES: torch.tensor([[parked], [[0.0, 30.0, 6.0, 1.0, 1.0, 0.0]]]),
-                     K.OBSTACLES_MASK: torch.ones(2, 1, dtype=torch.bool)}, [2])
+    td = _beside_a_parked_car(gap=0.6, half_width=1.0)
     outs = {}
     for relax in (False, True):
         planner = _planner(prior, margin_sigmas=3.0, relax_margin=relax)
@@ -775,12 +779,7 @@ def test_a_row_boxed_in_at_the_costs_own_margin_gets_the_bare_footprint_rung(pri
     cost's 5 cm margin, none near row 1's. Every candidate of row 0 crashes at that margin, and
     ``relax_margin`` alone has no smaller margin to try; ``footprint_rung`` plans the row again
     with no margin, where it has a safe plan; row 1 keeps its first pass's plan exactly."""
-    car = CarDynamics()
-    parked = [0.0, car.width / 2 + 0.02 + 0.5, 6.0, 0.5, 1.0, 0.0]
-    obs = torch.tensor([[0.0, 0.0, 0.0, 0.0, 1.0, 0.0]] * 2)
-    td = TensorDict({K.OBSERVATION: obs, K.DESIRED_GOAL: torch.tensor([[8.0, -3.0, 0.0, 0.0, 1.0, 0.0]] * 2),
-                     K.OBSTACLES: torch.tensor([[parked], [[0.0, 30.0, 6.0, 1.0, 1.0, 0.0]]]),
-                     K.OBSTACLES_MASK: torch.ones(2, 1, dtype=torch.bool)}, [2])
+    td = _beside_a_parked_car(gap=0.02, half_width=0.5)
     outs = {}
     for rung in (False, True):
         planner = _planner(prior, relax_margin=True, footprint_rung=rung)

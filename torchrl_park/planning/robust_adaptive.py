@@ -629,8 +629,9 @@ class RobustAdaptivePlanner(_TransitionMemory):
         grown, grown_rows = self.cost, self.row_margin
         std = float(row_std.max())
         base = self.base_cost.safety_margin
+        grown_by_noise = "safety_margin" in changes
         rungs = [(base + sigmas * std, sigmas) for sigmas in RELAX_SIGMAS
-                 if "safety_margin" in changes and sigmas < self._margin_factor(std)]
+                 if grown_by_noise and sigmas < self._margin_factor(std)]
         if self.footprint_rung:
             rungs.append((0.0, None))  # the bare footprint
         for margin, sigmas in rungs:
