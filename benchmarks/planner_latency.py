@@ -34,7 +34,10 @@ that rebuilds pays on top (the episode's max).
 robust-adaptive planner with its online update, at the main job's settings, and again with
 members that follow the estimate's plan (``.../staged/tracking``'s feedback) and with the
 footprint also checked half-way through each step (``.../own-noise/mid-step``), that with
-members the data does not refute (``.../mid-step/consistent-members``), the interval
+members the data does not refute (``.../mid-step/consistent-members``), and that with the
+footprint grown with speed by the lot's own one-step error (``.../step-margin``, 0.22, not
+adopted; on these clean lots the residuals stay at the offline scale, so it plans as
+``/consistent-members`` and pays only the gate), the interval
 planner, whose boxes are not compiled) eager and compiled (``planning.compiled``: rollouts and
 scores), interleaved on the same real lots, for one lot and 10 side by side, beside the eager
 and compiled model floors (the 0.6 ensemble's and the robust-adaptive planner's grey-box set's,
@@ -397,6 +400,7 @@ def compiled_latency(args) -> None:
         NUM_AXES,
         PRIOR_WEIGHT,
         SET_KIND,
+        STEP_NOISE_SIGMAS,
         TRACKING_GAINS,
         greybox_config,
     )
@@ -449,6 +453,11 @@ def compiled_latency(args) -> None:
         # the same with members the data does not refute (.../mid-step/consistent-members)
         "robust-adaptive mid-step consistent (K=5)": lambda c: robust_adaptive(
             c, objective=SafeNominal(collision_substeps=MID_STEP_CHECKS), lag_profile=True, metric_projection=True),
+        # the same with the footprint grown with speed by the lot's own one-step error (.../step-margin,
+        # 0.22, not adopted; on these clean lots its residuals stay at the offline scale)
+        "robust-adaptive step-margin (K=5)": lambda c: robust_adaptive(
+            c, objective=SafeNominal(collision_substeps=MID_STEP_CHECKS), lag_profile=True, metric_projection=True,
+            step_noise_margin=STEP_NOISE_SIGMAS),
         "interval (K=5; boxes not compiled)": lambda c: make_planner(
             "interval", ensemble(5), cem=default_cem("interval", dt=spec.dt), cost=cost,
             interval=IntervalConfig(state_epsilon=0.01), fallback=fallback, compile=c),

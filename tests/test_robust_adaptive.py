@@ -348,6 +348,10 @@ def test_methods_prepare_build_and_pickle():
     assert rung.footprint_rung and rung.relax_margin and not consistent.footprint_rung
     assert rung.adaptive.lag_profile is not None and rung.objective.collision_substeps == 2
     assert rung.base_cost == consistent.base_cost
+    step = am.build_adaptive_consistent_members_step_margin(dataclasses.replace(ctx, artifact=artifact))
+    assert step.step_noise_margin == am.STEP_NOISE_SIGMAS == 2.0 and consistent.step_noise_margin is None
+    assert step.adaptive.lag_profile is not None and step.objective.collision_substeps == 2
+    assert step.base_cost == consistent.base_cost and not step.footprint_rung
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]
@@ -890,3 +894,74 @@ def test_staging_pose_first_under_observation_noise_and_the_switch_is_no_new_epi
     broken[K.OBSTACLES_MASK][0, 0] = True
     with pytest.raises(ValueError, match=K.OBSTACLES):
         planner(broken)
+
+
+def test_the_step_noise_margin_grows_with_each_poses_speed():
+    """``row_speed_margin [B]`` (m per m/s): a car driving past a thin obstacle 8 cm beside its
+    footprint clears it at the plain 5 cm margin; with 2 cm per m/s added it crashes at 3 m/s
+    (11 cm) and not at 0.5 m/s (6 cm), with and without the poses within each step, and a row
+    without growth (0) is scored as before."""
+    from torchrl_park.planning.cost import poses_between
+    from torchrl_park.planning.objectives import safe_nominal_scores
+
+    cost = CostConfig(cost_to_go_weight=0.0)
+    side = cost.car_width / 2 + 0.08  # the obstacle's near edge, 8 cm beside the footprint
+    wall = torch.tensor([[[0.0, side + 0.05, 20.0, 0.05, 1.0, 0.0]]]).expand(2, 1, 6)
+    mask = torch.ones(2, 1, dtype=torch.bool)
+    goal = torch.tensor([[3.0, 0.0, 0.0, 0.0, 1.0, 0.0]]).expand(2, 6)
+    for speed, touches in ((3.0, True), (0.5, False)):
+        xs = torch.arange(1, 4, dtype=torch.float32) * speed * 0.1
+        path = torch.stack([xs, torch.zeros(3), torch.full((3,), speed), torch.zeros(3), torch.ones(3),
+                            torch.zeros(3)], -1)
+        states = path.expand(1, 2, 1, 3, 6).clone()  # K=1, B=2 rows, N=1
+        obs = torch.tensor([[0.0, 0.0, speed, 0.0, 1.0, 0.0]]).expand(2, 6)
+        between = poses_between(obs, states, 2)
+        planner = _FakePlanner(cost)
+        plain = safe_nominal_scores(planner, states, goal, wall, mask, between=between)
+        planner.row_speed_margin = torch.tensor([0.02, 0.0], dtype=torch.float64)
+        grown = safe_nominal_scores(planner, states, goal, wall, mask, between=between)
+        assert torch.equal(grown[1], plain[1])  # no growth on row 1
+        assert (float(grown[0, 0]) < float(plain[0, 0]) - 1.0) == touches
+        assert torch.equal(safe_nominal_scores(planner, states, goal, wall, mask), grown)  # the poses alone say so
+
+
+def test_step_noise_margin_grows_under_action_noise_only_where_no_observation_noise_is_seen(prior):
+    """After 16 decisions of the suite's conditions (two lots each; none before the noise test has
+    run for 1 s): under action noise σ 0.25
+    the yaw and slip residuals exceed the offline scale and each row the noise test leaves quiet
+    grows its margin with speed (a row where it fires falsely, with a filtered deviation under
+    1 cm, as it does early in some action-noise episodes, keeps the filter's margin); on the
+    nominal car the residuals stay at the offline scale (no growth); under observation noise
+    σ 0.15 the residuals are larger still, but the noise test fires and the filter's margin holds
+    instead (no growth). Bad options are rejected."""
+    from torchrl_park.evaluation.mismatch import default_suite, select
+
+    spec = env_spec("perpendicular")
+    for name in ("action_noise_severe", "nominal", "obs_noise_severe"):
+        planner = _planner(prior, step_noise_margin=2.0)
+        env = spec.factory(select(default_suite(), name)[0], seed=TUNING_SEED_BASE + 5, batch_size=2)()
+        td = env.reset()
+        for t in range(16):
+            td = env.step(planner(td))["next"].clone()
+            if t == 8:  # under 1 s of innovation pairs no row is trusted as quiet yet
+                assert not bool(planner.adaptive.quiet_rows().any()) and planner.row_speed_margin is None
+        per_speed = planner.adaptive.noise_per_speed
+        quiet = planner.adaptive.quiet_rows()
+        if name == "action_noise_severe":
+            assert bool(quiet.any()) and bool((per_speed[:, 1:] > 0).all())
+            assert bool((planner.adaptive.position_std()[~quiet] < 0.01).all())  # false alarms only
+            radius = math.hypot(0.5 * planner.base_cost.car_length, 0.5 * planner.base_cost.car_width)
+            expected = 2.0 * 0.1 * (radius * per_speed[:, 1] + per_speed[:, 2])
+            assert torch.allclose(planner.row_speed_margin, torch.where(quiet, expected, torch.zeros_like(expected)))
+            assert bool((planner.row_speed_margin[quiet] > 0.005).all())
+        elif name == "nominal":
+            assert bool(quiet.all()) and float(per_speed.abs().max()) == 0.0 and planner.row_speed_margin is None
+        else:
+            assert not bool(quiet.any()) and float(per_speed[:, 1].min()) > 0.1 and planner.row_speed_margin is None
+    for bad in (0.0, -1.0, math.inf, True, "2"):
+        with pytest.raises(ValueError, match="step_noise_margin"):
+            _planner(prior, step_noise_margin=bad)
+    with pytest.raises(ValueError, match="step_noise_margin needs online_noise"):
+        _planner(prior, step_noise_margin=2.0, online_noise=False)
+    with pytest.raises(ValueError, match="step_noise_margin needs the SafeNominal"):
+        _planner(prior, step_noise_margin=2.0, objective=WorstCase())

@@ -65,6 +65,10 @@ members                      region moved to the nearest car in the set's own
 footprint-rung                                                                  lot boxed in at the
                                                                                 cost's margin planned
                                                                                 again with no margin
+.../consistent-members/      consistent-members'                               consistent-members; the
+step-margin                                                                     footprint grown with the
+                                                                                predicted speed by the
+                                                                                lot's own one-step error
 .../staged/tracking          staged's; the members follow the estimate's      staged, released within
                              trajectory with feedback (not open loop)          1.5 m / 20 degrees
 .../staged/tracking/reserve  tracking's; later acceleration commands held     the same
@@ -260,7 +264,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    fine_lattice: bool = False, lag_speed_limit: float | None = None, noise_per_row: bool = False,
                    noisy_speed_above: float | None = None,
                    heavy_noise_limit: tuple[float, float] | None = None, collision_substeps: int = 1,
-                   lag_profile: bool = False, metric_projection: bool = False, footprint_rung: bool = False):
+                   lag_profile: bool = False, metric_projection: bool = False, footprint_rung: bool = False,
+                   step_noise_margin: float | None = None):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
@@ -284,7 +289,10 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     physical region moved to its nearest point in the set's metric, not clamped
     (``RobustAdaptivePlanner(metric_projection=True)``); ``footprint_rung``: a row still boxed in at
     the cost's own margin planned once more with the bare footprint (needs ``safe_stop``;
-    ``RobustAdaptivePlanner(footprint_rung=True)``)."""
+    ``RobustAdaptivePlanner(footprint_rung=True)``); ``step_noise_margin``: the footprint grown with
+    each predicted pose's speed by that many standard deviations of the one-step corner error the
+    lot's own residuals imply, where no observation noise is seen
+    (``RobustAdaptivePlanner(step_noise_margin=...)``)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.objectives import SafeNominal
@@ -306,7 +314,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  noise_per_row=noise_per_row, heavy_noise_limit=heavy_noise_limit,
                                  objective=SafeNominal(collision_substeps=collision_substeps),
                                  lag_profile=lag_profile, metric_projection=metric_projection,
-                                 footprint_rung=footprint_rung, compile=ctx.compile,
+                                 footprint_rung=footprint_rung, step_noise_margin=step_noise_margin,
+                                 compile=ctx.compile,
                                  **({} if staging_release is None else {"staging_release": staging_release}),
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}),
                                  **({} if noisy_speed_above is None else {"noisy_speed_above": noisy_speed_above}))
@@ -476,6 +485,11 @@ def build_adaptive_own_noise_heavy_slow(ctx: MethodContext):
     return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, heavy_noise_limit=HEAVY_NOISE_LIMIT)
 
 
+STEP_NOISE_SIGMAS = 2.0
+"""``.../consistent-members/step-margin``: standard deviations of the one-step corner error the
+footprint grows by at each predicted pose's speed (``RobustAdaptivePlanner(step_noise_margin)``);
+the planner's ``MARGIN_SIGMAS``, not tuned."""
+
 MID_STEP_CHECKS = 2
 """``.../own-noise/mid-step``: footprint checks per predicted 0.1 s step (the default: 1, the
 predicted pose only). Why: both `parallel` contacts of the default on clean observations in
@@ -530,6 +544,28 @@ def build_adaptive_consistent_members_footprint_rung(ctx: MethodContext):
     return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, collision_substeps=MID_STEP_CHECKS,
                                                         lag_profile=True, metric_projection=True,
                                                         footprint_rung=True)
+
+
+def build_adaptive_consistent_members_step_margin(ctx: MethodContext):
+    """``build_adaptive_mid_step_consistent_members`` whose footprint grows with each predicted
+    pose's speed by ``STEP_NOISE_SIGMAS`` standard deviations of the one-step corner error the lot's
+    own yaw and slip residuals imply, on lots where no observation noise is seen
+    (``RobustAdaptivePlanner(step_noise_margin=...)``). Why: 0.20's action-noise contact on
+    `perpendicular` (evaluation episode 1,000,010) came at 2.4-3 m/s past a parked car, where one
+    step at action noise 0.25 moves the corner a median 4.2 cm (95th percentile 11.7 cm) against
+    the 5 cm margin, and no member carries a per-step disturbance. On clean cars the residuals
+    stay at the offline scale and nothing changes (4 tuning episodes each of the nominal car,
+    drag and steering gain, severe: under 0.1 cm at 3 m/s); at action noise 0.25 it adds a median
+    10.6 cm at 3 m/s, 4.2 cm under a 0.25 s lag, 0.2 cm on unknown cars. No tuned value: the two
+    standard deviations of ``MARGIN_SIGMAS``. Measured in 0.22 and not adopted: its first version
+    (the gate after 5 innovation pairs) passed its rule (8 cells of both lots: 217 parks / 3
+    contacts against 219 / 3 on fresh tuning episodes, 221 / 0 against 224 / 1 on the evaluation
+    episodes); with the gate fixed (``AdaptiveCarSet.QUIET_PAIRS``) it touched 5 times in
+    `perpendicular`'s two action-noise cells, each contact 1-4 decisions after the speed-grown
+    margin boxed a fast car in (docs/RESULTS.md)."""
+    return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, collision_substeps=MID_STEP_CHECKS,
+                                                        lag_profile=True, metric_projection=True,
+                                                        step_noise_margin=STEP_NOISE_SIGMAS)
 
 
 def build_adaptive_mid_step_every_lot_lag_limit(ctx: MethodContext):
@@ -826,6 +862,11 @@ ADAPTIVE_METHODS = (
            "consistent-members/footprint-rung", "adaptive+robust/.../mid-step/consistent-members whose lots still "
            "boxed in at the cost's own margin are planned once more with the bare footprint (0.21; not adopted)",
            build=build_adaptive_consistent_members_footprint_rung, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
+           "consistent-members/step-margin", "adaptive+robust/.../mid-step/consistent-members whose footprint grows "
+           "with each predicted pose's speed by two standard deviations of the one-step corner error the lot's own "
+           "residuals imply, where no observation noise is seen (0.22; not adopted)",
+           build=build_adaptive_consistent_members_step_margin, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
            "every-lot", "adaptive+robust/.../own-noise/mid-step with the lag limit (1.5 m/s while a lot's set admits "
            "a lag over 0.2 s) on every lot, the bay lots included (a car at top speed whose lag is not yet known)",

@@ -22,6 +22,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_park.models import interval as iv
+from torchrl_park.models.bicycle import speed_from_observation
 from torchrl_park.models.confidence import ConfidenceEllipsoid
 from torchrl_park.models.greybox import (
     GreyBoxFit,
@@ -192,12 +193,13 @@ class AdaptiveCarSet:
         return noisy
 
     # --- online noise scales ---------------------------------------------------------------
-    _CHANNEL_STATS = ("_chan_gram", "_chan_moment", "_chan_rss0", "_chan_count")
+    _CHANNEL_STATS = ("_chan_gram", "_chan_moment", "_chan_rss0", "_chan_count", "_chan_speed2")
 
     def _zero_channel_stats(self, rows: torch.Tensor) -> None:
         """This episode's unscaled per-channel sums (``online_noise``), zeroed for ``rows``."""
         b, p, c = self.batch_size, self.estimator.dim, len(self.noise_scale)
-        shapes = {"_chan_gram": (b, c, p, p), "_chan_moment": (b, c, p), "_chan_rss0": (b, c), "_chan_count": (b, c)}
+        shapes = {"_chan_gram": (b, c, p, p), "_chan_moment": (b, c, p), "_chan_rss0": (b, c), "_chan_count": (b, c),
+                  "_chan_speed2": (b, c)}
         for name, shape in shapes.items():
             old = getattr(self, name, None)
             zero = torch.zeros(shape, dtype=torch.float64)
@@ -228,10 +230,29 @@ class AdaptiveCarSet:
         var = (n0 * base ** 2 + rss.clamp(min=0.0)) / (n0 + self._chan_count)
         return torch.maximum(base, var.sqrt())
 
-    def _learn_scaled(self, phi: torch.Tensor, y: torch.Tensor, ok: torch.Tensor) -> None:
+    @property
+    def noise_per_speed(self) -> torch.Tensor:
+        """``[B, 3]``: each channel's noise in excess of the offline scale, per m/s of the
+        episode's RMS speed over the rows it learned from (``sqrt(sigma^2 - sigma_0^2) / v_rms``;
+        0 without ``online_noise`` or before any row).
+
+        Why per speed: a noisy steering command moves the yaw rate by ``v dYaw/d(command)`` and
+        the slip velocity likewise, so the yaw and slip residuals of action noise grow with the
+        speed, and a residual scale averaged over the episode's speeds is one at its RMS speed
+        (``RobustAdaptivePlanner(step_noise_margin)`` scales it back to each predicted step's)."""
+        if not self.online_noise:
+            return torch.zeros(self.batch_size, len(self.noise_scale), dtype=torch.float64)
+        base = self.noise_scale.expand(self.batch_size, -1)
+        excess = (self.channel_noise ** 2 - base ** 2).clamp(min=0.0).sqrt()
+        rms = (self._chan_speed2 / self._chan_count.clamp(min=1.0)).sqrt()
+        return torch.where(rms > 0, excess / rms.clamp(min=1e-9), torch.zeros_like(excess))
+
+    def _learn_scaled(self, phi: torch.Tensor, y: torch.Tensor, ok: torch.Tensor, speed: torch.Tensor) -> None:
         """``online_noise``: add the rows unscaled, re-estimate the scales, rebuild the set from
-        the prior plus this episode's rows at the current scales (a 7 x 7 solve per row)."""
+        the prior plus this episode's rows at the current scales (a 7 x 7 solve per row);
+        ``speed [B]``: each transition's starting speed (``noise_per_speed``)."""
         keep = ok.to(torch.float64)
+        self._chan_speed2 = self._chan_speed2 + keep * speed[:, None] ** 2
         phi = torch.where(ok[..., None], phi, torch.zeros_like(phi))
         residual = torch.where(ok, y - (phi * self.estimator.prior_mean[:, None]).sum(-1), torch.zeros_like(y))
         self._chan_gram = self._chan_gram + phi[..., :, None] * phi[..., None, :]
@@ -412,6 +433,20 @@ class AdaptiveCarSet:
         self.state_variance = torch.where(use[:, None], variance, torch.zeros_like(variance))
         self._sync_radius()
 
+    QUIET_PAIRS = 10
+    """Innovation pairs (1 s at 10 Hz) before ``quiet_rows`` trusts a row's silent noise test:
+    at ``MIN_FILTER_PAIRS`` the test had not yet fired on one lot of the combined condition
+    (observation noise 0.15), whose residuals then read as 2.6 m of step margin per m/s; it
+    fired a decision later."""
+
+    def quiet_rows(self) -> torch.Tensor:
+        """``[B]``: rows whose observation-noise test has run for ``QUIET_PAIRS`` innovation
+        pairs and sees no observation noise; every row without ``filter_state`` (no test)."""
+        if not self.filter_state:
+            return torch.ones(self.batch_size, dtype=torch.bool)
+        seen = (self.observation_noise() > 0).any(-1) | self._ekf_on
+        return (self._pairs >= self.QUIET_PAIRS) & ~seen
+
     def position_std(self) -> torch.Tensor:
         """Standard deviation ``[B]`` of the filtered position (per axis, the larger of x and y)."""
         return self.state_variance[:, :2].amax(-1).clamp(min=0.0).sqrt()
@@ -496,7 +531,7 @@ class AdaptiveCarSet:
         if self.lag_profile is not None:
             self.lag_profile.observe(obs, act, nxt, ok[:, 0] if learn else torch.zeros_like(ok[:, 0]))
         if learn and self.online_noise:
-            self._learn_scaled(phi, y, ok)
+            self._learn_scaled(phi, y, ok, speed_from_observation(obs))
             self._q = filter_rate(self.estimator.theta, self.config)
         elif learn:
             self.estimator.update(phi / self.noise_scale[:, None], y / self.noise_scale, ok)

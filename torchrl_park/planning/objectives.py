@@ -19,6 +19,7 @@ last box for ``IntervalLowerBound`` (a heuristic steer outside the bound's guara
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import torch
@@ -210,40 +211,64 @@ def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None,
     where ``hull_crash [B, N, m]`` says the first m steps' box may; ``between [K, B, N, H, k-1, 6]``:
     poses within each step, checked too (``SafeNominal(collision_substeps=k)``)."""
     cost = planner.cost
+    speed_margin = getattr(planner, "row_speed_margin", None)
     if obstacles is not None and cost.collision:
         centres = states[..., :2] if between is None else torch.cat(
             [states[..., :2], between[..., :2].flatten(3, 4)], dim=3)
-        obstacles, mask = cull_obstacles(*centre_region(centres, (0, 2, 3)),
-                                         footprint_reach(cost), obstacles, mask)
+        reach = footprint_reach(cost)
+        if speed_margin is not None:  # the largest margin a predicted speed gives (poses within a step interpolate)
+            top = float(states[..., 2:4].norm(dim=-1).nan_to_num(nan=0.0, posinf=0.0).max())
+            reach = footprint_reach(dataclasses.replace(cost, safety_margin=cost.safety_margin
+                                                        + float(speed_margin.max()) * top))
+        obstacles, mask = cull_obstacles(*centre_region(centres, (0, 2, 3)), reach, obstacles, mask)
     terminal = planner._terminal_cost(states[0, ..., -1, :])  # [B, N]
     score = getattr(planner, "safe_nominal_score", safe_nominal_return)  # a PlannerBase's, eager or compiled
     return score(states, goal, obstacles, mask, cost, terminal, hull_crash,
                  row_speed_limit=getattr(planner, "row_speed_limit", None),
-                 row_margin=getattr(planner, "row_margin", None), between=between)
+                 row_margin=getattr(planner, "row_margin", None), between=between,
+                 row_speed_margin=speed_margin)
+
+
+def _speed_grown(margin, row_speed_margin, states: torch.Tensor):
+    """The footprint margin at each pose of ``states [K, B, N, H, (k,) 6]``: ``margin`` (a float
+    or ``[B, 1, 1]``) plus ``row_speed_margin [B]`` metres per m/s of the pose's own speed."""
+    extra = states.dim() - 3
+    speed = states[..., 2:4].norm(dim=-1)
+    return margin + row_speed_margin.to(states.dtype).reshape(-1, *([1] * extra)) * speed
 
 
 def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None,
-                        row_speed_limit=None, row_margin=None, between=None) -> torch.Tensor:
+                        row_speed_limit=None, row_margin=None, between=None, row_speed_margin=None) -> torch.Tensor:
     """The arithmetic of :func:`safe_nominal_scores` on already culled ``obstacles`` and the
     nominal member's cost-to-go ``terminal [B, N]``; ``row_speed_limit [B]`` (inf where none):
     each row's own speed limit besides the cost's (``step_reward``); ``row_margin [B]``: each
     row's footprint margin (m) instead of ``cost.safety_margin`` (culled at that one, so it
     must be the largest); ``between [K, B, N, H, k-1, 6]``: poses within each step, a step
-    crashing where one of them touches too. Eager also on the compiled path
+    crashing where one of them touches too; ``row_speed_margin [B]``: metres of margin each row
+    adds per m/s of a pose's own predicted speed (``RobustAdaptivePlanner(step_noise_margin)``;
+    the obstacles culled for the largest). Eager also on the compiled path
     (``planning.compiled.score_functions``)."""
     nominal = states[0]  # [B, N, H, 6]
     rows = None if row_speed_limit is None else row_speed_limit[:, None, None]
     rewards = step_reward(nominal, goal[:, None, None, :], cost, rows)  # [B, N, H]
     crashed = None
     if obstacles is not None and cost.collision:
-        size = None
-        if row_margin is not None:  # [B] -> [B, 1, 1], broadcast over members, candidates, steps
-            margin = row_margin.to(states.dtype)[:, None, None]
-            size = (cost.car_length + 2 * margin, cost.car_width + 2 * margin)
+        size, size_ = None, None
+        if row_margin is not None or row_speed_margin is not None:
+            # [B] -> [B, 1, 1], broadcast over members, candidates, steps
+            margin = cost.safety_margin if row_margin is None else row_margin.to(states.dtype)[:, None, None]
+            step_margin, between_margin = margin, None if row_margin is None else margin[..., None]
+            if row_speed_margin is not None:  # [K, B, N, H] (and [..., k-1] within the steps)
+                step_margin = _speed_grown(margin, row_speed_margin, states)
+                if between is not None:
+                    between_margin = _speed_grown(margin if row_margin is None else margin[..., None],
+                                                  row_speed_margin, between)
+            size = (cost.car_length + 2 * step_margin, cost.car_width + 2 * step_margin)
+            if between_margin is not None:
+                size_ = (cost.car_length + 2 * between_margin, cost.car_width + 2 * between_margin)
         mask_ = None if mask is None else mask[:, None, None]
         hit = collides(states, obstacles[:, None, None], mask_, cost, size=size)
         if between is not None:  # [K, B, N, H, k-1]: a step crashes where a pose within it touches
-            size_ = None if size is None else tuple(x[..., None] for x in size)
             hit = hit | collides(between, obstacles[:, None, None, None], None if mask_ is None else mask_[..., None, :],
                                  cost, size=size_).any(-1)
         crashed = hit.any(0)  # [B, N, H]: any member touching is a crash

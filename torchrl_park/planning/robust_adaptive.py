@@ -21,7 +21,9 @@ At each decision, for every running env row (Leurent, Efimov, Maillard 2020):
    cost-to-go) is scored on the nominal member (the estimate); with ``relax_margin`` a row
    that the grown margin leaves no safe candidate is planned again at smaller margins
    (``RELAX_SIGMAS``), and with ``CEMConfig.stop_when_boxed`` a row still boxed in brakes to a
-   stop where that scores better;
+   stop where that scores better; with ``step_noise_margin`` a row where no observation noise
+   is seen grows each predicted pose's footprint with its speed by the one-step corner error
+   its own residuals imply (``row_speed_margin``);
 4. with ``adapt_cost_to_go`` (default) the cost-to-go's lattice arcs follow the estimate's
    turning circle (``greybox.lattice_wheelbase``): a row's table is rebuilt when its estimate
    is identified (``LATTICE_IDENTIFIED``) and has moved more than ``LATTICE_TOLERANCE`` from
@@ -61,6 +63,7 @@ from tensordict import TensorDictBase
 from torchrl_park import contract as K
 from torchrl_park.envs.simulator import PARAM_NAMES as ENV_CAR_FIELDS
 from torchrl_park.models.greybox import (
+    CHANNELS,
     EXACT_CAR_FIELDS,
     ExactCarSet,
     GreyBoxFit,
@@ -290,6 +293,20 @@ class RobustAdaptivePlanner(_TransitionMemory):
             default's three contacts on 0.20's `perpendicular` noise cells each came after one
             to six such decisions with the true footprint 0.1-7 cm clear. The bare footprint's
             ranking sees the obstacle again. False: the least bad candidate, as before.
+        step_noise_margin: on rows whose observation-noise test has run for 1 s and sees none
+            (``AdaptiveCarSet.quiet_rows``), every member's footprint at each predicted pose
+            grows by this many standard deviations of the one-step displacement of its corner
+            that the row's own residuals imply at the pose's speed (``row_speed_margin``: ``dt
+            (r sigma_yaw + sigma_slip)`` per m/s, ``r`` the footprint's half-diagonal, the
+            yaw and slip channels' noise over the offline scale per m/s, ``noise_per_speed``);
+            needs ``online_noise`` and the ``SafeNominal`` objective. None: the margin does not
+            grow with speed. Why: no member carries a per-step disturbance, and at action
+            noise 0.25 one step moved the footprint's corner a median 4.2 cm (95th percentile
+            11.7 cm) from its prediction at >= 2.7 m/s, against the 5 cm margin: 0.20's
+            contact there came at 2.4-3 m/s past a parked car, 46, 12, 7, 0.5 cm clear over its
+            last four steps. A margin that grows with speed shrinks as the car brakes, so it
+            slows the car near obstacles instead of boxing it in; under observation noise the
+            residuals are the noise's, and the filter's margin holds instead.
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -309,7 +326,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  lag_speed_limit: float | None = None, noise_per_row: bool = False,
                  noisy_speed_above: float = NOISY_POSITION_STD,
                  heavy_noise_limit: tuple[float, float] | None = None, lag_profile: bool = False,
-                 metric_projection: bool = False, footprint_rung: bool = False, compile=False):
+                 metric_projection: bool = False, footprint_rung: bool = False,
+                 step_noise_margin: float | None = None, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -360,6 +378,20 @@ class RobustAdaptivePlanner(_TransitionMemory):
         if footprint_rung and not relax_margin:
             raise ValueError("footprint_rung needs relax_margin=True (it is the last rung of that ladder)")
         self.footprint_rung = footprint_rung
+        if step_noise_margin is not None and (isinstance(step_noise_margin, bool) or not isinstance(
+                step_noise_margin, (int, float)) or not 0.0 < step_noise_margin < math.inf):
+            raise ValueError(f"step_noise_margin must be None or a finite number > 0 (standard deviations), "
+                             f"got {step_noise_margin!r}")
+        if step_noise_margin is not None and not online_noise:
+            raise ValueError("step_noise_margin needs online_noise=True (the residual scales come from the "
+                             "episode's own data)")
+        if step_noise_margin is not None and objective is not None and not isinstance(objective, SafeNominal):
+            raise ValueError(f"step_noise_margin needs the SafeNominal objective (its score grows each row's "
+                             f"margin), got objective={objective!r}")
+        self.step_noise_margin = None if step_noise_margin is None else float(step_noise_margin)
+        self.row_speed_margin: torch.Tensor | None = None
+        """``step_noise_margin``: ``[B]`` metres each row's footprint margin grows by per m/s of a
+        predicted pose's speed this decision; None where no row's does."""
         if not isinstance(lattice_margin, bool):
             raise TypeError(f"lattice_margin must be a bool, got {type(lattice_margin).__name__}")
         if staging_distance is not None and (isinstance(staging_distance, bool) or not isinstance(
@@ -572,6 +604,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
             changes["speed_limit"] = min(self.base_cost.speed_limit, self.noisy_speed_limit)
         self.cost = dataclasses.replace(self.base_cost, **changes) if changes else self.base_cost
         self.row_speed_limit = self._row_speed_limits(row_std)
+        self.row_speed_margin = self._row_speed_margins()
         warm = (self._prev_plan, self._prev_goal)
         plan, ok = super()._plan(obs, goal, obstacles, mask, new_episode)
         if self.relax_margin and ("safety_margin" in changes or self.footprint_rung) \
@@ -592,6 +625,21 @@ class RobustAdaptivePlanner(_TransitionMemory):
         ``sigmas`` (default ``_margin_factor``) standard deviations of its filtered position."""
         growth = self._margin_growth(row_std) if sigmas is None else sigmas * row_std
         return (self.base_cost.safety_margin + growth).to(self.device, torch.float64)
+
+    def _row_speed_margins(self) -> torch.Tensor | None:
+        """``step_noise_margin``: ``[B]`` each row's margin growth per m/s of predicted speed
+        (m / (m/s)), 0 on rows where observation noise is seen or not yet tested; None where
+        the option is off or no row's grows."""
+        if self.step_noise_margin is None:
+            return None
+        per_speed = self.adaptive.noise_per_speed  # [B, 3], per m/s
+        radius = math.hypot(0.5 * self.base_cost.car_length, 0.5 * self.base_cost.car_width)
+        corner = radius * per_speed[:, CHANNELS.index("yaw")] + per_speed[:, CHANNELS.index("slip")]
+        growth = self.step_noise_margin * self.prior.config.dt * corner
+        growth = torch.where(self.adaptive.quiet_rows(), growth, torch.zeros_like(growth))
+        if not bool((growth > 0).any()):
+            return None
+        return growth.to(self.device, torch.float64)
 
     def _row_speed_limits(self, row_std: torch.Tensor) -> torch.Tensor | None:
         """``[B]`` each row's speed limit, inf on rows without one; None where no row is limited:
@@ -626,7 +674,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
         results (the per-row lattice tables and model-set rows have no temporary sub-batch);
         it runs only on decisions where some row is boxed in.
         """
-        grown, grown_rows = self.cost, self.row_margin
+        grown, grown_rows, grown_speed = self.cost, self.row_margin, self.row_speed_margin
         std = float(row_std.max())
         base = self.base_cost.safety_margin
         grown_by_noise = "safety_margin" in changes
@@ -644,6 +692,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
             if grown_rows is not None:
                 self.row_margin = torch.zeros_like(grown_rows) if sigmas is None \
                     else torch.minimum(grown_rows, self._row_margins(row_std, sigmas))
+            if sigmas is None:  # the bare footprint: no margin at any speed either
+                self.row_speed_margin = None
             again, ok_again = super()._plan(obs, goal, obstacles, mask, new_episode)
             self._no_safe_plan = boxed & self._no_safe_plan
             plan = torch.where(boxed[:, None, None], again, plan)
@@ -653,7 +703,7 @@ class RobustAdaptivePlanner(_TransitionMemory):
                 self._prev_goal = torch.where(boxed[:, None], self._prev_goal, kept_goal)
             both = kept_states is not None and self.plan_states is not None
             self.plan_states = torch.where(boxed[None, :, None, None], self.plan_states, kept_states) if both else None
-        self.cost, self.row_margin = grown, grown_rows
+        self.cost, self.row_margin, self.row_speed_margin = grown, grown_rows, grown_speed
         return plan, ok
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
