@@ -229,12 +229,17 @@ def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None,
                  row_speed_margin=speed_margin)
 
 
-def _speed_grown(margin, row_speed_margin, states: torch.Tensor):
-    """The footprint margin at each pose of ``states [K, B, N, H, (k,) 6]``: ``margin`` (a float
-    or ``[B, 1, 1]``) plus ``row_speed_margin [B]`` metres per m/s of the pose's own speed."""
-    extra = states.dim() - 3
-    speed = states[..., 2:4].norm(dim=-1)
-    return margin + row_speed_margin.to(states.dtype).reshape(-1, *([1] * extra)) * speed
+def _footprint_size(cost, row_margin, row_speed_margin, poses: torch.Tensor):
+    """The footprint ``(length, width)`` at each pose of ``poses [K, B, N, H, (k-1,) 6]``: each
+    row's ``row_margin [B]`` (None: the cost's), grown by ``row_speed_margin [B]`` metres per m/s
+    of the pose's own speed; None where neither is given (the cost's own footprint)."""
+    if row_margin is None and row_speed_margin is None:
+        return None
+    rows = (-1, *([1] * (poses.dim() - 3)))  # [B] -> [B, 1, ...]: broadcast over members, candidates, steps
+    margin = cost.safety_margin if row_margin is None else row_margin.to(poses.dtype).reshape(rows)
+    if row_speed_margin is not None:
+        margin = margin + row_speed_margin.to(poses.dtype).reshape(rows) * poses[..., 2:4].norm(dim=-1)
+    return cost.car_length + 2 * margin, cost.car_width + 2 * margin
 
 
 def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None,
@@ -253,24 +258,12 @@ def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull
     rewards = step_reward(nominal, goal[:, None, None, :], cost, rows)  # [B, N, H]
     crashed = None
     if obstacles is not None and cost.collision:
-        size, size_ = None, None
-        if row_margin is not None or row_speed_margin is not None:
-            # [B] -> [B, 1, 1], broadcast over members, candidates, steps
-            margin = cost.safety_margin if row_margin is None else row_margin.to(states.dtype)[:, None, None]
-            step_margin, between_margin = margin, None if row_margin is None else margin[..., None]
-            if row_speed_margin is not None:  # [K, B, N, H] (and [..., k-1] within the steps)
-                step_margin = _speed_grown(margin, row_speed_margin, states)
-                if between is not None:
-                    between_margin = _speed_grown(margin if row_margin is None else margin[..., None],
-                                                  row_speed_margin, between)
-            size = (cost.car_length + 2 * step_margin, cost.car_width + 2 * step_margin)
-            if between_margin is not None:
-                size_ = (cost.car_length + 2 * between_margin, cost.car_width + 2 * between_margin)
+        size = _footprint_size(cost, row_margin, row_speed_margin, states)
         mask_ = None if mask is None else mask[:, None, None]
         hit = collides(states, obstacles[:, None, None], mask_, cost, size=size)
         if between is not None:  # [K, B, N, H, k-1]: a step crashes where a pose within it touches
             hit = hit | collides(between, obstacles[:, None, None, None], None if mask_ is None else mask_[..., None, :],
-                                 cost, size=size_).any(-1)
+                                 cost, size=_footprint_size(cost, row_margin, row_speed_margin, between)).any(-1)
         crashed = hit.any(0)  # [B, N, H]: any member touching is a crash
     if hull_crash is not None:
         m = hull_crash.shape[-1]
