@@ -248,6 +248,34 @@ def test_culling_far_obstacles_changes_no_score():
     assert (full < -10).any()  # the scene does produce crashes
 
 
+def test_centre_region_is_the_plain_min_and_max_and_covers_the_poses_within_steps():
+    """The one-pass region equals ``amin`` / ``amax`` over the same dims (non-finite entries
+    read as 0), and the region of the predicted states plus the first step's in-between poses
+    bounds every in-between pose (the safe-nominal culling reads only those)."""
+    from torchrl_park.planning.cost import poses_between
+    from torchrl_park.planning.rollout import centre_region
+
+    gen = torch.Generator().manual_seed(3)
+    xy = torch.randn(5, 3, 7, 4, 2, generator=gen, dtype=torch.float64)
+    for dims in [(0, 2, 3), (2, 3), (0, -3)]:
+        lo, hi = centre_region(xy, dims)
+        assert torch.equal(lo, xy.amin(dim=dims)) and torch.equal(hi, xy.amax(dim=dims))
+    broken = xy.clone()
+    broken[1, 0, 2, 3, 0], broken[0, 2, 0, 0, 1] = float("nan"), float("inf")
+    lo, hi = centre_region(broken, (0, 2, 3))
+    clean = broken.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
+    assert torch.equal(lo, clean.amin(dim=(0, 2, 3))) and torch.equal(hi, clean.amax(dim=(0, 2, 3)))
+    states = torch.randn(5, 3, 7, 4, 6, generator=gen, dtype=torch.float64).cumsum(3)
+    start = torch.randn(3, 6, generator=gen, dtype=torch.float64)
+    start[:, :2] = 20.0  # far outside the predicted states: its step's in-between poses reach out
+    between = poses_between(start, states, 3)
+    every_lo, every_hi = centre_region(torch.cat([states[..., :2], between[..., :2].flatten(3, 4)], 3), (0, 2, 3))
+    lo, hi = centre_region(states[..., :2], (0, 2, 3))
+    first_lo, first_hi = centre_region(between[..., 0, :, :2], (0, 2, 3))
+    assert torch.allclose(torch.minimum(lo, first_lo), every_lo) and torch.allclose(torch.maximum(hi, first_hi), every_hi)
+    assert (hi < every_hi).all()  # the first step's poses do widen it
+
+
 def test_numpy_and_torch_box_corners_agree_in_order():
     """One corner order (counter-clockwise from front-left) in the simulator's NumPy geometry
     and the planners' torch geometry."""

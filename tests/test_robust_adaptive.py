@@ -352,6 +352,10 @@ def test_methods_prepare_build_and_pickle():
     assert step.step_noise_margin == am.STEP_NOISE_SIGMAS == 2.0 and consistent.step_noise_margin is None
     assert step.adaptive.lag_profile is not None and step.objective.collision_substeps == 2
     assert step.base_cost == consistent.base_cost and not step.footprint_rung
+    assert step.step_margin_cap is None and not step.speed_margin_rung
+    guarded = am.build_adaptive_step_margin_cap_relax(dataclasses.replace(ctx, artifact=artifact))
+    assert guarded.step_noise_margin == step.step_noise_margin and guarded.step_margin_cap == am.STEP_MARGIN_CAP == 0.1
+    assert guarded.speed_margin_rung and guarded.relax_margin and guarded.base_cost == step.base_cost
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]
@@ -937,8 +941,9 @@ def test_step_noise_margin_grows_under_action_noise_only_where_no_observation_no
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     spec = env_spec("perpendicular")
+    planners = {}
     for name in ("action_noise_severe", "nominal", "obs_noise_severe"):
-        planner = _planner(prior, step_noise_margin=2.0)
+        planner = planners[name] = _planner(prior, step_noise_margin=2.0)
         env = spec.factory(select(default_suite(), name)[0], seed=TUNING_SEED_BASE + 5, batch_size=2)()
         td = env.reset()
         for t in range(16):
@@ -965,3 +970,45 @@ def test_step_noise_margin_grows_under_action_noise_only_where_no_observation_no
         _planner(prior, step_noise_margin=2.0, online_noise=False)
     with pytest.raises(ValueError, match="step_noise_margin needs the SafeNominal"):
         _planner(prior, step_noise_margin=2.0, objective=WorstCase())
+    # step_margin_cap: the last action-noise lots' growth, refused by a cap below it and kept by one above
+    planner = planners["action_noise_severe"]
+    grown = planner._row_speed_margins()
+    largest = float(grown.max())
+    planner.step_margin_cap = 0.5 * largest
+    capped = planner._row_speed_margins()
+    assert capped is None or bool((capped[grown > 0.5 * largest] == 0).all())
+    planner.step_margin_cap = 2.0 * largest
+    assert torch.equal(planner._row_speed_margins(), grown)
+    for bad in (0.0, -1.0, math.inf, True, "2"):
+        with pytest.raises(ValueError, match="step_margin_cap"):
+            _planner(prior, step_noise_margin=2.0, step_margin_cap=bad)
+    with pytest.raises(ValueError, match="need step_noise_margin"):
+        _planner(prior, step_margin_cap=0.1)
+
+
+def test_a_row_boxed_in_by_its_speed_grown_margin_is_planned_again_without_the_growth(prior, monkeypatch):
+    """Row 0's car drives at 2 m/s 0.2 m beside a parked car (clear at the cost's 5 cm margin);
+    with 1 m of margin per m/s every candidate, braking included, crashes at the first step.
+    ``speed_margin_rung`` plans that row again with the same margins and no growth with speed,
+    where it has a safe plan; row 1 (no growth, nothing near) keeps its first pass's plan exactly,
+    and the speed margin is restored for the next decision."""
+    growth = torch.tensor([1.0, 0.0], dtype=torch.float64)
+    monkeypatch.setattr(RobustAdaptivePlanner, "_row_speed_margins", lambda self: growth)
+    td = _beside_a_parked_car(gap=0.2, half_width=0.5)
+    td[K.OBSERVATION][:, 2] = 2.0
+    outs = {}
+    for rung in (False, True):
+        planner = _planner(prior, relax_margin=True, step_noise_margin=2.0, speed_margin_rung=rung)
+        outs[rung] = planner(td.clone())
+        assert planner.row_speed_margin is growth and planner.cost.safety_margin == planner.base_cost.safety_margin
+    assert outs[False][K.PLANNER_NO_SAFE_PLAN].reshape(-1).tolist() == [True, False]
+    assert outs[True][K.PLANNER_NO_SAFE_PLAN].reshape(-1).tolist() == [False, False]
+    assert torch.equal(outs[True][K.PLAN][1], outs[False][K.PLAN][1])
+    states = outs[True][K.PLAN_STATES][0]  # the rung's plan clears the parked car at the cost's margin
+    assert not collides(states, td[K.OBSTACLES][0][None].expand(states.shape[0], 1, 6), None, planner.base_cost).any()
+    with pytest.raises(ValueError, match="speed_margin_rung needs relax_margin"):
+        _planner(prior, step_noise_margin=2.0, speed_margin_rung=True)
+    with pytest.raises(ValueError, match="need step_noise_margin"):
+        _planner(prior, relax_margin=True, speed_margin_rung=True)
+    with pytest.raises(TypeError, match="speed_margin_rung"):
+        _planner(prior, relax_margin=True, step_noise_margin=2.0, speed_margin_rung=1)

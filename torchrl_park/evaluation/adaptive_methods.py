@@ -69,6 +69,10 @@ footprint-rung                                                                  
 step-margin                                                                     footprint grown with the
                                                                                 predicted speed by the
                                                                                 lot's own one-step error
+.../step-margin/cap-relax    consistent-members'                               step-margin; no growth
+                                                                                above 0.1 m per m/s, and
+                                                                                none where it boxes a
+                                                                                lot in
 .../staged/tracking          staged's; the members follow the estimate's      staged, released within
                              trajectory with feedback (not open loop)          1.5 m / 20 degrees
 .../staged/tracking/reserve  tracking's; later acceleration commands held     the same
@@ -265,7 +269,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    noisy_speed_above: float | None = None,
                    heavy_noise_limit: tuple[float, float] | None = None, collision_substeps: int = 1,
                    lag_profile: bool = False, metric_projection: bool = False, footprint_rung: bool = False,
-                   step_noise_margin: float | None = None):
+                   step_noise_margin: float | None = None, step_margin_cap: float | None = None,
+                   speed_margin_rung: bool = False):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
@@ -292,7 +297,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     ``RobustAdaptivePlanner(footprint_rung=True)``); ``step_noise_margin``: the footprint grown with
     each predicted pose's speed by that many standard deviations of the one-step corner error the
     lot's own residuals imply, where no observation noise is seen
-    (``RobustAdaptivePlanner(step_noise_margin=...)``)."""
+    (``RobustAdaptivePlanner(step_noise_margin=...)``); ``step_margin_cap``, ``speed_margin_rung``:
+    that growth refused above a cap and dropped first where it boxes a lot in (the planner's options)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.objectives import SafeNominal
@@ -315,6 +321,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                                  objective=SafeNominal(collision_substeps=collision_substeps),
                                  lag_profile=lag_profile, metric_projection=metric_projection,
                                  footprint_rung=footprint_rung, step_noise_margin=step_noise_margin,
+                                 step_margin_cap=step_margin_cap, speed_margin_rung=speed_margin_rung,
                                  compile=ctx.compile,
                                  **({} if staging_release is None else {"staging_release": staging_release}),
                                  **({} if margin_sigmas is None else {"margin_sigmas": margin_sigmas}),
@@ -490,6 +497,15 @@ STEP_NOISE_SIGMAS = 2.0
 footprint grows by at each predicted pose's speed (``RobustAdaptivePlanner(step_noise_margin)``);
 the planner's ``MARGIN_SIGMAS``, not tuned."""
 
+STEP_MARGIN_CAP = 0.1
+"""``.../step-margin/cap-relax``: the most margin per m/s the step margin may add (m per m/s;
+``RobustAdaptivePlanner(step_margin_cap)``). Why this value: on 0.22's probe of tuning episodes
+(4 per cell from 999,500, the margin at 3 m/s) actuation noise σ 0.25 gave at most 16.4 cm
+(0.055 m per m/s) and a 0.25 s lag 13.8 cm (0.046), while lots under observation noise that
+the gate let through gave 1.1-2.6 m at 3 m/s (0.37-0.87 m per m/s), and 0.9-3.4 m per m/s on the
+combined condition's evaluation episodes: about twice the largest actuation value, chosen
+before any run of the method, not tuned."""
+
 MID_STEP_CHECKS = 2
 """``.../own-noise/mid-step``: footprint checks per predicted 0.1 s step (the default: 1, the
 predicted pose only). Why: both `parallel` contacts of the default on clean observations in
@@ -544,6 +560,22 @@ def build_adaptive_consistent_members_footprint_rung(ctx: MethodContext):
     return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, collision_substeps=MID_STEP_CHECKS,
                                                         lag_profile=True, metric_projection=True,
                                                         footprint_rung=True)
+
+
+def build_adaptive_step_margin_cap_relax(ctx: MethodContext):
+    """``build_adaptive_consistent_members_step_margin`` with the two guards 0.22's traces asked
+    for: no growth on a lot whose residuals imply more than ``STEP_MARGIN_CAP`` m per m/s (larger
+    than actuation noise gives: observation noise the test has not seen yet), and a lot the
+    grown margin boxes in planned again without the growth before the ladder's smaller margins
+    (``RobustAdaptivePlanner(step_margin_cap=..., speed_margin_rung=True)``). Why: with 0.22's
+    fixed gate the step margin touched 5 times in `perpendicular`'s action-noise cells, each
+    contact 1-4 decisions after a fast car was boxed in by its own speed-grown margin, and 5
+    times in `parallel`'s combined cell, where the gate passed lots with 0.9-3.4 m of margin per
+    m/s."""
+    return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, collision_substeps=MID_STEP_CHECKS,
+                                                        lag_profile=True, metric_projection=True,
+                                                        step_noise_margin=STEP_NOISE_SIGMAS,
+                                                        step_margin_cap=STEP_MARGIN_CAP, speed_margin_rung=True)
 
 
 def build_adaptive_consistent_members_step_margin(ctx: MethodContext):
@@ -867,6 +899,11 @@ ADAPTIVE_METHODS = (
            "with each predicted pose's speed by two standard deviations of the one-step corner error the lot's own "
            "residuals imply, where no observation noise is seen (0.22; not adopted)",
            build=build_adaptive_consistent_members_step_margin, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
+           "consistent-members/step-margin/cap-relax", "adaptive+robust/.../consistent-members/step-margin whose "
+           "growth is refused above 0.1 m per m/s (larger than actuation noise gives) and dropped first where it "
+           "boxes a lot in (0.23)",
+           build=build_adaptive_step_margin_cap_relax, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
            "every-lot", "adaptive+robust/.../own-noise/mid-step with the lag limit (1.5 m/s while a lot's set admits "
            "a lag over 0.2 s) on every lot, the bay lots included (a car at top speed whose lag is not yet known)",

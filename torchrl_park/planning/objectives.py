@@ -213,14 +213,16 @@ def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None,
     cost = planner.cost
     speed_margin = getattr(planner, "row_speed_margin", None)
     if obstacles is not None and cost.collision:
-        centres = states[..., :2] if between is None else torch.cat(
-            [states[..., :2], between[..., :2].flatten(3, 4)], dim=3)
+        lo, hi = centre_region(states[..., :2], (0, 2, 3))
+        if between is not None:  # a pose within a later step lies between two predicted states, already in
+            first_lo, first_hi = centre_region(between[..., 0, :, :2], (0, 2, 3))
+            lo, hi = torch.minimum(lo, first_lo), torch.maximum(hi, first_hi)
         reach = footprint_reach(cost)
         if speed_margin is not None:  # the largest margin a predicted speed gives (poses within a step interpolate)
             top = float(states[..., 2:4].norm(dim=-1).nan_to_num(nan=0.0, posinf=0.0).max())
             reach = footprint_reach(dataclasses.replace(cost, safety_margin=cost.safety_margin
                                                         + float(speed_margin.max()) * top))
-        obstacles, mask = cull_obstacles(*centre_region(centres, (0, 2, 3)), reach, obstacles, mask)
+        obstacles, mask = cull_obstacles(lo, hi, reach, obstacles, mask)
     terminal = planner._terminal_cost(states[0, ..., -1, :])  # [B, N]
     score = getattr(planner, "safe_nominal_score", safe_nominal_return)  # a PlannerBase's, eager or compiled
     return score(states, goal, obstacles, mask, cost, terminal, hull_crash,

@@ -307,6 +307,18 @@ class RobustAdaptivePlanner(_TransitionMemory):
             last four steps. A margin that grows with speed shrinks as the car brakes, so it
             slows the car near obstacles instead of boxing it in; under observation noise the
             residuals are the noise's, and the filter's margin holds instead.
+        step_margin_cap: rows whose ``step_noise_margin`` growth exceeds this (m per m/s) get
+            none: residuals that large are not actuation noise (at action noise 0.25 the growth
+            stayed under 0.06 m per m/s on tuning episodes; where observation noise had not yet
+            been seen by the test, 0.4-3.4). None: no cap. Why: 0.22's gate let lots of the
+            combined condition through before their noise test fired, with 0.9-3.4 m of margin
+            per m/s.
+        speed_margin_rung: a row that the speed-grown margin leaves no safe candidate is planned
+            again with the same margins but no growth with speed, before the ladder's smaller
+            margins (needs ``relax_margin`` and ``step_noise_margin``). Why: a margin grown by
+            speed puts a fast car inside it, every candidate crashes at the first step and the
+            car acts on any one; 0.22's three contacts at action noise 0.1 each came 1-4
+            decisions after that.
         compile: the rollouts' model call through ``torch.compile`` (``CEMPlanner``'s option;
             one graph serves the model set of every decision).
     """
@@ -327,7 +339,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
                  noisy_speed_above: float = NOISY_POSITION_STD,
                  heavy_noise_limit: tuple[float, float] | None = None, lag_profile: bool = False,
                  metric_projection: bool = False, footprint_rung: bool = False,
-                 step_noise_margin: float | None = None, compile=False):
+                 step_noise_margin: float | None = None, step_margin_cap: float | None = None,
+                 speed_margin_rung: bool = False, compile=False):
         if not isinstance(prior, GreyBoxFit):
             raise TypeError(f"prior must be a GreyBoxFit (models.greybox.fit_greybox), got {type(prior).__name__}")
         if not isinstance(adapt_cost_to_go, bool):
@@ -389,6 +402,17 @@ class RobustAdaptivePlanner(_TransitionMemory):
             raise ValueError(f"step_noise_margin needs the SafeNominal objective (its score grows each row's "
                              f"margin), got objective={objective!r}")
         self.step_noise_margin = None if step_noise_margin is None else float(step_noise_margin)
+        if step_margin_cap is not None and (isinstance(step_margin_cap, bool) or not isinstance(
+                step_margin_cap, (int, float)) or not 0.0 < step_margin_cap < math.inf):
+            raise ValueError(f"step_margin_cap must be None or a finite number > 0 (m per m/s), got {step_margin_cap!r}")
+        if not isinstance(speed_margin_rung, bool):
+            raise TypeError(f"speed_margin_rung must be a bool, got {type(speed_margin_rung).__name__}")
+        if (step_margin_cap is not None or speed_margin_rung) and step_noise_margin is None:
+            raise ValueError("step_margin_cap and speed_margin_rung need step_noise_margin (they act on its margin)")
+        if speed_margin_rung and not relax_margin:
+            raise ValueError("speed_margin_rung needs relax_margin=True (it is the first rung of that ladder)")
+        self.step_margin_cap = None if step_margin_cap is None else float(step_margin_cap)
+        self.speed_margin_rung = speed_margin_rung
         self.row_speed_margin: torch.Tensor | None = None
         """``step_noise_margin``: ``[B]`` metres each row's footprint margin grows by per m/s of a
         predicted pose's speed this decision; None where no row's does."""
@@ -607,7 +631,8 @@ class RobustAdaptivePlanner(_TransitionMemory):
         self.row_speed_margin = self._row_speed_margins()
         warm = (self._prev_plan, self._prev_goal)
         plan, ok = super()._plan(obs, goal, obstacles, mask, new_episode)
-        if self.relax_margin and ("safety_margin" in changes or self.footprint_rung) \
+        speed_rung = self.speed_margin_rung and self.row_speed_margin is not None
+        if self.relax_margin and ("safety_margin" in changes or self.footprint_rung or speed_rung) \
                 and self._no_safe_plan is not None and bool(self._no_safe_plan.any()):
             plan, ok = self._plan_boxed_rows_again(obs, goal, obstacles, mask, new_episode, plan, ok, warm,
                                                    changes, row_std)
@@ -636,7 +661,10 @@ class RobustAdaptivePlanner(_TransitionMemory):
         radius = math.hypot(0.5 * self.base_cost.car_length, 0.5 * self.base_cost.car_width)
         corner = radius * per_speed[:, CHANNELS.index("yaw")] + per_speed[:, CHANNELS.index("slip")]
         growth = self.step_noise_margin * self.prior.config.dt * corner
-        growth = torch.where(self.adaptive.quiet_rows(), growth, torch.zeros_like(growth))
+        quiet = self.adaptive.quiet_rows()
+        if self.step_margin_cap is not None:  # larger residuals than actuation noise gives: not trusted
+            quiet = quiet & (growth <= self.step_margin_cap)
+        growth = torch.where(quiet, growth, torch.zeros_like(growth))
         if not bool((growth > 0).any()):
             return None
         return growth.to(self.device, torch.float64)
@@ -678,8 +706,10 @@ class RobustAdaptivePlanner(_TransitionMemory):
         std = float(row_std.max())
         base = self.base_cost.safety_margin
         grown_by_noise = "safety_margin" in changes
-        rungs = [(base + sigmas * std, sigmas) for sigmas in RELAX_SIGMAS
-                 if grown_by_noise and sigmas < self._margin_factor(std)]
+        # with speed_margin_rung, first the same margins without their growth with speed (None)
+        rungs = [(None, None)] if self.speed_margin_rung and grown_speed is not None else []
+        rungs += [(base + sigmas * std, sigmas) for sigmas in RELAX_SIGMAS
+                  if grown_by_noise and sigmas < self._margin_factor(std)]
         if self.footprint_rung:
             rungs.append((0.0, None))  # the bare footprint
         for margin, sigmas in rungs:
@@ -688,12 +718,15 @@ class RobustAdaptivePlanner(_TransitionMemory):
                 break
             kept_plan, kept_goal, kept_states = self._prev_plan, self._prev_goal, self.plan_states
             self._prev_plan, self._prev_goal = warm
-            self.cost = dataclasses.replace(self.base_cost, **{**changes, "safety_margin": margin})
-            if grown_rows is not None:
-                self.row_margin = torch.zeros_like(grown_rows) if sigmas is None \
-                    else torch.minimum(grown_rows, self._row_margins(row_std, sigmas))
-            if sigmas is None:  # the bare footprint: no margin at any speed either
-                self.row_speed_margin = None
+            if margin is None:  # the speed rung: the grown margins as they are
+                self.cost, self.row_margin = grown, grown_rows
+            else:
+                self.cost = dataclasses.replace(self.base_cost, **{**changes, "safety_margin": margin})
+                if grown_rows is not None:
+                    self.row_margin = torch.zeros_like(grown_rows) if sigmas is None \
+                        else torch.minimum(grown_rows, self._row_margins(row_std, sigmas))
+            if sigmas is None or self.speed_margin_rung:  # the bare footprint (or past the speed rung): no
+                self.row_speed_margin = None  # margin at any speed either
             again, ok_again = super()._plan(obs, goal, obstacles, mask, new_episode)
             self._no_safe_plan = boxed & self._no_safe_plan
             plan = torch.where(boxed[:, None, None], again, plan)

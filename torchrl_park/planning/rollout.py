@@ -125,10 +125,19 @@ def centre_region(xy: torch.Tensor, dims: tuple[int, ...]) -> tuple[torch.Tensor
     Fast path: plain min/max. A NaN would poison them (and cull every obstacle), so then
     non-finite entries are replaced by 0 first; that only widens the region (still sound).
     """
-    lo, hi = xy.amin(dim=dims), xy.amax(dim=dims)
+    lo, hi = _aminmax(xy, dims)
     if not bool(torch.isfinite(lo).all() and torch.isfinite(hi).all()):
-        clean = xy.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
-        lo, hi = clean.amin(dim=dims), clean.amax(dim=dims)
+        lo, hi = _aminmax(xy.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0), dims)
     return lo, hi
+
+
+def _aminmax(xy: torch.Tensor, dims: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Min and max of ``xy`` over ``dims`` in one pass over one contiguous block per kept index:
+    a reduction over scattered dims (members, candidates and steps of ``[K, B, N, H, 2]``) walks
+    the tensor with a stride per dim, ~4x slower for one lot (one such region per CEM iteration)."""
+    reduced = sorted(d % xy.dim() for d in dims)
+    kept = [d for d in range(xy.dim()) if d not in reduced]
+    flat = xy.permute(*kept[:-1], *reduced, kept[-1]).reshape(*(xy.shape[d] for d in kept[:-1]), -1, xy.shape[kept[-1]])
+    return torch.aminmax(flat, dim=-2)
 
 
