@@ -503,8 +503,9 @@ STEP_MARGIN_CAP = 0.1
 (4 per cell from 999,500, the margin at 3 m/s) actuation noise σ 0.25 gave at most 16.4 cm
 (0.055 m per m/s) and a 0.25 s lag 13.8 cm (0.046), while lots under observation noise that
 the gate let through gave 1.1-2.6 m at 3 m/s (0.37-0.87 m per m/s), and 0.9-3.4 m per m/s on the
-combined condition's evaluation episodes: about twice the largest actuation value, chosen
-before any run of the method, not tuned."""
+combined condition's evaluation episodes (a replay, which showed the flaw): the cap is about
+twice the largest actuation value of the tuning probe, chosen before any run of the method, not
+tuned."""
 
 MID_STEP_CHECKS = 2
 """``.../own-noise/mid-step``: footprint checks per predicted 0.1 s step (the default: 1, the
@@ -571,7 +572,9 @@ def build_adaptive_step_margin_cap_relax(ctx: MethodContext):
     fixed gate the step margin touched 5 times in `perpendicular`'s action-noise cells, each
     contact 1-4 decisions after a fast car was boxed in by its own speed-grown margin, and 5
     times in `parallel`'s combined cell, where the gate passed lots with 0.9-3.4 m of margin per
-    m/s."""
+    m/s. No tuned value. Measured by 0.23's rule (10 cells of both lots) and not adopted: 223 parks
+    and 1 contact in 300 fresh tuning episodes against the default's 224 and 5, then 226 and 4 on
+    the evaluation episodes against the published 232 and 3 (docs/RESULTS.md)."""
     return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, collision_substeps=MID_STEP_CHECKS,
                                                         lag_profile=True, metric_projection=True,
                                                         step_noise_margin=STEP_NOISE_SIGMAS,
@@ -902,7 +905,7 @@ ADAPTIVE_METHODS = (
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
            "consistent-members/step-margin/cap-relax", "adaptive+robust/.../consistent-members/step-margin whose "
            "growth is refused above 0.1 m per m/s (larger than actuation noise gives) and dropped first where it "
-           "boxes a lot in (0.23)",
+           "boxes a lot in (0.23; not adopted)",
            build=build_adaptive_step_margin_cap_relax, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
            "every-lot", "adaptive+robust/.../own-noise/mid-step with the lag limit (1.5 m/s while a lot's set admits "

@@ -134,8 +134,10 @@ def centre_region(xy: torch.Tensor, dims: tuple[int, ...]) -> tuple[torch.Tensor
 def _aminmax(xy: torch.Tensor, dims: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
     """Min and max of ``xy`` over ``dims`` in one pass over one contiguous block per kept index:
     a reduction over scattered dims (members, candidates and steps of ``[K, B, N, H, 2]``) walks
-    the tensor with a stride per dim, ~4x slower for one lot (one such region per CEM iteration)."""
+    the tensor with a stride per dim, ~2x slower for one lot (one such region per CEM iteration)."""
     reduced = sorted(d % xy.dim() for d in dims)
+    if xy.dim() - 1 in reduced:
+        raise ValueError(f"centre_region keeps the last dim (the coordinates); got dims {dims} of a {xy.dim()}-d tensor")
     kept = [d for d in range(xy.dim()) if d not in reduced]
     flat = xy.permute(*kept[:-1], *reduced, kept[-1]).reshape(*(xy.shape[d] for d in kept[:-1]), -1, xy.shape[kept[-1]])
     return torch.aminmax(flat, dim=-2)
