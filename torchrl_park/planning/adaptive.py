@@ -425,16 +425,15 @@ class AdaptiveCarSet:
         self._ekf_cov = torch.where(running[:, None, None], cov, torch.diag_embed(start_var))
         use = noisy & torch.isfinite(fresh).all(-1)
         self._ekf_on = use
-        if not bool(use.any()):  # no row filtered (clean observations): the observation itself, no doubt
+        if bool(use.any()):
+            _, actuator_next = greybox_step(theta, nxt, act, self.actuator, self.config, q_rate)
+            filtered = sf.observation_of_state(self._ekf_state, actuator_next, theta, self.config)
+            self.state = torch.where(use[:, None], filtered, nxt)
+            h = sf.observation_jacobian(self._ekf_state, actuator_next, theta, self.config)[..., :d]
+            variance = torch.diagonal(h @ self._ekf_cov @ h.transpose(1, 2), dim1=-2, dim2=-1)
+            self.state_variance = torch.where(use[:, None], variance, torch.zeros_like(variance))
+        else:  # no row filtered (clean observations): the observation itself, no doubt
             self.state, self.state_variance = nxt.clone(), torch.zeros(self.batch_size, 6, dtype=torch.float64)
-            self._sync_radius()
-            return
-        _, actuator_next = greybox_step(theta, nxt, act, self.actuator, self.config, q_rate)
-        filtered = sf.observation_of_state(self._ekf_state, actuator_next, theta, self.config)
-        self.state = torch.where(use[:, None], filtered, nxt)
-        h = sf.observation_jacobian(self._ekf_state, actuator_next, theta, self.config)[..., :d]
-        variance = torch.diagonal(h @ self._ekf_cov @ h.transpose(1, 2), dim1=-2, dim2=-1)
-        self.state_variance = torch.where(use[:, None], variance, torch.zeros_like(variance))
         self._sync_radius()
 
     QUIET_PAIRS = 10
