@@ -307,7 +307,8 @@ def write_report(options: BenchmarkOptions, results, out: Path, wall_s: float) -
                              ("nominal_success", "nominal success"), ("mean_success", "mean success"),
                              ("worst_success", "worst success"), ("worst_success_under", "worst under"),
                              ("mean_collision", "mean collision"), ("worst_collision", "worst collision"),
-                             ("worst_collision_under", "worst collision under")]),
+                             ("worst_collision_under", "worst collision under"),
+                             ("mean_near_miss", "mean near miss")]),
     ]
     extra_keys = list(dict.fromkeys(k for r in results for k in r.extra))
     for env in dict.fromkeys(r["env"] for r in pooled):

@@ -529,7 +529,12 @@ def read_rows(path: Path, count: int) -> list:
     convert = {"bool": lambda s: {"True": True, "False": False}[s], "int": int, "float": float}
     metrics = []
     with open(path, newline="", encoding="utf-8") as handle:
-        for i, row in enumerate(csv.DictReader(handle)):
+        reader = csv.DictReader(handle)
+        missing = [f.name for f in metric_fields() if f.name not in (reader.fieldnames or ())]
+        if missing:
+            raise ValueError(f"{path} has no column {', '.join(map(repr, missing))}: an older "
+                             "version's file, which cannot be resumed")
+        for i, row in enumerate(reader):
             if i == count:
                 break
             if int(row["episode"]) != i:
@@ -570,10 +575,11 @@ class EpisodeLog:
     to the Rerun logger, and at each batch boundary saves the random state to resume.json."""
 
     def __init__(self, out: Path, dt: float, rerun, *, first: int, batch: int, total: int, policy,
-                 kept: list | None = None, trajectories: list[dict] | None = None):
+                 kept: list | None = None, trajectories: list[dict] | None = None,
+                 car_size: tuple[float, float] | None = None):
         from torchrl_park.evaluation.metrics import METRIC_FIELDS
 
-        self.out, self.dt, self.rerun = out, dt, rerun
+        self.out, self.dt, self.rerun, self.car_size = out, dt, rerun, car_size
         self.first, self.batch, self.total, self.policy = first, batch, total, policy
         self.metrics = list(kept or [])
         self.trajectories = list(trajectories or [])
@@ -628,7 +634,7 @@ class EpisodeLog:
         index = self.first + int(episode_index)
         if index != self.done:
             raise RuntimeError(f"episode {index} finished out of order (expected {self.done})")
-        metrics = episode_metrics(rollout, self.dt)[0]
+        metrics = episode_metrics(rollout, self.dt, car_size=self.car_size)[0]
         episode = episodes_from_rollout(rollout, "first")[0]
         with signals_deferred():
             self.write_row(index, metrics)
@@ -840,7 +846,8 @@ def _run(options: Options, experiment: ExperimentSpec | None, state: dict) -> No
 
     # 4. Evaluation episodes (the benchmark job's), each kept as it ends, logged headlessly to Rerun.
     log = EpisodeLog(out, env.dt, None, first=first, batch=batch, total=options.episodes, policy=planner,
-                     kept=kept, trajectories=read_trajectories(out / "trajectories.jsonl", first) if first else [])
+                     kept=kept, trajectories=read_trajectories(out / "trajectories.jsonl", first) if first else [],
+                     car_size=env.car_size)
     if first and len(log.trajectories) != first:
         log.trajectories = []  # the figure then shows this invocation's episodes only
     state["log"] = log

@@ -3,11 +3,14 @@
 import csv
 import math
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 
+from torchrl_park.envs.geometry import box_clearance, make_box
 from torchrl_park.evaluation.metrics import (
+    NEAR_MISS_CLEARANCE,
     EpisodeMetrics,
     episode_metrics,
     summarize,
@@ -141,7 +144,8 @@ def test_wilson_interval_known_values():
 def _metrics(success, collision, time_to_park, error):
     nan = math.nan
     return EpisodeMetrics(success=success, success_strict=success, collision=collision,
-                          timeout=not (success or collision), steps=10,
+                          timeout=not (success or collision), near_miss=collision,
+                          least_clearance=0.0 if collision else 0.3, steps=10,
                           time_to_park=time_to_park, final_position_error=error,
                           final_heading_error=1.0, path_length=2.0, steering_change=0.1,
                           jerk=0.5, episode_return=-1.0, planning_ms=nan)
@@ -189,3 +193,67 @@ def test_write_csv_atomic_and_readable(tmp_path):
     assert math.isnan(float(back[1]["rate"])) and back[1]["extra"] == "1"
     with pytest.raises(ValueError, match="folder"):
         write_csv(rows, tmp_path / "missing" / "x.csv")
+
+
+def _sampled_gap(a, b, n=400):
+    """Brute force: least distance between points spread along both boxes' edges."""
+    from torchrl_park.envs.geometry import box_corners
+
+    def edge_points(box):
+        corners = box_corners(box)
+        t = np.linspace(0, 1, n)[:, None]
+        return np.concatenate([corners[k] + t * (corners[(k + 1) % 4] - corners[k]) for k in range(4)])
+
+    pa, pb = edge_points(a), edge_points(b)
+    return np.linalg.norm(pa[:, None] - pb[None], axis=-1).min()
+
+
+def test_box_clearance_is_the_gap_between_boxes_and_zero_where_they_overlap():
+    rng = np.random.default_rng(0)
+    car = make_box(0.0, 0.0, 4.7, 1.9, 0.3)
+    # Corner against edge, edge against edge, and rotated boxes: the sampled boundary distance.
+    for _ in range(20):
+        other = make_box(rng.uniform(-6, 6), rng.uniform(-6, 6), rng.uniform(0.3, 5), rng.uniform(0.3, 2),
+                         rng.uniform(-np.pi, np.pi))
+        gap = float(box_clearance(car, other))
+        if gap > 0:
+            assert gap == pytest.approx(_sampled_gap(car, other), abs=2e-2)
+    side = make_box(0.0, 1.9 / 2 + 0.5 + 0.07, 3.0, 1.0, 0.0)  # 7 cm beside the car's long side
+    assert float(box_clearance(make_box(0, 0, 4.7, 1.9, 0.0), side)) == pytest.approx(0.07)
+    # A cross: no corner inside the other box, yet they overlap.
+    cross = box_clearance(make_box(0, 0, 6.0, 0.5, 0.0), make_box(0, 0, 0.5, 6.0, 0.0))
+    assert float(cross) == 0.0
+    batch = box_clearance(car[None, None], np.stack([side, side + [10, 0, 0, 0, 0, 0]])[None])
+    assert batch.shape == (1, 2)
+
+
+def test_least_clearance_and_near_miss_follow_the_closest_pose_between_decisions():
+    # A car drives along x past a parked box whose corner pokes towards the path between two
+    # decisions; the 1 x 1 box sits 0.5 + 0.04 m beside the car's flank at x = 1.
+    wall = torch.tensor(make_box(1.0, 1.9 / 2 + 0.5 + 0.04, 1.0, 1.0, 0.0), dtype=torch.float32)
+    far = torch.tensor(make_box(30.0, 30.0, 1.0, 1.0, 0.0), dtype=torch.float32)
+
+    def rollout(y_offset, masked_far=True):
+        states = [_pose(-6.0, y_offset), _pose(8.0, y_offset), _pose(20.0, y_offset)]
+        obstacles = torch.stack([wall, far]).expand(2, 2, 6)
+        mask = torch.tensor([[True, masked_far]] * 2)
+        return make_rollout(states, [[0.0, 0.0]] * 2, extra={"obstacles": obstacles, "obstacles_mask": mask})
+
+    car = (4.7, 1.9)
+    (close,) = episode_metrics(rollout(0.0), DT, car_size=car)
+    # The decisions at x = -6 and 8 pass the box 4.15 m away; only the pose half way (x = 1) is
+    # beside it and sees the 4 cm gap.
+    assert close.least_clearance == pytest.approx(0.04, abs=1e-5)
+    assert close.near_miss and not close.collision and 0.04 < NEAR_MISS_CLEARANCE
+    (clear,) = episode_metrics(rollout(-0.3), DT, car_size=car)
+    assert clear.least_clearance == pytest.approx(0.34, abs=1e-5) and not clear.near_miss
+    (none,) = episode_metrics(rollout(0.0), DT)
+    assert math.isnan(none.least_clearance) and not none.near_miss
+    (crash,) = episode_metrics(make_rollout([_pose(0, 0), _pose(1, 0)], [[0.0, 0.0]], crashed=[True]), DT,
+                               car_size=car)
+    assert crash.least_clearance == 0.0 and crash.near_miss
+    s = summarize([close, clear, none])
+    assert s["near_miss_count"] == 1 and s["least_clearance_median"] == pytest.approx(0.19, abs=1e-5)
+    for bad in ((4.7,), (4.7, -1.0), (4.7, math.nan), "ab", (True, 1.0)):
+        with pytest.raises(ValueError, match="car_size"):
+            episode_metrics(rollout(0.0), DT, car_size=bad)

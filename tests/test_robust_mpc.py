@@ -104,6 +104,9 @@ def test_tiny_end_to_end_run_writes_every_output(recipe, tmp_path):
     assert json.loads((out / "config.json").read_text())["planner"] == "cem"
     rows = (out / "results.csv").read_text().strip().splitlines()
     assert len(rows) == 3  # header + one row per episode
+    clearances = [float(row["least_clearance"]) for row in rows_of(out)]
+    assert all(0.0 <= c < 40.0 for c in clearances), clearances  # the walls are obstacles
+    assert "near miss" in (out / "results.md").read_text()
     rerun = shutil.which("rerun", path=os.path.dirname(sys.executable)) or shutil.which("rerun")
     if rerun:
         check = subprocess.run([rerun, "rrd", "verify", str(out / "rollouts.rrd")],
@@ -271,6 +274,18 @@ def interrupted_run(recipe, monkeypatch, capsys, argv, at: int, of: int) -> None
         recipe.main(argv)
     assert stopped.value.code == 143 and f"kept {at} of {of} episodes" in capsys.readouterr().err
     monkeypatch.setattr(recipe.EpisodeLog, "log_rollout", real)
+
+
+def test_resume_refuses_an_older_results_file_naming_the_missing_columns(recipe, tmp_path):
+    import csv
+
+    from torchrl_park.evaluation.metrics import METRIC_FIELDS
+
+    old = [f for f in METRIC_FIELDS if f not in ("near_miss", "least_clearance")]
+    with open(tmp_path / "results.csv", "w", newline="") as handle:
+        csv.writer(handle).writerow(["episode", *old])
+    with pytest.raises(ValueError, match="'near_miss', 'least_clearance'.*older version"):
+        recipe.read_rows(tmp_path / "results.csv", 1)
 
 
 def test_resume_gives_the_rows_of_an_uninterrupted_run(recipe, tmp_path, capsys, monkeypatch):

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from tensordict.nn import TensorDictModuleBase
@@ -369,6 +370,8 @@ def test_pooled_and_robustness_rows(serial_results):
         group = [r for r in rows if r["method"] == row["method"]]
         assert row["worst_success"] == min(r["success_rate"] for r in group)
         assert row["worst_collision"] == max(r["collision_rate"] for r in group)
+        assert row["mean_near_miss"] == pytest.approx(np.mean([r["near_miss_rate"] for r in group]))
+        assert row["mean_near_miss"] >= row["mean_collision"]  # a contact is a near miss too
 
 
 def test_job_is_picklable_and_results_equal_after_replace():

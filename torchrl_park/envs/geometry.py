@@ -54,3 +54,25 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarr
     pb = np.einsum("...kd,...ad->...ak", cb, axes)
     separated = (pa.max(-1) + margin < pb.min(-1)) | (pb.max(-1) + margin < pa.min(-1))
     return ~separated.any(-1)
+
+
+def point_box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Distance (m) from points ``[..., P, 2]`` to boxes ``[..., 6]``; 0 inside (broadcast over ``...``)."""
+    dx = points[..., 0] - boxes[..., None, 0]
+    dy = points[..., 1] - boxes[..., None, 1]
+    c, s = boxes[..., None, 4], boxes[..., None, 5]
+    along = np.maximum(np.abs(dx * c + dy * s) - boxes[..., None, 2], 0.0)
+    across = np.maximum(np.abs(-dx * s + dy * c) - boxes[..., None, 3], 0.0)
+    return np.hypot(along, across)
+
+
+def box_clearance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Gap (m) between boxes ``a`` and ``b`` (``[..., 6]``, broadcast); 0 where they overlap.
+
+    Two disjoint convex polygons are nearest at a corner of one of them, so the gap is the
+    least distance of either box's corners to the other box.
+    """
+    a, b = np.broadcast_arrays(a, b)
+    gap = np.minimum(point_box_distance(box_corners(a), b).min(-1),
+                     point_box_distance(box_corners(b), a).min(-1))
+    return np.where(boxes_overlap(a, b), 0.0, gap)

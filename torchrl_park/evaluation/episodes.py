@@ -204,6 +204,7 @@ def evaluate_policy(env_factory: Callable[[], EnvBase], policy, num_episodes: in
                              f"{tuple(env.batch_size)}")
         batch = env.batch_size[0] if len(env.batch_size) else 0
         dt = env_dt(env)
+        car_size = env_spec_of(env).car_size
         steps = max_steps if max_steps is not None else episode_step_limit(env)
         metrics, rollouts = [], []
         bar = tqdm(total=num_episodes, desc="episodes", disable=not progress, leave=False)
@@ -219,7 +220,7 @@ def evaluate_policy(env_factory: Callable[[], EnvBase], policy, num_episodes: in
                     episodes = [env.rollout(steps, policy=policy, break_when_any_done=True,
                                             auto_reset=True)]
             for offset, rollout in enumerate(episodes):
-                metrics.extend(episode_metrics(rollout, dt))
+                metrics.extend(episode_metrics(rollout, dt, car_size=car_size))
                 rollouts.append(rollout)
                 if logger is not None:
                     logger.log_rollout(rollout, episode_index=first + offset)

@@ -30,6 +30,7 @@ import numpy as np
 from tensordict import TensorDictBase
 
 from torchrl_park import contract as K
+from torchrl_park.envs.geometry import box_clearance
 from torchrl_park.evaluation.rollouts import EPISODE_MODES, split_rollout, to_numpy
 from torchrl_park.io import atomic_open
 
@@ -39,6 +40,13 @@ PLANNING_MS = K.PLANNING_MS
 """Wall time of one planning call (ms), written by the planners."""
 
 _Z_95 = 1.959963984540054  # two-sided 95% normal quantile
+NEAR_MISS_CLEARANCE = 0.05
+"""Metres. Fixed before any run measured it: half the least slack between a bay and its
+parked neighbours (``scenarios``), so a car inside its slot clears a neighbour by more. A
+car snug against the wall behind a bay or the kerb beside a gap counts too: it is that close."""
+CLEARANCE_FRACTIONS = (0.0, 0.25, 0.5, 0.75)
+"""Where between two decisions the clearance is checked: at 3 m/s the car moves 0.3 m per
+0.1 s decision, and a corner can cut closer between two checked poses than at either."""
 
 
 def wilson_interval(successes: int, trials: int, z: float = _Z_95) -> tuple[float, float]:
@@ -73,6 +81,15 @@ class EpisodeMetrics:
     """``crashed`` at any step."""
     timeout: bool
     """Neither success nor collision: the env truncated or the evaluation ran out of steps."""
+    near_miss: bool
+    """``least_clearance`` below ``NEAR_MISS_CLEARANCE`` (contacts included): a safety signal at
+    least as frequent as contacts, which are one or two in a hundred (at 5 cm it fired in 9 of
+    420 evaluation episodes of the default's severe cells, 5 of them contacts: docs/RESULTS.md, 0.24)."""
+    least_clearance: float
+    """Smallest gap (m) between the true footprint and a real obstacle (walls, kerbs and parked
+    cars included) over the episode: at each decision and at ``CLEARANCE_FRACTIONS`` of the way
+    to the next one (linear in position and heading; 0 on contact). NaN without the
+    ``obstacles`` keys, a real obstacle, or a car size."""
     steps: int
     """Decisions taken."""
     time_to_park: float
@@ -113,11 +130,33 @@ def _heading(states: np.ndarray) -> np.ndarray:
     return np.arctan2(states[..., 5], states[..., 4])
 
 
+def _least_clearance(episode: TensorDictBase, states: np.ndarray, car_size) -> float:
+    """``EpisodeMetrics.least_clearance`` of one episode; ``states [T + 1, 6]``."""
+    keys = episode.keys(include_nested=True)
+    if car_size is None or K.OBSTACLES not in keys or K.OBSTACLES_MASK not in keys:
+        return math.nan
+    obstacles = to_numpy(episode.get(K.OBSTACLES)).astype(np.float64)  # [T, M, 6]
+    real = to_numpy(episode.get(K.OBSTACLES_MASK)).astype(bool)  # [T, M]
+    if not real.any():
+        return math.nan
+    fractions = np.asarray(CLEARANCE_FRACTIONS)[:, None]
+    poses = states[:-1, None] + fractions * (states[1:] - states[:-1])[:, None]  # [T, F, 6]
+    poses = np.concatenate([poses, np.repeat(states[-1:, None], len(fractions), 1)], 0)
+    obstacles = np.concatenate([obstacles, obstacles[-1:]], 0)  # the last pose sees the last lot
+    real = np.concatenate([real, real[-1:]], 0)
+    norm = np.maximum(np.hypot(poses[..., 4], poses[..., 5]), 1e-9)
+    length, width = car_size
+    boxes = np.stack([poses[..., 0], poses[..., 1], np.full_like(norm, length / 2),
+                      np.full_like(norm, width / 2), poses[..., 4] / norm, poses[..., 5] / norm], -1)
+    gaps = box_clearance(boxes[:, :, None], obstacles[:, None])  # [T + 1, F, M]
+    return float(np.where(real[:, None], gaps, np.inf).min())
+
+
 def _mean_abs_diff(values: np.ndarray) -> float:
     return float(np.abs(np.diff(values)).mean()) if values.shape[0] >= 2 else math.nan
 
 
-def _single_episode(episode: TensorDictBase, dt: float) -> EpisodeMetrics:
+def _single_episode(episode: TensorDictBase, dt: float, car_size) -> EpisodeMetrics:
     keys = episode.keys(include_nested=True)
     steps = int(episode.batch_size[0])
     state_key = K.ACHIEVED_GOAL if K.ACHIEVED_GOAL in keys else K.OBSERVATION
@@ -157,20 +196,26 @@ def _single_episode(episode: TensorDictBase, dt: float) -> EpisodeMetrics:
     if PLANNING_MS in keys:
         planning_ms = float(to_numpy(episode.get(PLANNING_MS)).astype(np.float64).mean())
 
+    least_clearance = 0.0 if collision else _least_clearance(episode, states, car_size)
     return EpisodeMetrics(
         success=success, success_strict=success_strict, collision=collision,
-        timeout=not success and not collision, steps=steps, time_to_park=time_to_park,
+        timeout=not success and not collision,
+        near_miss=collision or bool(least_clearance < NEAR_MISS_CLEARANCE),
+        least_clearance=least_clearance, steps=steps, time_to_park=time_to_park,
         final_position_error=position_error, final_heading_error=heading_error,
         path_length=path_length, steering_change=steering_change, jerk=jerk,
         episode_return=episode_return, planning_ms=planning_ms)
 
 
-def episode_metrics(rollout_td: TensorDictBase, dt: float, episodes: str = "first") -> list[EpisodeMetrics]:
+def episode_metrics(rollout_td: TensorDictBase, dt: float, episodes: str = "first",
+                    car_size: tuple[float, float] | None = None) -> list[EpisodeMetrics]:
     """Metrics of every episode in a ``[T]`` or ``[B, T]`` rollout, row by row.
 
     ``dt`` is the decision period in seconds (0.1 on ParkingEnv, 0.2 on highway-env).
     ``episodes="first"`` (default) scores only each row's first episode, ignoring the padding
-    after its done; ``"all"`` scores every episode of auto-reset rows.
+    after its done; ``"all"`` scores every episode of auto-reset rows. ``car_size``: the ego
+    footprint's (length, width) in metres (``EnvSpec.car_size``), for ``least_clearance``;
+    None leaves it NaN.
     """
     if not isinstance(rollout_td, TensorDictBase):
         raise TypeError(f"rollout_td must be a TensorDict, got {type(rollout_td).__name__}")
@@ -178,14 +223,21 @@ def episode_metrics(rollout_td: TensorDictBase, dt: float, episodes: str = "firs
         raise ValueError(f"dt must be a finite number of seconds > 0, got {dt!r}")
     if episodes not in EPISODE_MODES:
         raise ValueError(f"episodes must be one of {EPISODE_MODES}, got {episodes!r}")
-    return [_single_episode(ep, float(dt)) for ep in split_rollout(rollout_td, episodes)]
+    if car_size is not None:
+        if (isinstance(car_size, (str, bytes)) or not isinstance(car_size, Sequence) or len(car_size) != 2
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                           and math.isfinite(v) and v > 0 for v in car_size)):
+            raise ValueError(f"car_size must be None or (length, width) in metres > 0, got {car_size!r}")
+        car_size = (float(car_size[0]), float(car_size[1]))
+    return [_single_episode(ep, float(dt), car_size) for ep in split_rollout(rollout_td, episodes)]
 
 
 # ---- aggregation ---------------------------------------------------------------------------
 RATE_FIELDS = {"success": "success", "strict_success": "success_strict",
-               "collision": "collision", "timeout": "timeout"}
+               "collision": "collision", "timeout": "timeout", "near_miss": "near_miss"}
 """Summary name -> EpisodeMetrics bool field; each gets a rate and a 95% Wilson interval."""
-SPREAD_FIELDS = ("time_to_park", "final_position_error", "final_heading_error", "path_length")
+SPREAD_FIELDS = ("time_to_park", "final_position_error", "final_heading_error", "path_length",
+                 "least_clearance")
 """Reported as median and inter-quartile range (skewed, with outliers)."""
 MEAN_FIELDS = ("steering_change", "jerk", "episode_return", "planning_ms")
 """Reported as means."""
@@ -199,7 +251,7 @@ def _finite(values: Sequence[float]) -> np.ndarray:
 def summarize(metrics: Sequence[EpisodeMetrics]) -> dict:
     """Rates with 95% Wilson intervals, medians + IQR of times/errors, means of smoothness.
 
-    Keys: ``episodes``; for each of ``success, strict_success, collision, timeout``:
+    Keys: ``episodes``; for each of ``success, strict_success, collision, timeout, near_miss``:
     ``<name>_count``, ``<name>_rate``, ``<name>_ci_low``, ``<name>_ci_high``;
     for each spread field ``<f>_median``, ``<f>_q25``, ``<f>_q75`` (NaN-free values only;
     ``time_to_park`` over the successful episodes); ``<f>_mean`` for the mean fields. A value
@@ -251,6 +303,8 @@ def summary_cells(summary: Mapping) -> dict:
     return {
         "success": _rate(summary, "success"), "strict": _rate(summary, "strict_success"),
         "collision": _rate(summary, "collision"), "timeout": _rate(summary, "timeout"),
+        "near miss": _rate(summary, "near_miss"),
+        "least clearance (m)": _spread(summary, "least_clearance", 2),
         "time to park (s)": _spread(summary, "time_to_park"),
         "pos err (m)": _spread(summary, "final_position_error", 2),
         "heading err (deg)": _spread(summary, "final_heading_error", 1),

@@ -385,8 +385,8 @@ def pooled_rows(results: Sequence[JobResult]) -> list[dict]:
 
 def robustness_rows(rows: Sequence[dict]) -> list[dict]:
     """Per (method, env) over the suite (``pooled_rows`` input): nominal, mean and worst-case
-    success, and mean / worst collision rate, with the perturbation of each worst case. Means
-    and worst cases are over every condition run, nominal included."""
+    success, mean / worst collision rate and mean near-miss rate, with the perturbation of each
+    worst case. Means and worst cases are over every condition run, nominal included."""
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
         groups.setdefault((row["method"], row["env"]), []).append(row)
@@ -403,6 +403,7 @@ def robustness_rows(rows: Sequence[dict]) -> list[dict]:
             "mean_collision": float(np.mean([r["collision_rate"] for r in group])),
             "worst_collision": worst_crash["collision_rate"],
             "worst_collision_under": worst_crash["perturbation"],
+            "mean_near_miss": float(np.mean([r["near_miss_rate"] for r in group])),
         })
     return out
 
