@@ -356,6 +356,34 @@ def test_row_speed_limit_applies_to_its_own_rows_only():
     assert torch.equal(scores[1], safe_nominal_return(members, goals, None, None, free)[1])
 
 
+def test_approach_zone_slows_only_the_states_near_the_goal():
+    """``CostConfig(approach_radius, approach_speed)``: a state closer than the radius to the goal
+    pays the speed penalty above the zone's speed; one outside, or slower, keeps its reward
+    bit for bit; the lower of a row's limit, the cost's and the zone's applies."""
+    goal = torch.tensor([0.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+    states = goal.expand(2, 4, 6).clone()  # [B, H, 6]
+    states[..., 0] = torch.tensor([-12.0, -9.0, -6.0, -3.0])  # the first outside a 10 m zone
+    states[..., 2] = 2.5
+    free, zone = CostConfig(), CostConfig(approach_radius=10.0, approach_speed=1.5)
+    plain, slowed = step_reward(states, goal, free), step_reward(states, goal, zone)
+    assert torch.equal(slowed[..., 0], plain[..., 0])
+    assert torch.allclose(plain[..., 1:] - slowed[..., 1:], torch.tensor(1.0))  # 1 m/s over, penalty 1
+    crawl = states.clone()
+    crawl[..., 2] = 1.0
+    assert torch.equal(step_reward(crawl, goal, zone), step_reward(crawl, goal, free))
+    rows = torch.tensor([1.0, math.inf])[:, None]
+    both = step_reward(states, goal, zone, rows)
+    assert torch.equal(both[0], step_reward(states, goal, CostConfig(speed_limit=1.0))[0])  # the row's lower limit
+    assert torch.equal(both[1], slowed[1])
+    capped = step_reward(states, goal, dataclasses.replace(zone, speed_limit=2.0))
+    assert torch.allclose(plain[..., 0] - capped[..., 0], torch.tensor(0.5))  # outside the zone: the cost's own
+    assert torch.equal(capped[..., 1:], slowed[..., 1:])
+    for name, bad in (("approach_radius", -1.0), ("approach_radius", math.inf), ("approach_radius", True),
+                      ("approach_speed", 0.0), ("approach_speed", "slow")):
+        with pytest.raises(ValueError, match=name):
+            CostConfig(**{name: bad})
+
+
 def test_row_margin_checks_each_rows_footprint_at_its_own_margin():
     """``safe_nominal_return(..., row_margin)`` (the robust-adaptive planner's ``noise_per_row``):
     the same trajectory 0.25 m clear of a wall is safe in the row whose margin is 0.1 m and a

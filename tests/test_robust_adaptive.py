@@ -356,6 +356,12 @@ def test_methods_prepare_build_and_pickle():
     guarded = am.build_adaptive_step_margin_cap_relax(dataclasses.replace(ctx, artifact=artifact))
     assert guarded.step_noise_margin == step.step_noise_margin and guarded.step_margin_cap == am.STEP_MARGIN_CAP == 0.1
     assert guarded.speed_margin_rung and guarded.relax_margin and guarded.base_cost == step.base_cost
+    slow_bays = am.build_adaptive_consistent_members_slow_approach(dataclasses.replace(ctx, artifact=artifact))
+    assert (slow_bays.base_cost.approach_radius, slow_bays.base_cost.approach_speed) == (10.0, 1.5)
+    assert dataclasses.replace(slow_bays.base_cost, approach_radius=0.0, approach_speed=math.inf) == consistent.base_cost
+    slow_street = am.build_adaptive_consistent_members_slow_approach(dataclasses.replace(ctx, env=street, artifact=artifact))
+    consistent_street = am.build_adaptive_mid_step_consistent_members(dataclasses.replace(ctx, env=street, artifact=artifact))
+    assert slow_street.base_cost == consistent_street.base_cost  # `parallel`: the default itself
     from torchrl_park.evaluation.mismatch import default_suite, select
 
     severe = select(default_suite(), ["action_noise_severe"])[0]

@@ -270,7 +270,7 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
                    heavy_noise_limit: tuple[float, float] | None = None, collision_substeps: int = 1,
                    lag_profile: bool = False, metric_projection: bool = False, footprint_rung: bool = False,
                    step_noise_margin: float | None = None, step_margin_cap: float | None = None,
-                   speed_margin_rung: bool = False):
+                   speed_margin_rung: bool = False, approach: tuple[float, float] | None = None):
     """``RobustAdaptivePlanner`` on the artifact's prior (``PRIOR_WEIGHT``, ``DELTA``, 5 physical
     members, noise scales estimated online, the state filtered under observation noise and the
     plans slowed to ``NOISY_SPEED_LIMIT`` there, the lattice of the estimated car). ``safe_stop``:
@@ -298,7 +298,9 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     each predicted pose's speed by that many standard deviations of the one-step corner error the
     lot's own residuals imply, where no observation noise is seen
     (``RobustAdaptivePlanner(step_noise_margin=...)``); ``step_margin_cap``, ``speed_margin_rung``:
-    that growth refused above a cap and dropped first where it boxes a lot in (the planner's options)."""
+    that growth refused above a cap and dropped first where it boxes a lot in (the planner's options);
+    ``approach``: ``(radius, speed)``, the plans held under that speed (m/s) within that distance
+    (m) of the goal (``CostConfig.approach_radius`` / ``approach_speed``)."""
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.cost import CostConfig
     from torchrl_park.planning.objectives import SafeNominal
@@ -307,6 +309,8 @@ def build_adaptive(ctx: MethodContext, online_noise: bool = ONLINE_NOISE, filter
     _check_artifact(ctx, "adaptive+robust")
     cem = _cem(ctx, stop_when_boxed=True) if safe_stop else _cem(ctx)
     cost = lattice_cost(ctx.env) if fine_lattice else CostConfig.for_env(ctx.env)
+    if approach is not None:
+        cost = dataclasses.replace(cost, approach_radius=approach[0], approach_speed=approach[1])
     return RobustAdaptivePlanner(fit_from_dict(ctx.artifact["fit"]), cem, cost,
                                  delta=DELTA, prior_weight=PRIOR_WEIGHT, kind=SET_KIND, num_axes=NUM_AXES,
                                  device=ctx.device, fallback=_fallback(ctx), seed=ctx.sampling_seed,
@@ -601,6 +605,31 @@ def build_adaptive_consistent_members_step_margin(ctx: MethodContext):
     return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, collision_substeps=MID_STEP_CHECKS,
                                                         lag_profile=True, metric_projection=True,
                                                         step_noise_margin=STEP_NOISE_SIGMAS)
+
+
+APPROACH_RADIUS = 10.0
+"""``.../consistent-members/slow-approach``: the radius (m) around the goal inside which the plans
+are held to ``APPROACH_SPEED``. Why this value, fixed before any run: a bay's half-depth (2.75 m)
+plus the full-lock turning radius of the widest-turning car of the unknown-car range (wheelbase
++15%, steering gain 0.7: 7.1 m), so the car is slow before it starts the swing into the bay."""
+APPROACH_SPEED = LAG_SPEED_LIMIT
+"""``.../slow-approach``: the speed limit (m/s) near the goal: ``LAG_SPEED_LIMIT``'s value (the
+NMPC baseline's forward cap), not a tuned one."""
+
+
+def build_adaptive_consistent_members_slow_approach(ctx: MethodContext):
+    """``build_adaptive_mid_step_consistent_members`` whose plans are held under ``APPROACH_SPEED``
+    within ``APPROACH_RADIUS`` of the goal on the bay lots (where the slot is entered nose or
+    tail first; unchanged where it is entered sideways). Why: on 60 tuning episodes of unknown
+    cars on `perpendicular` (from 995,000) the default timed out in 8, 6 of them cars with
+    under 71% of the nominal acceleration (against 2 timeouts in 48 stronger cars). In the four
+    traced the car came down the aisle at 1.5-3 m/s (one in reverse), swung into the bay at that
+    speed and reached its mouth 40-80 degrees askew; in the one whose clearance was traced
+    (995,018) it then shuffled 11-48 cm from a neighbour for the rest of the episode, its plans'
+    end poses within 0.3 m of the start. No tuned value."""
+    approach = None if enters_sideways(ctx.env) else (APPROACH_RADIUS, APPROACH_SPEED)
+    return build_adaptive_staged_fine_lattice_lag_limit(ctx, noise_per_row=True, collision_substeps=MID_STEP_CHECKS,
+                                                        lag_profile=True, metric_projection=True, approach=approach)
 
 
 def build_adaptive_mid_step_every_lot_lag_limit(ctx: MethodContext):
@@ -907,6 +936,10 @@ ADAPTIVE_METHODS = (
            "growth is refused above 0.1 m per m/s (larger than actuation noise gives) and dropped first where it "
            "boxes a lot in (0.23; not adopted)",
            build=build_adaptive_step_margin_cap_relax, prepare=prepare_adaptive, env_kinds=("parking",)),
+    Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
+           "consistent-members/slow-approach", "adaptive+robust/.../mid-step/consistent-members whose plans are held "
+           "under 1.5 m/s within 10 m of the goal on the bay lots (a car slowed before it swings into the bay)",
+           build=build_adaptive_consistent_members_slow_approach, prepare=prepare_adaptive, env_kinds=("parking",)),
     Method("adaptive+robust/half-radius/wide-margin/safe-stop/staged/fine-lattice/lag-limit/own-noise/mid-step/"
            "every-lot", "adaptive+robust/.../own-noise/mid-step with the lag limit (1.5 m/s while a lot's set admits "
            "a lag over 0.2 s) on every lot, the bay lots included (a car at top speed whose lag is not yet known)",

@@ -82,6 +82,13 @@ class CostConfig:
     speed_penalty: float = 1.0
     """Reward per m/s over ``speed_limit`` per step. 1 outweighs what the speed buys: 1 m/s more
     covers 0.1 m more per 0.1 s step, worth 0.15 at the default cost-to-go weight of 1.5 per metre."""
+    approach_radius: float = 0.0
+    """Predicted states closer than this (m) to the goal position pay ``speed_penalty`` per m/s
+    over ``approach_speed`` (0 = no such zone): a car slowed before it swings into the slot,
+    the way a driver slows near a bay. Scored by ``step_reward`` (the sampled objectives and
+    DROP), not by the interval planner's bound."""
+    approach_speed: float = math.inf
+    """The speed limit (m/s) inside ``approach_radius``."""
 
     def __post_init__(self):
         if len(self.reward_weights) != 6:
@@ -106,6 +113,13 @@ class CostConfig:
         if not (isinstance(self.speed_penalty, (int, float)) and not isinstance(self.speed_penalty, bool)
                 and math.isfinite(self.speed_penalty) and self.speed_penalty >= 0):
             raise ValueError(f"CostConfig.speed_penalty must be finite and >= 0, got {self.speed_penalty!r}")
+        if not (isinstance(self.approach_radius, (int, float)) and not isinstance(self.approach_radius, bool)
+                and math.isfinite(self.approach_radius) and self.approach_radius >= 0):
+            raise ValueError(f"CostConfig.approach_radius must be a finite number >= 0 (0 = none), got "
+                             f"{self.approach_radius!r}")
+        if not (isinstance(self.approach_speed, (int, float)) and not isinstance(self.approach_speed, bool)
+                and self.approach_speed > 0):
+            raise ValueError(f"CostConfig.approach_speed must be a number > 0 (inf = none), got {self.approach_speed!r}")
 
     @classmethod
     def from_env_config(cls, env_config, **overrides) -> CostConfig:
@@ -200,11 +214,17 @@ def step_reward(states: torch.Tensor, goal: torch.Tensor, config: CostConfig,
     """Per-step planning reward: :func:`goal_reward` and, with a finite ``speed_limit``, its
     penalty on the predicted speed. ``row_speed_limit`` (a tensor broadcasting against
     ``states[..., 0]``, inf where none): a further limit per row, the lower of the two applying;
-    why per row: lots planned side by side are different cars (``RobustAdaptivePlanner``)."""
+    why per row: lots planned side by side are different cars (``RobustAdaptivePlanner``).
+    Inside ``config.approach_radius`` of the goal position, ``config.approach_speed`` too."""
     reward = goal_reward(states, goal, config)
-    if row_speed_limit is None and not math.isfinite(config.speed_limit):  # the default: no speed term
+    approach = config.approach_radius > 0 and math.isfinite(config.approach_speed)
+    if row_speed_limit is None and not math.isfinite(config.speed_limit) and not approach:  # the default
         return reward
     limit = None if row_speed_limit is None else row_speed_limit.to(reward.dtype).clamp_max(config.speed_limit)
+    if approach:
+        near = torch.hypot(states[..., 0] - goal[..., 0], states[..., 1] - goal[..., 1]) < config.approach_radius
+        zone = torch.where(near, config.approach_speed, math.inf).to(reward.dtype)
+        limit = zone.clamp_max(config.speed_limit) if limit is None else torch.minimum(limit, zone)
     return _with_speed_limit(reward, torch.hypot(states[..., 2], states[..., 3]), config, limit)
 
 
