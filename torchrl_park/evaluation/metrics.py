@@ -31,7 +31,7 @@ from tensordict import TensorDictBase
 
 from torchrl_park import contract as K
 from torchrl_park.envs.geometry import box_clearance
-from torchrl_park.evaluation.rollouts import EPISODE_MODES, split_rollout, to_numpy
+from torchrl_park.evaluation.rollouts import EPISODE_MODES, pose_boxes, split_rollout, to_numpy
 from torchrl_park.io import atomic_open
 
 IS_SUCCESS_STRICT = K.IS_SUCCESS_STRICT
@@ -144,10 +144,7 @@ def _least_clearance(episode: TensorDictBase, states: np.ndarray, car_size) -> f
     poses = np.concatenate([poses, np.repeat(states[-1:, None], len(fractions), 1)], 0)
     obstacles = np.concatenate([obstacles, obstacles[-1:]], 0)  # the last pose sees the last lot
     real = np.concatenate([real, real[-1:]], 0)
-    norm = np.maximum(np.hypot(poses[..., 4], poses[..., 5]), 1e-9)
-    length, width = car_size
-    boxes = np.stack([poses[..., 0], poses[..., 1], np.full_like(norm, length / 2),
-                      np.full_like(norm, width / 2), poses[..., 4] / norm, poses[..., 5] / norm], -1)
+    boxes = pose_boxes(poses.reshape(-1, poses.shape[-1]), *car_size).reshape(*poses.shape[:2], -1)
     gaps = box_clearance(boxes[:, :, None], obstacles[:, None])  # [T + 1, F, M]
     return float(np.where(real[:, None], gaps, np.inf).min())
 
