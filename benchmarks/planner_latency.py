@@ -34,7 +34,8 @@ that rebuilds pays on top (the episode's max).
 robust-adaptive planner with its online update, at the main job's settings, and again with
 members that follow the estimate's plan (``.../staged/tracking``'s feedback) and with the
 footprint also checked half-way through each step (``.../own-noise/mid-step``), that with
-members the data does not refute (``.../mid-step/consistent-members``), and that with the
+members the data does not refute (``.../mid-step/consistent-members``; again with its crash
+test eager, as the compiled path had it before 0.25), and that with the
 footprint grown with speed by the lot's own one-step error (``.../step-margin``, 0.22, not
 adopted; on these clean lots the residuals stay at the offline scale, so it plans as
 ``/consistent-members`` and pays only the gate), the interval
@@ -388,6 +389,15 @@ def adaptive_latency(args) -> None:
                   f"{built['lattice'][0]:.0f} ms (a decision that rebuilds pays it on top)")
 
 
+def _eager_crash_test(planner):
+    """``planner`` with the safe-nominal crash test eager (``objectives.member_crashes``), as
+    the compiled path had it before 0.25."""
+    from torchrl_park.planning.objectives import member_crashes
+
+    planner.member_crashes = member_crashes
+    return planner
+
+
 def compiled_latency(args) -> None:
     """Eager vs compiled rollouts (``planning.compiled``), per planner, on real ParkingEnv lots."""
     from torchrl_park.envs.dynamics import CarDynamics
@@ -453,6 +463,9 @@ def compiled_latency(args) -> None:
         # the same with members the data does not refute (.../mid-step/consistent-members)
         "robust-adaptive mid-step consistent (K=5)": lambda c: robust_adaptive(
             c, objective=SafeNominal(collision_substeps=MID_STEP_CHECKS), lag_profile=True, metric_projection=True),
+        # the same with 0.24's compiled path: its crash test eager (0.25 compiles it; the same plans)
+        "robust-adaptive mid-step consistent, 0.24's eager crash test": lambda c: _eager_crash_test(robust_adaptive(
+            c, objective=SafeNominal(collision_substeps=MID_STEP_CHECKS), lag_profile=True, metric_projection=True)),
         # the same with the footprint grown with speed by the lot's own one-step error (.../step-margin,
         # 0.22, not adopted; on these clean lots its residuals stay at the offline scale)
         "robust-adaptive step-margin (K=5)": lambda c: robust_adaptive(

@@ -230,6 +230,50 @@ def test_compiled_lattice_lookup_equals_eager(backend):
     assert float(eager[0, 3]) == config.unreachable and bool((eager < config.unreachable).any())
 
 
+def test_compiled_crash_test_equals_eager():
+    """The safe-nominal objective's compiled crash test (``member_crashes_dense``) flags exactly
+    the steps the eager test does: member states laid out as a compiled rollout's (steps first)
+    and contiguous, with the cost's margin, per-row margins, margins grown with speed and both,
+    with 1-3 poses per step, for 1 obstacle (padded) and 3 (the last masked), and for poses a
+    few micrometres either side of an obstacle's edge (the same operations in the same order:
+    bit for bit, not to a tolerance). Inductor's C++ (the tracer's graph where no compiler is
+    found); each case is a graph of its own to generate and build, so four across the options."""
+    from torchrl_park.planning.compiled import score_functions
+    from torchrl_park.planning.cost import CostConfig
+    from torchrl_park.planning.objectives import member_crashes
+
+    cost = CostConfig()
+    k, b, n, h = 2, 3, 16, 5
+    gen = torch.Generator().manual_seed(7)
+    states = (torch.randn(h, k, b, n, 6, generator=gen) * 1.5).permute(1, 2, 3, 0, 4)  # [K, B, N, H, 6]
+    states[..., 4:] = torch.nn.functional.normalize(states[..., 4:], dim=-1)
+    # Candidate 0 of every row stands beside each lot's first obstacle: its footprint's side a
+    # few micrometres inside or outside the box's edge.
+    obstacles, mask = _lot(b)
+    obstacles[:, 0] = torch.tensor([0.0, 0.0, 1.0, 0.5, 1.0, 0.0])
+    side = 0.5 + cost.car_width / 2 + cost.safety_margin
+    states[:, :, 0, :, :] = torch.tensor([0.0, side, 1.0, 0.0, 1.0, 0.0])
+    states[:, :, 0, :, 1] += torch.tensor([-4e-6, -1e-6, 0.0, 1e-6, 4e-6])
+    start = states[0, :, 0, 0].clone()
+    row_margin = torch.tensor([0.0, 0.05, 0.2], dtype=torch.float64)
+    row_speed_margin = torch.tensor([0.02, 0.0, 0.05], dtype=torch.float64)
+    backend = "inductor" if shutil.which("c++") or shutil.which("g++") else "aot_eager"
+    compiled = score_functions(backend)["member_crashes"]
+    both = (row_margin, row_speed_margin)
+    cases = [(states, 1, (None, None), 2), (states, 3, (row_margin, None), 2),
+             (states.contiguous(), 1, (None, row_speed_margin), 3), (states.contiguous(), 3, both, 2)]
+    seen = set()
+    for layout, m, (margin, speed), substeps in cases:
+        args = (layout, obstacles[:, :m], mask[:, :m], cost, margin, speed, start, substeps)
+        eager = member_crashes(*args)
+        assert eager.shape == (b, n, h)
+        assert torch.equal(compiled(*args), eager)
+        seen.update(eager.flatten().tolist())
+        if m == 1 and margin is None and speed is None:  # the edge candidate: touching counts
+            assert eager[:, 0].any() and not eager[:, 0].all()
+    assert seen == {True, False}
+
+
 def test_traced_planners_plan_as_eager():
     """Through the tracer (``aot_eager``), the robust-adaptive planner's objective over a
     grey-box set and the worst case over an ensemble plan the same actions as eager, in a lot

@@ -494,17 +494,17 @@ def test_mid_step_checks_see_a_wall_the_checked_poses_jump():
     assert between.shape == (1, 1, 2, 3, 1, 6)
     assert torch.allclose(between[0, 0, 0, :, 0, 0], torch.tensor([-3.0, 3.0, 9.0]))
     plain = safe_nominal_scores(planner, states, goal, wall, mask)
-    checked = safe_nominal_scores(planner, states, goal, wall, mask, between=between)
+    checked = safe_nominal_scores(planner, states, goal, wall, mask, start=obs, substeps=2)
     clear = discounted_return(goal_reward(path, goal[0], cost), None, cost)
     assert math.isclose(float(plain[0, 0]), float(clear), rel_tol=1e-6)  # the poses alone clear the wall
     assert torch.equal(plain[:, 1], checked[:, 1])  # far from it, the extra poses change nothing
     expected = discounted_return(goal_reward(path, goal[0], cost), torch.arange(3) >= 1, cost)
     assert math.isclose(float(checked[0, 0]), float(expected), rel_tol=1e-6)  # crashed from step 1
     planner.row_margin = torch.tensor([0.05], dtype=torch.float64)
-    assert torch.allclose(safe_nominal_scores(planner, states, goal, wall, mask, between=between), checked)
+    assert torch.allclose(safe_nominal_scores(planner, states, goal, wall, mask, start=obs, substeps=2), checked)
     # The first step's poses come from the planning state: a wall between it and step 0 counts.
     early = torch.tensor([[[-3.0, 0.0, 0.1, 1.0, 1.0, 0.0]]])
-    assert float(safe_nominal_scores(planner, states, goal, early, mask, between=between)[0, 0]) < float(
+    assert float(safe_nominal_scores(planner, states, goal, early, mask, start=obs, substeps=2)[0, 0]) < float(
         safe_nominal_scores(planner, states, goal, early, mask)[0, 0]) - 1.0
     with pytest.raises(ValueError, match="collision_substeps"):
         SafeNominal(collision_substeps=0)
@@ -512,6 +512,8 @@ def test_mid_step_checks_see_a_wall_the_checked_poses_jump():
         poses_between(obs, states, 1)
     with pytest.raises(ValueError, match="start"):
         poses_between(obs[0], states, 2)
+    with pytest.raises(ValueError, match="start"):
+        safe_nominal_scores(planner, states, goal, wall, mask, substeps=2)
 
 
 def test_observation_noise_grows_the_margin_and_clean_runs_keep_it(prior):
@@ -911,7 +913,6 @@ def test_the_step_noise_margin_grows_with_each_poses_speed():
     footprint clears it at the plain 5 cm margin; with 2 cm per m/s added it crashes at 3 m/s
     (11 cm) and not at 0.5 m/s (6 cm), with and without the poses within each step, and a row
     without growth (0) is scored as before."""
-    from torchrl_park.planning.cost import poses_between
     from torchrl_park.planning.objectives import safe_nominal_scores
 
     cost = CostConfig(cost_to_go_weight=0.0)
@@ -925,11 +926,10 @@ def test_the_step_noise_margin_grows_with_each_poses_speed():
                             torch.zeros(3)], -1)
         states = path.expand(1, 2, 1, 3, 6).clone()  # K=1, B=2 rows, N=1
         obs = torch.tensor([[0.0, 0.0, speed, 0.0, 1.0, 0.0]]).expand(2, 6)
-        between = poses_between(obs, states, 2)
         planner = _FakePlanner(cost)
-        plain = safe_nominal_scores(planner, states, goal, wall, mask, between=between)
+        plain = safe_nominal_scores(planner, states, goal, wall, mask, start=obs, substeps=2)
         planner.row_speed_margin = torch.tensor([0.02, 0.0], dtype=torch.float64)
-        grown = safe_nominal_scores(planner, states, goal, wall, mask, between=between)
+        grown = safe_nominal_scores(planner, states, goal, wall, mask, start=obs, substeps=2)
         assert torch.equal(grown[1], plain[1])  # no growth on row 1
         assert (float(grown[0, 0]) < float(plain[0, 0]) - 1.0) == touches
         assert torch.equal(safe_nominal_scores(planner, states, goal, wall, mask), grown)  # the poses alone say so

@@ -39,6 +39,7 @@ class PlannerBase(TensorDictModuleBase):
         self.model_step = step_function(self.rollout_compile)
         scores = score_functions(self.rollout_compile)  # the objectives score through these
         self.trajectory_score, self.safe_nominal_score = scores["trajectory_score"], scores["safe_nominal_score"]
+        self.member_crashes = scores["member_crashes"]
         self.in_keys = [K.OBSERVATION, K.DESIRED_GOAL, K.OBSTACLES, K.OBSTACLES_MASK]
         self.out_keys = [K.ACTION, K.PLAN, K.PLANNING_MS, K.PLANNER_FALLBACK, K.PLANNER_NO_SAFE_PLAN]
         self._no_safe_plan: torch.Tensor | None = None  # [B] set by ``_plan`` where it can tell

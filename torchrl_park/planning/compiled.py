@@ -25,9 +25,11 @@ pays the compile (tens of seconds on 2 cores; Inductor's on-disk cache shortens 
 The point scores of ``Nominal`` / ``WorstCase`` are compiled in a branch-free form
 (``score_functions``), and the cost-to-go lookup's arithmetic (``cost_to_go.interpolate_values``,
 a free function of the tables: one graph for every table and batch size; 0.15 against 0.9 ms a
-call for one lot, 0.26 against 1.3 ms for 10) through ``CostToGo(compile=...)``; the
-safe-nominal scores of the robust-adaptive planner, the obstacle culling and the interval
-objective's boxes stay eager.
+call for one lot, 0.26 against 1.3 ms for 10) through ``CostToGo(compile=...)``. The
+robust-adaptive planner's safe-nominal rewards stay eager; their crash test is compiled
+(``member_crashes``, since 0.25: booleans, the same crashes as eager bit for bit, tested; ~1.5x
+on a decision for 10 lots side by side, as fast as eager for one). The obstacle culling and the
+interval objective's boxes stay eager.
 
 Off by default (``compile=False`` on every planner, ``--compile`` in the recipes): it wins
 where one lot decides many times (the robust-adaptive planner 15 against 44 ms a decision),
@@ -151,24 +153,32 @@ def step_function(compile):
 
 def score_functions(compile) -> dict:
     """The scoring of point rollouts for a planner's ``compile`` option: ``trajectory_score``
-    (``Nominal`` / ``WorstCase``) and ``safe_nominal_score`` (``SafeNominal``).
+    (``Nominal`` / ``WorstCase``), ``safe_nominal_score`` (``SafeNominal``) and its crash test
+    ``member_crashes``.
 
     Compiled, ``trajectory_score`` is the branch-free form (every state-obstacle pair through
     the exact overlap test: the same values to float rounding, one fused graph); the obstacle
-    culling before it stays eager (the cost-to-go lookup is the ``CostToGo``'s own). ``safe_nominal_score`` (the
-    robust-adaptive planner's) stays eager: for one lot its culled form is as fast as the
-    compiled dense one (14.9 against 15.7 ms per decision), and the compiled one's rounding
-    reordered the CEM's ranking where many candidates score alike, so compiled and eager
-    episodes parted (one cell of 8 of ``--quick``). With it eager and the grey-box kernel in
-    float64, the compiled robust-adaptive planner drove the same episodes as eager (``--quick``,
-    the main job). On 10 lots side by side that costs ~20% of a decision (147 against 120 ms)."""
+    culling before it stays eager (the cost-to-go lookup is the ``CostToGo``'s own).
+    ``safe_nominal_score`` (the robust-adaptive planner's) stays eager for its rewards: compiled,
+    their rounding reordered the CEM's ranking where many candidates score alike, so compiled
+    and eager episodes parted (one cell of 8 of ``--quick``). Its crash test, booleans only, is
+    compiled (``objectives.member_crashes_dense``: every member, candidate, step and pose within
+    a step against every culled obstacle in one fused loop, the same crashes as eager, tested):
+    that test was most of a batched decision (on 10 lots side by side ~200 of ~310 ms, its
+    broad phase and gathers over ~4 million pose-obstacle pairs)."""
     from torchrl_park.planning.cost import footprint, trajectory_return, trajectory_return_dense
-    from torchrl_park.planning.objectives import safe_nominal_return
+    from torchrl_park.planning.objectives import (
+        member_crashes,
+        member_crashes_dense,
+        safe_nominal_return,
+    )
 
     backend = compile_backend(compile)
     if backend is None:
-        return {"trajectory_score": trajectory_return, "safe_nominal_score": safe_nominal_return}
+        return {"trajectory_score": trajectory_return, "safe_nominal_score": safe_nominal_return,
+                "member_crashes": member_crashes}
     point = compiled_function(trajectory_return_dense, backend)
+    dense_crashes = compiled_function(member_crashes_dense, backend)
 
     # The footprint goes in as tensors and the obstacles padded to >= 2 rows: no recompile when
     # a planner grows its margin or one obstacle is in reach.
@@ -176,4 +186,15 @@ def score_functions(compile) -> dict:
         obstacles, mask = _at_least_two(obstacles, mask)
         return point(states, goal, obstacles, mask, config, terminal_cost, size=footprint(config, states))
 
-    return {"trajectory_score": trajectory_score, "safe_nominal_score": safe_nominal_return}
+    def crashes(states, obstacles, mask, cost, row_margin=None, row_speed_margin=None, start=None, substeps=1):
+        obstacles, mask = _at_least_two(obstacles, mask)
+        if mask is None:
+            mask = torch.ones(obstacles.shape[:-1], dtype=torch.bool, device=obstacles.device)
+        margin = row_margin
+        if margin is None and row_speed_margin is not None:
+            margin = states.new_tensor(cost.safety_margin)
+        car = (states.new_tensor(cost.car_length), states.new_tensor(cost.car_width))
+        return dense_crashes(states, obstacles, mask, footprint(cost, states), car, margin, row_speed_margin,
+                             start, int(substeps))
+
+    return {"trajectory_score": trajectory_score, "safe_nominal_score": safe_nominal_return, "member_crashes": crashes}

@@ -35,6 +35,7 @@ from torchrl_park.planning.cost import (
     step_reward,
     trajectory_return,
 )
+from torchrl_park.planning.geometry import ego_boxes, pairwise_overlap
 from torchrl_park.planning.rollout import (
     IntervalConfig,
     centre_region,
@@ -179,13 +180,11 @@ class SafeNominal(Objective):
     def score(self, planner, obs, goal, obstacles, mask, actions):
         states = rollout_members(planner.model, obs, actions, planner.model_step)  # [K, B, N, H, 6]
         planner.scored_states = states  # a CEMPlanner keeps its plan's prediction from these
-        hull_crash, between = None, None
-        if obstacles is not None and planner.cost.collision:
-            if self.hull_steps:
-                hull_crash = _hull_crashes(planner, obs, actions, obstacles, mask, self.hull_steps)
-            if self.collision_substeps > 1:
-                between = poses_between(obs, states, self.collision_substeps)
-        return safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash, between)
+        hull_crash = None
+        if obstacles is not None and planner.cost.collision and self.hull_steps:
+            hull_crash = _hull_crashes(planner, obs, actions, obstacles, mask, self.hull_steps)
+        return safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash, start=obs,
+                                   substeps=self.collision_substeps)
 
     def __repr__(self) -> str:
         return f"SafeNominal(hull_steps={self.hull_steps}, collision_substeps={self.collision_substeps})"
@@ -205,17 +204,22 @@ def _hull_crashes(planner, obs, actions, obstacles, mask, steps: int) -> torch.T
                         planner.cost)
 
 
-def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None, between=None) -> torch.Tensor:
+def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None, start=None,
+                        substeps: int = 1) -> torch.Tensor:
     """``[B, N]`` scores of member trajectories ``states [K, B, N, H, 6]``: goal reward and
     cost-to-go of member 0, a crash wherever any member collides (see ``SafeNominal``), or
-    where ``hull_crash [B, N, m]`` says the first m steps' box may; ``between [K, B, N, H, k-1, 6]``:
-    poses within each step, checked too (``SafeNominal(collision_substeps=k)``)."""
+    where ``hull_crash [B, N, m]`` says the first m steps' box may; ``substeps = k > 1``: the
+    poses within each step (``cost.poses_between`` from the planning state ``start [B, 6]``)
+    checked too (``SafeNominal(collision_substeps=k)``)."""
     cost = planner.cost
     speed_margin = getattr(planner, "row_speed_margin", None)
+    if substeps > 1 and start is None:
+        raise ValueError("safe_nominal_scores(substeps > 1) needs start, the planning state [B, 6]")
     if obstacles is not None and cost.collision:
         lo, hi = centre_region(states[..., :2], (0, 2, 3))
-        if between is not None:  # a pose within a later step lies between two predicted states, already in
-            first_lo, first_hi = centre_region(between[..., 0, :, :2], (0, 2, 3))
+        if substeps > 1:  # a pose within a later step lies between two predicted states, already in
+            first = poses_between(start, states[..., :1, :], substeps)  # the first step's, as in the full set
+            first_lo, first_hi = centre_region(first[..., 0, :, :2], (0, 2, 3))
             lo, hi = torch.minimum(lo, first_lo), torch.maximum(hi, first_hi)
         reach = footprint_reach(cost)
         if speed_margin is not None:  # the largest margin a predicted speed gives (poses within a step interpolate)
@@ -224,49 +228,100 @@ def safe_nominal_scores(planner, states, goal, obstacles, mask, hull_crash=None,
                                                         + float(speed_margin.max()) * top))
         obstacles, mask = cull_obstacles(lo, hi, reach, obstacles, mask)
     terminal = planner._terminal_cost(states[0, ..., -1, :])  # [B, N]
-    score = getattr(planner, "safe_nominal_score", safe_nominal_return)  # a PlannerBase's, eager or compiled
+    score = getattr(planner, "safe_nominal_score", safe_nominal_return)  # a PlannerBase's
     return score(states, goal, obstacles, mask, cost, terminal, hull_crash,
                  row_speed_limit=getattr(planner, "row_speed_limit", None),
-                 row_margin=getattr(planner, "row_margin", None), between=between,
-                 row_speed_margin=speed_margin)
+                 row_margin=getattr(planner, "row_margin", None), start=start, substeps=substeps,
+                 row_speed_margin=speed_margin, crashes=getattr(planner, "member_crashes", member_crashes))
+
+
+def grown_footprint(poses: torch.Tensor, car_length, car_width, margin, speed_margin=None, batch_dim: int = 1):
+    """The footprint ``(length, width)`` at each pose of ``poses [K, B, N, H, (k-1,) 6]`` (the
+    rows at ``batch_dim``): the car grown by ``margin`` (a float, or ``[B]`` per row), plus
+    ``speed_margin [B]`` (None: none) metres per m/s of the pose's own speed. ``car_length,
+    car_width``: floats, or 0-dim tensors of the poses' dtype (what the compiled crash test
+    takes; the same values)."""
+    rows = (-1, *([1] * (poses.dim() - 2 - batch_dim)))  # [B] -> [B, 1, ...]: broadcast over the dims after it
+    if torch.is_tensor(margin) and margin.dim():
+        margin = margin.to(poses.dtype).reshape(rows)
+    if speed_margin is not None:
+        margin = margin + speed_margin.to(poses.dtype).reshape(rows) * poses[..., 2:4].norm(dim=-1)
+    return car_length + 2 * margin, car_width + 2 * margin
 
 
 def _footprint_size(cost, row_margin, row_speed_margin, poses: torch.Tensor):
-    """The footprint ``(length, width)`` at each pose of ``poses [K, B, N, H, (k-1,) 6]``: each
-    row's ``row_margin [B]`` (None: the cost's), grown by ``row_speed_margin [B]`` metres per m/s
-    of the pose's own speed; None where neither is given (the cost's own footprint)."""
+    """``grown_footprint`` for each row's ``row_margin [B]`` (None: the cost's) and
+    ``row_speed_margin [B]``; None where neither is given (the cost's own footprint)."""
     if row_margin is None and row_speed_margin is None:
         return None
-    rows = (-1, *([1] * (poses.dim() - 3)))  # [B] -> [B, 1, ...]: broadcast over members, candidates, steps
-    margin = cost.safety_margin if row_margin is None else row_margin.to(poses.dtype).reshape(rows)
-    if row_speed_margin is not None:
-        margin = margin + row_speed_margin.to(poses.dtype).reshape(rows) * poses[..., 2:4].norm(dim=-1)
-    return cost.car_length + 2 * margin, cost.car_width + 2 * margin
+    margin = cost.safety_margin if row_margin is None else row_margin
+    return grown_footprint(poses, cost.car_length, cost.car_width, margin, row_speed_margin)
+
+
+def member_crashes(states, obstacles, mask, cost, row_margin=None, row_speed_margin=None, start=None,
+                   substeps: int = 1) -> torch.Tensor:
+    """``[B, N, H]`` bool: some member's footprint at ``states [K, B, N, H, 6]`` (or, with
+    ``substeps = k > 1``, at a pose within the step: ``cost.poses_between`` from ``start``)
+    touches one of the culled ``obstacles [B, M, 6]``; the footprint of ``_footprint_size``.
+    Eager, with ``collides``' broad phase; ``member_crashes_dense`` is the compiled path's form
+    (``planning.compiled.score_functions``)."""
+    mask_ = None if mask is None else mask[:, None, None]
+    hit = collides(states, obstacles[:, None, None], mask_, cost,
+                   size=_footprint_size(cost, row_margin, row_speed_margin, states))
+    if substeps > 1:  # [K, B, N, H, k-1]: a step crashes where a pose within it touches
+        between = poses_between(start, states, substeps)
+        hit = hit | collides(between, obstacles[:, None, None, None], None if mask_ is None else mask_[..., None, :],
+                             cost, size=_footprint_size(cost, row_margin, row_speed_margin, between)).any(-1)
+    return hit.any(0)  # any member touching is a crash
+
+
+def member_crashes_dense(states, obstacles, mask, size, car, margin, speed_margin, start, substeps: int):
+    """``member_crashes`` with every pose-obstacle pair through the exact overlap test (no broad
+    phase, no data-dependent shape: the form ``torch.compile`` fuses into one loop, the poses
+    within a step computed there, never stored) on tensors only: ``size`` (length, width) of
+    the cost's own footprint, used where ``margin`` and ``speed_margin`` are None; ``car``
+    (length, width) of the bare car, grown by ``margin`` (0-dim or ``[B]``) and ``speed_margin
+    [B]`` otherwise (``grown_footprint``); all in the states' dtype. The same crashes as eager:
+    the same operations in the same order, and Inductor's C++ does not contract them (no FMA;
+    ``torch._inductor.config.cpp.enable_floating_point_contract_flag`` is off), tested equal.
+
+    Laid out steps first, as a compiled rollout is in memory (``[H, K, B, N, 6]``), so the
+    fused loop runs along contiguous candidates. The culled obstacle count stays symbolic: one
+    graph for every count. A static count was ~1.7x faster per call on 10 lots, but each count
+    is a graph to build, and over a suite cell's batched episodes the builds ate the gain."""
+    def hits(poses, obstacles_, mask_):  # poses [H, K, B, N, (k-1,) 6]
+        length, width = size if margin is None and speed_margin is None else \
+            grown_footprint(poses, car[0], car[1], margin, speed_margin, batch_dim=2)
+        return pairwise_overlap(ego_boxes(poses, length=length, width=width), obstacles_, mask_).any(-1)
+
+    hit = hits(states.movedim(3, 0), obstacles[:, None], mask[:, None])  # [H, K, B, N]
+    if substeps > 1:
+        between = poses_between(start, states, substeps).movedim(3, 0)  # [H, K, B, N, k-1, 6]
+        hit = hit | hits(between, obstacles[:, None, None], mask[:, None, None]).any(-1)
+    return hit.any(1).permute(1, 2, 0)  # [B, N, H]: any member touching is a crash
 
 
 def safe_nominal_return(states, goal, obstacles, mask, cost, terminal=None, hull_crash=None,
-                        row_speed_limit=None, row_margin=None, between=None, row_speed_margin=None) -> torch.Tensor:
+                        row_speed_limit=None, row_margin=None, start=None, substeps: int = 1,
+                        row_speed_margin=None, crashes=None) -> torch.Tensor:
     """The arithmetic of :func:`safe_nominal_scores` on already culled ``obstacles`` and the
     nominal member's cost-to-go ``terminal [B, N]``; ``row_speed_limit [B]`` (inf where none):
     each row's own speed limit besides the cost's (``step_reward``); ``row_margin [B]``: each
     row's footprint margin (m) instead of ``cost.safety_margin`` (culled at that one, so it
-    must be the largest); ``between [K, B, N, H, k-1, 6]``: poses within each step, a step
-    crashing where one of them touches too; ``row_speed_margin [B]``: metres of margin each row
+    must be the largest); ``substeps = k > 1``: poses within each step (from ``start [B, 6]``),
+    a step crashing where one of them touches too; ``row_speed_margin [B]``: metres of margin each row
     adds per m/s of a pose's own predicted speed (``RobustAdaptivePlanner(step_noise_margin)``;
-    the obstacles culled for the largest). Eager also on the compiled path
-    (``planning.compiled.score_functions``)."""
+    the obstacles culled for the largest). ``crashes``: the crash test (default
+    ``member_crashes``; a planner's compiled one from ``planning.compiled.score_functions``).
+    The rewards stay eager on the compiled path: compiled, their rounding reordered the CEM's
+    ranking where many candidates score alike."""
     nominal = states[0]  # [B, N, H, 6]
     rows = None if row_speed_limit is None else row_speed_limit[:, None, None]
     rewards = step_reward(nominal, goal[:, None, None, :], cost, rows)  # [B, N, H]
     crashed = None
     if obstacles is not None and cost.collision:
-        size = _footprint_size(cost, row_margin, row_speed_margin, states)
-        mask_ = None if mask is None else mask[:, None, None]
-        hit = collides(states, obstacles[:, None, None], mask_, cost, size=size)
-        if between is not None:  # [K, B, N, H, k-1]: a step crashes where a pose within it touches
-            hit = hit | collides(between, obstacles[:, None, None, None], None if mask_ is None else mask_[..., None, :],
-                                 cost, size=_footprint_size(cost, row_margin, row_speed_margin, between)).any(-1)
-        crashed = hit.any(0)  # [B, N, H]: any member touching is a crash
+        crashed = (crashes or member_crashes)(states, obstacles, mask, cost, row_margin, row_speed_margin,
+                                              start, substeps)  # [B, N, H]
     if hull_crash is not None:
         m = hull_crash.shape[-1]
         if crashed is None:
