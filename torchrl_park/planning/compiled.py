@@ -165,7 +165,7 @@ def score_functions(compile) -> dict:
     compiled (``objectives.member_crashes_dense``: every member, candidate, step and pose within
     a step against every culled obstacle in one fused loop, the same crashes as eager, tested):
     that test was most of a batched decision (on 10 lots side by side ~200 of ~310 ms, its
-    broad phase and gathers over ~4 million pose-obstacle pairs)."""
+    broad phase and gathers over ~2.4 million pose-obstacle pairs per CEM iteration)."""
     from torchrl_park.planning.cost import footprint, trajectory_return, trajectory_return_dense
     from torchrl_park.planning.objectives import (
         member_crashes,
