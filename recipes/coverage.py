@@ -18,7 +18,6 @@ estimated online (``adaptive+robust``'s default), beside the target ``1 - delta`
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 
 from torchrl_park import validation as V
@@ -80,7 +79,6 @@ def main(argv: list[str] | None = None) -> dict:
     from torchrl_park.evaluation.methods import MethodContext
     from torchrl_park.evaluation.mismatch import unknown_car
     from torchrl_park.evaluation.seeds import report_seed
-    from torchrl_park.io import atomic_open
     from torchrl_park.models.greybox import fit_from_dict
     from torchrl_park.planning.adaptive import coverage
     from torchrl_park.seeding import seed_everything
@@ -116,13 +114,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"{r['position_width_last']:.2f} |")
     report = {"options": vars(options), "env_seed_start": start, "rows": rows}
     if options.out:
-        created = V.missing_folders(V.output_file("out", options.out).absolute().parent)
-        try:
-            with atomic_open(options.out, "w") as f:
-                json.dump(report, f, indent=2)
-        except BaseException:
-            V.remove_created(created)
-            raise
+        V.write_json("out", options.out, report)
     return report
 
 

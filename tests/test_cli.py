@@ -60,6 +60,11 @@ BAD = {
         "--env parking-v0", "--env garage", "--seed -1", "--episodes 0", "--steps 0", "--delta 1",
         "--delta nan", "--radius-scale 0", "--radius-scale 1.5", "--horizons 0,16", "--horizons ten", "--out {file}/x.json", "--out " + READ_ONLY + "/x.json",
     ],
+    "noise_ablation": [
+        "--env parking-v0", "--env garage", "--condition windy", "--variants teleport", "--variants default,default",
+        "--variants deviation=x", "--variants quiet+deviation=0.1", "--episodes 0", "--first-seed -1",
+        "--first-seed 999990", "--seed -1", "--out {file}/x.json", "--out " + READ_ONLY + "/x.json",
+    ],
     "benchmark": [
         "--seeds -1", "--seeds 0", "--max-seconds nan", "--max-seconds -1", "--max-seconds inf",
         "--episodes 0", "--headline-episodes -3", "--episodes-per-batch 0", "--suite-seeds -1",
@@ -82,7 +87,7 @@ CATALOGUE = {
 """Refused by the catalogue / ExperimentSpec (importable without torch): one line, exit 2,
 before any work and before creating anything, under LATENCY_S too."""
 OUT_FLAG = {"robust_mpc": "--out", "collect": "--out", "train_world_model": "--output-dir", "benchmark": "--out",
-            "coverage": "--out"}
+            "coverage": "--out", "noise_ablation": "--out"}
 CASES = [(recipe, args) for recipe, cases in BAD.items() for args in cases]
 SLOW_CASES = [(recipe, args, word) for recipe, cases in CATALOGUE.items() for args, word in cases]
 
@@ -103,7 +108,7 @@ def run_bad(tmp_path, recipe, args):
     work.mkdir()
     afile = work / "afile"
     afile.write_text("not a folder")
-    out = work / {"collect": "run.pt", "coverage": "run.json"}.get(recipe, "run")
+    out = work / {"collect": "run.pt", "coverage": "run.json", "noise_ablation": "run.json"}.get(recipe, "run")
     argv = [a.replace("{file}", str(afile)).replace("{out}", str(work)) for a in args.split()]
     argv = ["" if a == "''" else a for a in argv]
     if OUT_FLAG[recipe] not in argv:
@@ -162,7 +167,7 @@ def test_help_prints_every_option_as_written(recipe):
     unescaped "8% slower" (robust_mpc's --threads) printed argparse's parameter dict instead."""
     module = load_recipe(recipe)
     options = {"robust_mpc": "Options", "benchmark": "BenchmarkOptions", "collect": "CollectOptions",
-               "coverage": "CoverageOptions", "train_world_model": "Args"}[recipe]
+               "coverage": "CoverageOptions", "train_world_model": "Args", "noise_ablation": "AblationOptions"}[recipe]
     options = getattr(module, options)
     result = subprocess.run([sys.executable, str(RECIPES / f"{recipe}.py"), "--help"], capture_output=True,
                             text=True, timeout=60, cwd=REPO)
@@ -184,6 +189,8 @@ def test_good_options_pass_every_recipe(tmp_path):
     assert train.check_args(train.Args(output_dir=str(tmp_path / "w"), horizons="5, 10")) == [5, 10]
     bench = load_recipe("benchmark")
     bench.check_options(bench.BenchmarkOptions(out=str(tmp_path / "b"), quick=True))
+    ablation = load_recipe("noise_ablation")
+    assert len(ablation.AblationOptions(out=str(tmp_path / "a" / "x.json")).variant_list()) == 8
     assert not any(tmp_path.iterdir())  # checking creates nothing
 
 
@@ -325,3 +332,13 @@ def test_benchmark_removes_the_folder_it_created_when_the_run_fails(tmp_path, mo
         recipe.main(["--methods", "brake", "--envs", "empty", "--perturbations", "nominal", "--episodes", "1",
                      "--backend", "serial", "--no-progress", "--out", str(tmp_path / "bench")])
     assert not (tmp_path / "bench").exists()
+
+
+def test_a_report_lands_in_folders_made_for_it_and_a_failed_one_leaves_nothing(tmp_path):
+    # coverage.py and noise_ablation.py write their JSON only after minutes of work: a missing
+    # folder is made then (it used to fail there), and a write that fails takes it away again.
+    path = V.write_json("out", str(tmp_path / "new" / "deeper" / "r.json"), {"rows": [1, 2]})
+    assert path.read_text().startswith("{") and "rows" in path.read_text()
+    with pytest.raises(TypeError):
+        V.write_json("out", str(tmp_path / "other" / "r.json"), {"rows": object()})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["new"]

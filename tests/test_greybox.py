@@ -17,6 +17,8 @@ from torchrl_park.models.greybox import (
     GreyBoxIntervalPredictor,
     GreyBoxModelSet,
     actuator_states,
+    calibrate_step_error,
+    calibration_step_errors,
     dataset_from_rollouts,
     episodes_from_dataset,
     filter_rate,
@@ -119,6 +121,23 @@ def test_identifies_lag_on_parking_env():
     assert est["actuation_lag"] == pytest.approx(LAGGED.actuation_lag, abs=0.015)
     assert est["accel_gain"] == pytest.approx(LAGGED.max_acceleration, rel=0.03)
     assert est["wheelbase"] == pytest.approx(LAGGED.wheelbase, rel=0.05)
+
+
+def test_step_error_bound_and_rms_come_from_the_same_calibration_errors():
+    # Each calibration episode is a different car under its own fit: the bound fit_greybox keeps is
+    # a quantile of those errors times the inflation; their root mean square (a Kalman filter's
+    # process noise, recipes/noise_ablation.py's rms-process) lies far below it.
+    cars = [CarDynamics(), LAGGED]
+    parts = [drive(car, 4, 40, seed=i) for i, car in enumerate(cars)]
+    cal = torch.cat([dataset_from_rollouts(obs, act) for obs, act in parts])
+    data = dataset_from_rollouts(*drive(CarDynamics(), 6, 40, seed=5))
+    errors = calibration_step_errors(cal)
+    assert errors.shape[-1] == 6 and errors.shape[0] > 200 and bool((errors >= 0).all())
+    fit = fit_greybox(data, calibration=cal)
+    assert torch.equal(fit.step_error, torch.quantile(errors, 1.0, dim=0) * 1.5)
+    assert torch.equal(calibrate_step_error(cal, quantile=0.9, inflation=1.0), torch.quantile(errors, 0.9, dim=0))
+    rms = errors.pow(2).mean(0).sqrt()
+    assert bool((rms < fit.step_error).all())
 
 
 def test_lag_matters_for_prediction(lagged_fit):

@@ -4,4 +4,4 @@ Sub-packages are imported lazily by the user (``import torchrl_park.envs``) beca
 ``import torchrl`` costs seconds; this top-level module stays cheap.
 """
 
-__version__ = "0.25.0"
+__version__ = "0.26.0"

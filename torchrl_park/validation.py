@@ -226,6 +226,26 @@ def missing_folders(path: Path) -> list[Path]:
     return missing[::-1]
 
 
+def write_json(name: str, value, report) -> Path:
+    """Write ``report`` as JSON to option ``name``'s file ``value``, atomically, creating the
+    folders it needs first (removed again, if empty, when the write fails)."""
+    import json
+
+    from torchrl_park.io import atomic_open
+
+    path = output_file(name, value)
+    folder = path.absolute().parent
+    created = missing_folders(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with atomic_open(path, "w") as f:
+            json.dump(report, f, indent=2)
+    except BaseException:
+        remove_created(created)
+        raise
+    return path
+
+
 def remove_created(folders: list[Path], whole: bool = False) -> None:
     """Undo ``mkdir`` of ``folders`` (outermost first, as :func:`missing_folders` gives them):
     the innermost is removed with what it holds when ``whole``, else only if empty; the others

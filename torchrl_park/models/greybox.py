@@ -59,7 +59,7 @@ __all__ = [
     "PARAM_NAMES", "NUM_PARAMS", "CHANNELS", "STEP_ERROR_DIMS", "GreyBoxConfig", "GenericCar", "GreyBoxFit",
     "theta_from_dynamics", "substep_retention", "lag_weight", "lag_from_weight", "filter_rate", "clamp_theta", "physical_parameters",
     "bicycle_turn", "lattice_wheelbase", "physical_theta", "project_to_physical", "SPEED_PARAMS",
-    "transition_features", "actuator_states", "one_step_errors", "calibrate_step_error", "episodes_from_dataset", "fit_greybox",
+    "transition_features", "actuator_states", "one_step_errors", "calibrate_step_error", "calibration_step_errors", "episodes_from_dataset", "fit_greybox",
     "greybox_step", "greybox_step_unrolled", "greybox_step_packed", "greybox_rollout_packed", "PACKED_COEFFICIENTS", "expected_clipped_command",
     "TRACKING_GAIN_NAMES", "tracking_actions", "check_tracking", "hold_reserve", "check_reserve",
     "GreyBoxModelSet", "interval_step", "interval_rollout",
@@ -770,10 +770,17 @@ def calibrate_step_error(calibration: TensorDictBase, config: GreyBoxConfig = Gr
     """
     if not (isinstance(quantile, (int, float)) and 0.0 < quantile <= 1.0):
         raise ValueError(f"quantile must be in (0, 1], got {quantile!r}")
+    return torch.quantile(calibration_step_errors(calibration, config, prior, iterations), quantile, dim=0) * inflation
+
+
+def calibration_step_errors(calibration: TensorDictBase, config: GreyBoxConfig = GreyBoxConfig(),
+                            prior: GenericCar = GenericCar(), iterations: int = 20) -> torch.Tensor:
+    """``|prediction - truth|`` ``[M, 6]`` (``STEP_ERROR_DIMS``) of every valid calibration
+    transition under its own episode's fit (one batched solve): what ``calibrate_step_error``
+    takes a quantile of, and whose root mean square is a Kalman filter's process noise."""
     ep = episodes_from_dataset(calibration)
     est, _, _ = _pseudo_linear_fit(ep, config, prior, 1.0, 5.0, iterations, None, 1.0, (0.02, 0.005, 0.005), True)
-    errors = one_step_errors(est.theta[:, None], ep, config)
-    return torch.quantile(errors, quantile, dim=0) * inflation
+    return one_step_errors(est.theta[:, None], ep, config)
 
 
 def fit_greybox(dataset: TensorDictBase, config: GreyBoxConfig = GreyBoxConfig(),
