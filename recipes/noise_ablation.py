@@ -158,8 +158,10 @@ def interventions(parts: dict, record: list, rms=None):
             adaptive = planner.adaptive
             if adaptive.filter_state and adaptive.state is not None and adaptive.state.shape == truth["pose"].shape:
                 std = claimed_std(adaptive)  # the filter's own, whatever the variant reads
-                error = adaptive.state[:, :2] - truth["pose"][:, :2]
-                record.append((error[std > 0], std[std > 0]))
+                filtered = std > 0  # rows that saw observation noise (a clean lot's state is its observation)
+                if bool(filtered.any()):
+                    error = adaptive.state[:, :2] - truth["pose"][:, :2]
+                    record.append((error[filtered], std[filtered]))
             return out
 
         stack.enter_context(mock.patch.object(R.RobustAdaptivePlanner, "forward", recorded_forward))
@@ -232,7 +234,7 @@ def main(argv: list[str] | None = None) -> dict:
     condition = select([*default_suite(), unknown_car()], options.condition)[0]
     job = Job(get_methods(DEFAULT_METHOD)[0], options.env, options.seed, condition, num_episodes=options.episodes,
               eval_seed=options.first_seed, episodes_per_batch=min(10, options.episodes), compile=options.compile,
-              max_steps=max(1, math.ceil(30 / spec.dt - 1e-9)))
+              max_steps=spec.episode_limit)  # 300 decisions, the 30 s a full suite cell runs
     job = dataclasses.replace(job, artifact=prepare_job(job))
     variants = options.variant_list()
     rms = process_rms(spec, options.seed) if any("rms-process" in parts for _, parts in variants) else None
@@ -271,11 +273,11 @@ def main(argv: list[str] | None = None) -> dict:
 
 def _line(row: dict) -> str:
     lo, hi = row["parked_ci"]
-    filt = "no observation noise seen" if "filter_error_rms" not in row else (
-        f"{row['filter_error_rms'][0]:.3f}, {row['filter_error_rms'][1]:.3f} | {row['claimed_std_median']:.3f} | "
-        f"{100 * row['beyond_3_std']:.1f}%")
-    if "filter_error_rms" not in row:
-        filt += " | | "
+    if "filter_error_rms" in row:
+        x, y = row["filter_error_rms"]
+        filt = f"{x:.3f}, {y:.3f} | {row['claimed_std_median']:.3f} | {100 * row['beyond_3_std']:.1f}%"
+    else:
+        filt = "no observation noise seen | | "
     return (f"| {row['variant']} | {row['parked']} / {row['touched']} / {row['timed_out']} | "
             f"[{100 * lo:.0f}, {100 * hi:.0f}]% | {filt} |")
 

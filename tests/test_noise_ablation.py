@@ -96,13 +96,14 @@ def test_variants_parse_and_bad_options_are_refused(recipe):
 
 
 def test_each_intervention_reaches_what_it_names_and_is_undone(recipe, prior):
-    originals = {name: getattr(A.AdaptiveCarSet, name) for name in ("filtered", "position_std", "_filter")}
-    originals |= {name: getattr(R.RobustAdaptivePlanner, name) for name in ("forward", "_margin_factor")}
+    patched = [(A.AdaptiveCarSet, name) for name in ("filtered", "position_std", "_filter")]
+    patched += [(R.RobustAdaptivePlanner, name) for name in ("forward", "_margin_factor")]
+    originals = {(owner, name): getattr(owner, name) for owner, name in patched}
     features = A.transition_features
     base = _drive(recipe, prior, {})
     assert base["margin"] > 0.05 and float(base["std"].max()) > 0.02  # the noise test fired: a grown margin
     assert not torch.equal(base["filtered"], base["seen"][K.ACHIEVED_GOAL].double())
-    assert base["record"] and all(e.shape[-1] == 2 for e, _ in base["record"])
+    assert base["record"] and all(e.shape[-1] == 2 and e.shape[0] > 0 for e, _ in base["record"])
 
     told = _drive(recipe, prior, {"told-pose": None})
     assert torch.equal(told["filtered"], told["seen"][K.ACHIEVED_GOAL].double())
@@ -128,7 +129,6 @@ def test_each_intervention_reaches_what_it_names_and_is_undone(recipe, prior):
     with pytest.raises(ValueError, match="rms"), recipe.interventions({"rms-process": None}, [], None):
         pass
 
-    for name, value in originals.items():
-        owner = A.AdaptiveCarSet if hasattr(A.AdaptiveCarSet, name) and name != "forward" else R.RobustAdaptivePlanner
+    for (owner, name), value in originals.items():
         assert getattr(owner, name) is value, name
     assert A.transition_features is features
